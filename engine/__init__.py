@@ -1,0 +1,17 @@
+"""gimbal-mc engine: the beta gimbal plant, sensitivity models, control law, fast batch
+integrator and an independent reference model. Pure numerics: no files, no network.
+
+Public API: :func:`simulate`, :func:`trajectory`, :class:`Parameters`,
+:func:`load_preset`, :class:`SimOptions`, :class:`ParameterError`.
+"""
+
+from engine.metrics import METRIC_NAMES, STATUS_NAMES
+from engine.params import (FRICTION_NAMES, PARAMETER_NAMES, PRESETS, SENSITIVITY_PARAMS, ParameterError,
+                           Parameters, SimOptions, load_preset, make_options, preset_document)
+from engine.simulate import simulate, trajectory
+
+__all__ = [
+    "simulate", "trajectory", "Parameters", "SimOptions", "ParameterError", "load_preset", "make_options",
+    "preset_document", "PRESETS", "PARAMETER_NAMES", "FRICTION_NAMES", "SENSITIVITY_PARAMS", "METRIC_NAMES",
+    "STATUS_NAMES",
+]

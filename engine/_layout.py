@@ -1,0 +1,31 @@
+"""Column indices shared by the kernels (compile-time constants for Numba).
+
+Parameter columns follow ``params.PARAMETER_NAMES``; state indices follow the
+augmented closed-loop state [I_M, beta, beta_dot, T_D, z, filters...], where each
+plant-form filter occupies 4 slots [dI_M, dbeta, dbeta_dot, dT_D] / d alpha.
+"""
+
+# parameters (params.PARAMETER_NAMES order)
+K_V, T_C, T_DL, T_S, SIGMA, R_M, L_M, K_BEMF, K_T, J_A, KP, KI, KD, K_S, N_D = range(15)
+N_PARAMS = 15
+
+# augmented state
+I_M, BETA, BETA_DOT, T_D, Z = range(5)
+N_PLANT = 4
+N_BASE = 5
+FILTER_STRIDE = 4
+
+# sensitivity parameter codes (params.SENSITIVITY_PARAMS order)
+ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL = range(3)
+
+# options vector (cfg) slots, built by integrate.pack_options
+CFG_STEP, CFG_VLIM, CFG_AW, CFG_Q, CFG_R, CFG_DIV = range(6)
+N_CFG = 6
+
+# metric columns, in metrics.METRIC_NAMES order
+(M_OVERSHOOT, M_PEAK_TIME, M_RISE, M_TS2, M_TS5, M_SSE, M_IAE, M_ISE, M_ENERGY, M_COST,
+ M_PEAK_V, M_PEAK_I, M_STICKS, M_STUCK_TIME) = range(14)
+N_METRICS = 14
+
+# status codes, in metrics.STATUS_NAMES order
+ST_OK, ST_UNSETTLED_2PCT, ST_UNSETTLED, ST_DIVERGED, ST_NONFINITE, ST_EVENT_LIMIT = range(6)

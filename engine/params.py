@@ -1,0 +1,268 @@
+"""Plant and controller parameters (the paper's symbols), simulation options, presets.
+
+Every value a run depends on lives either in :class:`Parameters` (may differ per
+sample: friction, motor, inertia, gains) or in :class:`SimOptions` (one per batch:
+horizon, step, controller structure, metric weights). Validation happens here, at
+the Python boundary, and names the offending field; the kernels never raise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any, Iterable, Mapping
+
+import numpy as np
+
+
+class ParameterError(ValueError):
+    """A parameter or option is missing, unknown or out of its allowed range.
+
+    ``field`` names the offending parameter, ``allowed`` states the range.
+    """
+
+    def __init__(self, field: str, message: str, allowed: str = ""):
+        self.field = field
+        self.allowed = allowed
+        super().__init__(f"{field}: {message}" + (f" (allowed: {allowed})" if allowed else ""))
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    symbol: str
+    unit: str
+    lower: float  # bound on the value
+    strict: bool  # True: value > lower; False: value >= lower
+    description: str
+
+    @property
+    def allowed(self) -> str:
+        return f"{'>' if self.strict else '>='} {self.lower:g} {self.unit}".rstrip()
+
+
+#: Every parameter, in kernel column order. Units are the paper's.
+PARAMETER_SPECS: tuple[ParameterSpec, ...] = (
+    ParameterSpec("K_V", "in-lbf-s/rad", 0.0, False, "viscous friction coefficient"),
+    ParameterSpec("T_C", "in-lbf", 0.0, False, "Coulomb friction torque"),
+    ParameterSpec("T_DL", "in-lbf", 0.0, True, "Dahl friction limit"),
+    ParameterSpec("T_S", "in-lbf", 0.0, False, "static (breakaway) friction torque"),
+    ParameterSpec("sigma", "in-lbf/rad", 0.0, True, "slope of the Dahl friction model"),
+    ParameterSpec("R_M", "ohm", 0.0, True, "motor resistance"),
+    ParameterSpec("L_M", "H", 0.0, True, "motor inductance"),
+    ParameterSpec("K_BEMF", "V-s/rad", 0.0, False, "motor back-EMF constant"),
+    ParameterSpec("K_T", "in-lbf/A", 0.0, True, "motor current-to-torque constant"),
+    ParameterSpec("J_A", "in-lbf-s^2", 0.0, True, "array axis moment of inertia"),
+    ParameterSpec("Kp", "V/rad", 0.0, False, "PID proportional gain"),
+    ParameterSpec("Ki", "V/(rad-s)", 0.0, False, "PID integral gain"),
+    ParameterSpec("Kd", "V-s/rad", 0.0, False, "PID derivative gain"),
+    ParameterSpec("K_s", "V-in-lbf-s^2/rad", -math.inf, True, "sensitivity-feedback gain (0: the paper's W/O case)"),
+    ParameterSpec("n_D", "", 1.0, False, "Dahl exponent (the paper prints 2)"),
+)
+PARAMETER_NAMES: tuple[str, ...] = tuple(s.symbol for s in PARAMETER_SPECS)
+SPEC_BY_NAME: dict[str, ParameterSpec] = {s.symbol: s for s in PARAMETER_SPECS}
+#: The friction parameters the paper disperses.
+FRICTION_NAMES: tuple[str, ...] = ("K_V", "T_C", "T_DL", "T_S", "sigma")
+#: The uncertain parameters of the paper's sensitivity model, alpha = [K_V, T_C, T_DL].
+SENSITIVITY_PARAMS: tuple[str, ...] = ("K_V", "T_C", "T_DL")
+#: The plant state X = [I_M, beta, beta_dot, T_D], names as used in column names.
+STATE_NAMES: tuple[str, ...] = ("I_M", "beta", "beta_dot", "T_D")
+
+
+def _check_value(spec: ParameterSpec, value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(spec.symbol, f"not a number: {value!r}", spec.allowed) from None
+    if not math.isfinite(v):
+        raise ParameterError(spec.symbol, f"must be finite, got {v}", spec.allowed)
+    if (v <= spec.lower) if spec.strict else (v < spec.lower):
+        raise ParameterError(spec.symbol, f"out of range: {v:g}", spec.allowed)
+    return v
+
+
+@dataclass(frozen=True)
+class Parameters:
+    """One parameter set, in the paper's symbols and units (see PARAMETER_SPECS)."""
+
+    K_V: float
+    T_C: float
+    T_DL: float
+    T_S: float
+    sigma: float
+    R_M: float
+    L_M: float
+    K_BEMF: float
+    K_T: float
+    J_A: float
+    Kp: float
+    Ki: float
+    Kd: float
+    K_s: float
+    n_D: float = 2.0
+
+    def __post_init__(self) -> None:
+        for spec in PARAMETER_SPECS:
+            object.__setattr__(self, spec.symbol, _check_value(spec, getattr(self, spec.symbol)))
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], base: "Parameters | None" = None) -> "Parameters":
+        """Build from a mapping of symbols; missing symbols come from ``base``."""
+        check_names(values.keys())
+        merged = dataclasses.asdict(base) if base is not None else {}
+        merged.update(values)
+        missing = [n for n in PARAMETER_NAMES if n not in merged and n != "n_D"]
+        if missing:
+            raise ParameterError(missing[0], "missing")
+        return cls(**merged)
+
+    def replace(self, **changes: Any) -> "Parameters":
+        check_names(changes.keys())
+        return dataclasses.replace(self, **changes)
+
+    def as_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+def check_names(names: Iterable[str]) -> None:
+    for name in names:
+        if name not in SPEC_BY_NAME:
+            raise ParameterError(str(name), "unknown parameter", "one of " + ", ".join(PARAMETER_NAMES))
+
+
+def parameter_table(samples: Any, base: Parameters) -> np.ndarray:
+    """Validated (n_samples, n_params) float64 array in PARAMETER_NAMES column order.
+
+    ``samples`` is a DataFrame or a mapping of equal-length arrays keyed by symbol; a
+    missing symbol takes ``base``'s value. The error names the column and first bad row.
+    """
+    if hasattr(samples, "columns"):
+        columns = {str(c): samples[c].to_numpy() for c in samples.columns}
+    else:
+        columns = {str(k): np.atleast_1d(np.asarray(v)) for k, v in dict(samples).items()}
+    check_names(columns)
+    lengths = {len(v) for v in columns.values()}
+    if len(lengths) > 1:
+        raise ParameterError("samples", f"columns have different lengths {sorted(lengths)}")
+    n = lengths.pop() if lengths else 1
+    table = np.empty((n, len(PARAMETER_NAMES)), dtype=np.float64)
+    for j, spec in enumerate(PARAMETER_SPECS):
+        if spec.symbol not in columns:
+            table[:, j] = getattr(base, spec.symbol)
+            continue
+        try:
+            col = np.asarray(columns[spec.symbol], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ParameterError(spec.symbol, "column is not numeric", spec.allowed) from None
+        bad = ~np.isfinite(col) | ((col <= spec.lower) if spec.strict else (col < spec.lower))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ParameterError(spec.symbol, f"row {i}: out of range: {col[i]:g}", spec.allowed)
+        table[:, j] = col
+    return table
+
+
+# --------------------------------------------------------------------------- options
+
+DERIVATIVE_MODES = ("rate", "error")
+PLANT_STATES_FOR_FEEDBACK = STATE_NAMES
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    """Options shared by every sample of a batch.
+
+    Control law (sign convention): the command is
+    ``V_cmd = Kp*e + Ki*z - Kd*beta_dot - K_s*S`` with ``e = step_rad - beta``,
+    ``z = integral of e`` and ``S`` the plant-form sensitivity state chosen by
+    ``feedback_state``/``feedback_param`` (default d(beta_dot)/dK_V). The minus on
+    ``K_s*S`` is the state-feedback convention u = -K x; after a positive move
+    S is negative (about -move/J_A), so a positive K_s adds a positive, slowly
+    fading bias that helps the integrator through Coulomb friction.
+    """
+
+    t_end_s: float = 150.0
+    dt_s: float = 0.01
+    step_rad: float = 1.0
+    derivative: str = "rate"  # "rate": -Kd*beta_dot; "error": Kd*de/dt (ideal: an impulse at t=0)
+    v_limit_V: float = math.inf  # voltage limit; inf = none (the paper states none)
+    anti_windup_time_s: float = 1.0  # back-calculation tracking time constant, used only when limited
+    feedback_param: str = "K_V"
+    feedback_state: str = "beta_dot"
+    plant_sensitivities: tuple[str, ...] = ()  # extra plant-form filters to run (columns on request)
+    q_weight: float = 1.0  # quadratic_cost = integral of q*e^2 + r*V^2
+    r_weight: float = 1e-8
+    max_events: int = 20000  # per sample; past it the sample stops with status "event_limit"
+    divergence_rad: float = 1e3  # |beta| beyond this: status "diverged"
+
+    def __post_init__(self) -> None:
+        def positive(name: str) -> None:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ParameterError(name, f"must be a finite number > 0, got {v!r}", "> 0")
+
+        for name in ("t_end_s", "dt_s", "anti_windup_time_s", "divergence_rad"):
+            positive(name)
+        if not (isinstance(self.v_limit_V, (int, float)) and self.v_limit_V > 0):
+            raise ParameterError("v_limit_V", f"must be > 0 (inf for none), got {self.v_limit_V!r}", "> 0")
+        if not (isinstance(self.step_rad, (int, float)) and math.isfinite(self.step_rad) and self.step_rad != 0):
+            raise ParameterError("step_rad", f"must be finite and nonzero, got {self.step_rad!r}", "!= 0")
+        if self.dt_s > self.t_end_s:
+            raise ParameterError("dt_s", f"{self.dt_s} exceeds t_end_s={self.t_end_s}", f"<= {self.t_end_s}")
+        if self.t_end_s / self.dt_s > 1e8:
+            raise ParameterError("dt_s", "more than 1e8 steps", f">= {self.t_end_s / 1e8:g} s")
+        if self.derivative not in DERIVATIVE_MODES:
+            raise ParameterError("derivative", f"got {self.derivative!r}", " or ".join(DERIVATIVE_MODES))
+        if self.feedback_param not in SENSITIVITY_PARAMS:
+            raise ParameterError("feedback_param", f"got {self.feedback_param!r}", ", ".join(SENSITIVITY_PARAMS))
+        if self.feedback_state not in STATE_NAMES:
+            raise ParameterError("feedback_state", f"got {self.feedback_state!r}", ", ".join(STATE_NAMES))
+        for p in self.plant_sensitivities:
+            if p not in SENSITIVITY_PARAMS:
+                raise ParameterError("plant_sensitivities", f"got {p!r}", ", ".join(SENSITIVITY_PARAMS))
+        for name in ("q_weight", "r_weight"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ParameterError(name, f"must be finite and >= 0, got {v!r}", ">= 0")
+        if not (isinstance(self.max_events, int) and self.max_events >= 1):
+            raise ParameterError("max_events", f"got {self.max_events!r}", "integer >= 1")
+
+    @property
+    def n_steps(self) -> int:
+        return int(math.ceil(self.t_end_s / self.dt_s - 1e-9))
+
+    def filters(self) -> tuple[str, ...]:
+        """Plant-form filters to run, feedback filter first, in SENSITIVITY_PARAMS order."""
+        wanted = set(self.plant_sensitivities) | {self.feedback_param}
+        return tuple(p for p in SENSITIVITY_PARAMS if p in wanted)
+
+
+OPTION_NAMES = tuple(f.name for f in dataclasses.fields(SimOptions))
+
+
+def make_options(**options: Any) -> SimOptions:
+    for name in options:
+        if name not in OPTION_NAMES:
+            raise ParameterError(name, "unknown option", "one of " + ", ".join(OPTION_NAMES))
+    if "plant_sensitivities" in options:
+        options["plant_sensitivities"] = tuple(options["plant_sensitivities"])
+    return SimOptions(**options)
+
+
+# --------------------------------------------------------------------------- presets
+
+PRESETS = ("paper",)
+
+
+def preset_document(name: str) -> dict[str, Any]:
+    """The preset's TOML document (parameters and provenance), from package data."""
+    if name not in PRESETS:
+        raise ParameterError("preset", f"unknown preset {name!r}", ", ".join(PRESETS))
+    text = resources.files("engine.presets").joinpath(f"{name}.toml").read_text()
+    return tomllib.loads(text)
+
+
+def load_preset(name: str = "paper") -> Parameters:
+    return Parameters.from_mapping(preset_document(name)["parameters"])

@@ -1,0 +1,61 @@
+"""The beta gimbal plant, paper eq. 1, with exact stick-slip (docs/MODEL.md).
+
+Scalar Numba functions; the batch integrator composes them. ``s`` is the direction of
+motion (+1.0 or -1.0 while slipping, 0.0 while stuck).
+"""
+
+from __future__ import annotations
+
+import math
+
+from engine._jit import njit
+from engine._layout import BETA, BETA_DOT, I_M, J_A, K_BEMF, K_T, K_V, L_M, N_D, SIGMA, T_C, T_D, T_DL, T_S
+
+
+@njit
+def dahl_shape(a, n):
+    """D(a) = |a|^n sgn(a), the Dahl law's shape (n = 2 as printed)."""
+    if n == 2.0:
+        return a * abs(a)
+    if a == 0.0:
+        return 0.0
+    return math.copysign(abs(a) ** n, a)
+
+
+@njit
+def dahl_shape_slope(a, n):
+    """D'(a) = n |a|^(n-1)."""
+    if n == 2.0:
+        return 2.0 * abs(a)
+    return n * abs(a) ** (n - 1.0)
+
+
+@njit
+def holding_torque(y, p):
+    """Net torque static friction must hold at rest: K_T*I_M - T_D, in-lbf."""
+    return p[K_T] * y[I_M] - y[T_D]
+
+
+@njit
+def holding_limit(p):
+    """T_S_eff = max(T_S, T_C), in-lbf (Coulomb friction holds |N| <= T_C at rest)."""
+    return max(p[T_S], p[T_C])
+
+
+@njit
+def plant_rhs(y, p, s, v, out):
+    """Write d/dt of [I_M, beta, beta_dot, T_D] into out[0:4].
+
+    out[I_M] omits the stiff -R_M/L_M*I_M term, which the integrator applies exactly.
+    """
+    w = y[BETA_DOT]
+    out[I_M] = (v - p[K_BEMF] * w) / p[L_M]
+    if s == 0.0:
+        out[BETA] = 0.0
+        out[BETA_DOT] = 0.0
+        out[T_D] = 0.0
+        return
+    out[BETA] = w
+    out[BETA_DOT] = (p[K_T] * y[I_M] - p[K_V] * w - p[T_C] * s - y[T_D]) / p[J_A]
+    a = 1.0 - y[T_D] * s / p[T_DL]
+    out[T_D] = p[SIGMA] * dahl_shape(a, p[N_D]) * w
