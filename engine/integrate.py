@@ -92,7 +92,7 @@ def applied_voltage(y, p, cfg, fb):
 
 @njit
 def etd_step(u, c, h, p, s, cfg, fb, filters, nf, work, out):
-    """One ETDRK4 step of size h from u into out. ``work`` is (7, len(u)) scratch."""
+    """One ETDRK4 step of size h from u into out. ``work`` is (8, len(u)) scratch (rows 0-6 used)."""
     n = u.shape[0]
     nu, na, nb, nc, a, b, cc = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
     hh = 0.5 * h
@@ -122,6 +122,25 @@ def etd_step(u, c, h, p, s, cfg, fb, filters, nf, work, out):
             out[j] = c[C_E] * u[j] + c[C_F1] * nu[j] + c[C_F2] * (na[j] + nb[j]) + c[C_F3] * nc[j]
         else:
             out[j] = u[j] + h6 * (nu[j] + nc[j]) + h3 * (na[j] + nb[j])
+
+
+#: A partial step next to a switch is taken as this many equal sub-steps. The switch
+#: time depends on the parameters, and the step map's derivative with respect to its
+#: own length is only second-order accurate in the stiff current (ETDRK4's stiff order
+#: reduction); sub-steps make that error 4^2 smaller at the cost of a few steps per event.
+SUBSTEPS = 4
+
+
+@njit
+def partial_step(u, h, lam, c, p, s, cfg, fb, filters, nf, work, out):
+    """A step of length h (not the grid step) taken as SUBSTEPS ETDRK4 sub-steps."""
+    hs = h / SUBSTEPS
+    etd_coefficients(lam, hs, c)
+    buf = work[7]
+    etd_step(u, c, hs, p, s, cfg, fb, filters, nf, work, out)
+    for _ in range(SUBSTEPS - 1):
+        buf[:] = out
+        etd_step(buf, c, hs, p, s, cfg, fb, filters, nf, work, out)
 
 
 @njit
@@ -157,8 +176,7 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, lam, c, work, out):
             t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
             if not (lo < t < hi):
                 t = 0.5 * (lo + hi)
-        etd_coefficients(lam, t, c)
-        etd_step(u, c, t, p, s, cfg, fb, filters, nf, work, out)
+        partial_step(u, t, lam, c, p, s, cfg, fb, filters, nf, work, out)
         g = switching_margin(out, p, s)
         if switched(out, p, s):
             hi = t
@@ -175,8 +193,7 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, lam, c, work, out):
         if abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300:
             break
     if hi != t:
-        etd_coefficients(lam, hi, c)
-        etd_step(u, c, hi, p, s, cfg, fb, filters, nf, work, out)
+        partial_step(u, hi, lam, c, p, s, cfg, fb, filters, nf, work, out)
     return hi
 
 
@@ -197,7 +214,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     ny = N_BASE + FILTER_STRIDE * nf
     y = np.zeros(ny)
     y_new = np.zeros(ny)
-    work = np.zeros((7, ny))
+    work = np.zeros((8, ny))
     c_full = np.zeros(N_COEF)
     c_part = np.zeros(N_COEF)
     acc = np.zeros(ACC_SIZE)
@@ -225,8 +242,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             if h_left == dt:
                 etd_step(y, c_full, h_left, p, s, cfg, fb, filters, nf, work, y_new)
             else:
-                etd_coefficients(lam, h_left, c_part)
-                etd_step(y, c_part, h_left, p, s, cfg, fb, filters, nf, work, y_new)
+                partial_step(y, h_left, lam, c_part, p, s, cfg, fb, filters, nf, work, y_new)
             if not switched(y_new, p, s):
                 h = h_left
                 h_left = 0.0

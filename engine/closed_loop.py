@@ -1,0 +1,514 @@
+"""Exact closed-loop sensitivities, first and second order, of the whole response.
+
+The closed loop (plant, PID integrator, voltage limit, and the plant-form filter that
+is fed back) is integrated with the fast engine's scheme (ETDRK4, the same step and
+the same in-step event location), but in truncated Taylor arithmetic ("jets"): every
+state carries its value, its gradient with respect to the chosen subset of
+alpha = (K_V, T_C, T_DL) and, for order 2, its Hessian. Differentiating the
+discrete scheme this way gives the derivative of what the engine computes.
+
+Where the right-hand side switches (reversal, sticking, breakaway) the event time
+itself depends on alpha. There the jets are carried across with the second-order jump
+conditions: with delta the (zero-valued) shift of the event time solved from
+g(y + F- delta + 1/2 dF-/dt delta^2) = 0,
+
+    y+(t_e) = Phi+_{-delta}( reset( Phi-_{delta}( y-(t_e) ) ) ),
+
+each flow expanded to second order in delta, so the sensitivities equal finite
+differences of the simulation across the switches (tests/engine/test_closed_loop.py).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from engine._jit import njit
+from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_STEP, CFG_VLIM, FILTER_STRIDE,
+                            I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
+                            T_DL, T_S, Z)
+from engine.control import initial_current
+from engine.integrate import (C_E, C_E2, C_F1, C_F2, C_F3, C_Q, N_COEF, SUBSTEPS, etd_coefficients, is_stiff,
+                              sign)
+from engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
+from engine.plant import dahl_shape, dahl_shape_slope
+
+N_TMP = 11  # slot 10: the applied voltage
+
+
+# ------------------------------------------------------------------ jet arithmetic
+# A jet is a 1-D array [value, d/dalpha_i (m), d2/dalpha_i dalpha_j (pairs i <= j)].
+# Each operation writes second order first, then first order, then the value, so the
+# output may alias an input.
+
+@njit
+def jconst(o, c):
+    o[:] = 0.0
+    o[0] = c
+
+
+@njit
+def jlin(o, ca, a, cb, b, c0):
+    """o = ca*a + cb*b + c0."""
+    for q in range(o.shape[0]):
+        o[q] = ca * a[q] + cb * b[q]
+    o[0] += c0
+
+
+@njit
+def jmul(o, a, b, m, pi, pj):
+    a0 = a[0]
+    b0 = b[0]
+    for q in range(pi.shape[0]):
+        i = 1 + pi[q]
+        j = 1 + pj[q]
+        o[1 + m + q] = a0 * b[1 + m + q] + b0 * a[1 + m + q] + a[i] * b[j] + a[j] * b[i]
+    for i in range(1, m + 1):
+        o[i] = a0 * b[i] + b0 * a[i]
+    o[0] = a0 * b0
+
+
+@njit
+def jfun(o, a, f0, f1, f2, m, pi, pj):
+    """o = f(a) given f, f', f'' at a's value."""
+    for q in range(pi.shape[0]):
+        o[1 + m + q] = f1 * a[1 + m + q] + f2 * a[1 + pi[q]] * a[1 + pj[q]]
+    for i in range(1, m + 1):
+        o[i] = f1 * a[i]
+    o[0] = f0
+
+
+@njit
+def jdiv(o, a, b, m, pi, pj, tmp):
+    """o = a / b (tmp: scratch jet)."""
+    b0 = b[0]
+    jfun(tmp, b, 1.0 / b0, -1.0 / (b0 * b0), 2.0 / (b0 * b0 * b0), m, pi, pj)
+    jmul(o, a, tmp, m, pi, pj)
+
+
+@njit
+def _dahl_derivs(a, n):
+    """D, D', D'', D''' at a (D(a) = |a|^n sgn a)."""
+    d0 = dahl_shape(a, n)
+    d1 = dahl_shape_slope(a, n)
+    sa = 1.0 if a > 0.0 else (-1.0 if a < 0.0 else 0.0)
+    aa = abs(a)
+    d2 = n * (n - 1.0) * aa ** (n - 2.0) * sa if aa > 0.0 else 0.0
+    d3 = n * (n - 1.0) * (n - 2.0) * aa ** (n - 3.0) if aa > 0.0 and n != 2.0 else 0.0
+    return d0, d1, d2, d3
+
+
+# ------------------------------------------------------------------ jet right-hand side
+
+@njit
+def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f, full):
+    """d/dt of the jet state y into f (non-stiff part, or everything when ``full``).
+
+    pj_alpha: (3, K) jets of K_V, T_C, T_DL; inv_tdl: jet of 1/T_DL.
+    Returns the value of the applied voltage.
+    """
+    e, vc, kvw, a, da, dpa, tau2, kvp, t1, t2 = (tmp[0], tmp[1], tmp[2], tmp[3], tmp[4], tmp[5], tmp[6],
+                                                 tmp[7], tmp[8], tmp[9])
+    kv, tc = pj_alpha[ALPHA_K_V], pj_alpha[ALPHA_T_C]
+    jlin(e, -1.0, y[BETA], 0.0, y[BETA], cfg[CFG_STEP])
+    jlin(vc, p[KP], e, p[KI], y[Z], 0.0)
+    jlin(vc, 1.0, vc, -p[KD], y[BETA_DOT], 0.0)
+    if fb >= 0:
+        jlin(vc, 1.0, vc, -p[K_S], y[fb], 0.0)
+    lim = cfg[CFG_VLIM]
+    saturated = abs(vc[0]) > lim
+    vm = tmp[10]
+    if saturated:
+        jconst(vm, lim if vc[0] > 0.0 else -lim)
+    else:
+        vm[:] = vc
+    jlin(f[I_M], 1.0 / p[L_M], vm, -p[K_BEMF] / p[L_M], y[BETA_DOT], 0.0)
+    if saturated and p[KI] > 0.0:
+        jlin(t2, 1.0, vm, -1.0, vc, 0.0)
+        jlin(f[Z], 1.0, e, 1.0 / (p[KI] * cfg[CFG_AW]), t2, 0.0)
+    else:
+        f[Z][:] = e
+    if s != 0.0:
+        f[BETA][:] = y[BETA_DOT]
+        jmul(kvw, kv, y[BETA_DOT], m, pi, pj)
+        jlin(t2, p[K_T], y[I_M], -1.0, kvw, 0.0)
+        jlin(t2, 1.0, t2, -s, tc, 0.0)
+        jlin(f[BETA_DOT], 1.0 / p[J_A], t2, -1.0 / p[J_A], y[T_D], 0.0)
+        jmul(a, y[T_D], inv_tdl, m, pi, pj)
+        jlin(a, -s, a, 0.0, a, 1.0)
+        d0, d1, d2, d3 = _dahl_derivs(a[0], p[N_D])
+        jfun(da, a, d0, d1, d2, m, pi, pj)
+        jmul(t2, da, y[BETA_DOT], m, pi, pj)
+        jlin(f[T_D], p[SIGMA], t2, 0.0, t2, 0.0)
+        if nf > 0:
+            # tau2 = -sigma*s*D'(a)*beta_dot/T_DL
+            jfun(dpa, a, d1, d2, d3, m, pi, pj)
+            jmul(tau2, dpa, y[BETA_DOT], m, pi, pj)
+            jmul(tau2, tau2, inv_tdl, m, pi, pj)
+            jlin(tau2, -p[SIGMA] * s, tau2, 0.0, tau2, 0.0)
+            jlin(da, p[SIGMA], da, 0.0, da, 0.0)  # da now holds tau1
+    else:
+        jconst(f[BETA], 0.0)
+        jconst(f[BETA_DOT], 0.0)
+        jconst(f[T_D], 0.0)
+        jconst(da, p[SIGMA] * dahl_shape(1.0, p[N_D]))  # tau1 at a = 1
+        jconst(tau2, 0.0)
+    for k in range(nf):
+        b = N_BASE + FILTER_STRIDE * k
+        jlin(f[b], -p[K_BEMF] / p[L_M], y[b + 2], 0.0, y[b + 2], 0.0)
+        f[b + 1][:] = y[b + 2]
+        jmul(kvp, kv, y[b + 2], m, pi, pj)
+        jlin(t2, p[K_T], y[b], -1.0, kvp, 0.0)
+        jlin(t2, 1.0, t2, -1.0, y[b + 3], 0.0)
+        jlin(f[b + 2], 1.0 / p[J_A], t2, 0.0, t2, 0.0)
+        jmul(t1, da, y[b + 2], m, pi, pj)
+        jmul(t2, tau2, y[b + 3], m, pi, pj)
+        jlin(f[b + 3], 1.0, t1, 1.0, t2, 0.0)
+        code = filters[k]
+        if code == ALPHA_K_V:
+            jlin(f[b + 2], 1.0, f[b + 2], -1.0 / p[J_A], y[BETA_DOT], 0.0)
+        elif code == ALPHA_T_C:
+            f[b + 2][0] -= s / p[J_A]
+        else:
+            jmul(t1, tau2, y[T_D], m, pi, pj)
+            jmul(t1, t1, inv_tdl, m, pi, pj)
+            jlin(f[b + 3], 1.0, f[b + 3], -1.0, t1, 0.0)
+    if full:
+        lam = -p[R_M] / p[L_M]
+        for j in range(y.shape[0]):
+            if is_stiff(j):
+                jlin(f[j], 1.0, f[j], lam, y[j], 0.0)
+    return vm[0]
+
+
+@njit
+def jet_step(u, c, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out):
+    """ETDRK4 step on jets (same weights as engine.integrate.etd_step)."""
+    n = u.shape[0]
+    nu, na, nb, nc, a, b, cc = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
+    hh = 0.5 * h
+    jet_rhs(u, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, nu, False)
+    for j in range(n):
+        if is_stiff(j):
+            a[j] = c[C_E2] * u[j] + c[C_Q] * nu[j]
+        else:
+            a[j] = u[j] + hh * nu[j]
+    jet_rhs(a, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, na, False)
+    for j in range(n):
+        if is_stiff(j):
+            b[j] = c[C_E2] * u[j] + c[C_Q] * na[j]
+        else:
+            b[j] = u[j] + hh * na[j]
+    jet_rhs(b, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, nb, False)
+    for j in range(n):
+        if is_stiff(j):
+            cc[j] = c[C_E2] * a[j] + c[C_Q] * (2.0 * nb[j] - nu[j])
+        else:
+            cc[j] = u[j] + h * nb[j]
+    jet_rhs(cc, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, nc, False)
+    h6 = h / 6.0
+    h3 = h / 3.0
+    for j in range(n):
+        if is_stiff(j):
+            out[j] = c[C_E] * u[j] + c[C_F1] * nu[j] + c[C_F2] * (na[j] + nb[j]) + c[C_F3] * nc[j]
+        else:
+            out[j] = u[j] + h6 * (nu[j] + nc[j]) + h3 * (na[j] + nb[j])
+
+
+# ------------------------------------------------------------------ switching
+
+@njit
+def _margin(y, p, s):
+    """Value-level switching margin, as engine.integrate.switching_margin on jets."""
+    if s != 0.0:
+        return s * y[BETA_DOT, 0]
+    return max(p[T_S], p[T_C]) - abs(p[K_T] * y[I_M, 0] - y[T_D, 0])
+
+
+@njit
+def _switched(y, p, s):
+    g = _margin(y, p, s)
+    return g <= 0.0 if s != 0.0 else g < 0.0
+
+
+@njit
+def _event_function(y, p, pja, s, s_n, out):
+    """Jet of the switching function g: s*beta_dot (slipping) or T_S_eff - s_n*N (stuck)."""
+    if s != 0.0:
+        jlin(out, s, y[BETA_DOT], 0.0, y[BETA_DOT], 0.0)
+        return
+    jlin(out, -s_n * p[K_T], y[I_M], s_n, y[T_D], 0.0)
+    if p[T_C] > p[T_S]:
+        jlin(out, 1.0, out, 1.0, pja[ALPHA_T_C], 0.0)
+    else:
+        out[0] += p[T_S]
+
+
+@njit
+def _flow_rate_of_change(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f, scratch, fp, fm):
+    """Values of dF/dt = (dF/dy) F along mode s, by a central difference in time.
+
+    Only values are needed: they multiply delta^2, which is already second order.
+    """
+    n = y.shape[0]
+    fmax = 0.0
+    for j in range(n):
+        fmax = max(fmax, abs(f[j, 0]) / (abs(y[j, 0]) + 1e-6))
+    eps = 1e-6 / max(fmax, 1.0)
+    for j in range(n):
+        jconst(scratch[j], y[j, 0] + eps * f[j, 0])
+    jet_rhs(scratch, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, fp, True)
+    for j in range(n):
+        jconst(scratch[j], y[j, 0] - eps * f[j, 0])
+    jet_rhs(scratch, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, fm, True)
+    out = np.empty(n)
+    for j in range(n):
+        out[j] = (fp[j, 0] - fm[j, 0]) / (2.0 * eps)
+    return out
+
+
+@njit
+def _shift(y, f, fdot, delta, sign_, m, pi, pj, tmp, out):
+    """out = y + sign_*f*delta + 1/2 fdot*delta^2 (delta a zero-valued jet)."""
+    d2 = tmp[0]
+    jmul(d2, delta, delta, m, pi, pj)
+    for j in range(y.shape[0]):
+        jmul(tmp[1], f[j], delta, m, pi, pj)
+        jlin(out[j], 1.0, y[j], sign_, tmp[1], 0.0)
+        jlin(out[j], 1.0, out[j], 0.5 * fdot[j], d2, 0.0)
+
+
+@njit
+def _jump(y, p, pja, inv_tdl, s_old, s_new, s_n, cfg, fb, filters, nf, m, pi, pj, tmp, js):
+    """Carry the jets of y across a switch at the located time (in place)."""
+    n = y.shape[0]
+    f, scratch, fp, fm, yt, g, gd, delta, t3 = js[0], js[1], js[2], js[3], js[4], js[5, 0], js[5, 1], js[5, 2], js[5, 3]
+    jet_rhs(y, p, pja, inv_tdl, s_old, cfg, fb, filters, nf, m, pi, pj, tmp, f, True)
+    fdot = _flow_rate_of_change(y, p, pja, inv_tdl, s_old, cfg, fb, filters, nf, m, pi, pj, tmp, f, scratch, fp, fm)
+    _event_function(y, p, pja, s_old, s_n, g)
+    g[0] = 0.0  # the event is located at this instant
+    # g is linear in y, so its rate is the same combination of f
+    _event_function(f, p, pja, s_old, s_n, gd)
+    if s_old == 0.0:
+        gd[0] -= (p[T_S] if p[T_C] <= p[T_S] else 0.0)
+        if p[T_C] > p[T_S]:
+            jlin(gd, 1.0, gd, -1.0, pja[ALPHA_T_C], 0.0)
+    gdd = 0.0
+    if s_old != 0.0:
+        gdd = s_old * fdot[BETA_DOT]
+    else:
+        gdd = -s_n * (p[K_T] * fdot[I_M] - fdot[T_D])
+    jdiv(delta, g, gd, m, pi, pj, t3)
+    jlin(delta, -1.0, delta, 0.0, delta, 0.0)
+    # second iteration: delta = -(g + 1/2 gdd delta^2)/gd
+    jmul(t3, delta, delta, m, pi, pj)
+    jlin(t3, 1.0, g, 0.5 * gdd, t3, 0.0)
+    jdiv(delta, t3, gd, m, pi, pj, tmp[9])
+    jlin(delta, -1.0, delta, 0.0, delta, 0.0)
+    delta[0] = 0.0
+    _shift(y, f, fdot, delta, 1.0, m, pi, pj, tmp, yt)
+    # reset map
+    if s_new == 0.0:
+        jconst(yt[BETA_DOT], 0.0)
+    else:
+        yt[BETA_DOT, 0] = 0.0
+    jet_rhs(yt, p, pja, inv_tdl, s_new, cfg, fb, filters, nf, m, pi, pj, tmp, f, True)
+    fdot = _flow_rate_of_change(yt, p, pja, inv_tdl, s_new, cfg, fb, filters, nf, m, pi, pj, tmp, f, scratch, fp,
+                                fm)
+    _shift(yt, f, fdot, delta, -1.0, m, pi, pj, tmp, y)
+    if s_new == 0.0:
+        jconst(y[BETA_DOT], 0.0)
+    else:
+        y[BETA_DOT, 0] = 0.0
+
+
+@njit
+def jet_partial_step(u, h, lam, c, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out):
+    """engine.integrate.partial_step on jets."""
+    hs = h / SUBSTEPS
+    etd_coefficients(lam, hs, c)
+    buf = work[7]
+    jet_step(u, c, hs, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+    for _ in range(SUBSTEPS - 1):
+        buf[:, :] = out
+        jet_step(buf, c, hs, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+
+
+@njit
+def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, lam, c, g_hi, out):
+    lo = 0.0
+    g_lo = _margin(u, p, s)
+    hi = h
+    side = 0
+    scale = max(abs(g_lo), abs(g_hi))
+    t = hi
+    for _ in range(80):
+        if g_hi == g_lo:
+            t = 0.5 * (lo + hi)
+        else:
+            t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
+            if not (lo < t < hi):
+                t = 0.5 * (lo + hi)
+        jet_partial_step(u, t, lam, c, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+        g = _margin(out, p, s)
+        if _switched(out, p, s):
+            hi = t
+            g_hi = g
+            if side == -1:
+                g_lo *= 0.5
+            side = -1
+        else:
+            lo = t
+            g_lo = g
+            if side == 1:
+                g_hi *= 0.5
+            side = 1
+        if abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300:
+            break
+    if hi != t:
+        jet_partial_step(u, hi, lam, c, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+    return hi
+
+
+@njit
+def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, max_events, out_every, order,
+             rec):
+    """Integrate one sample in jets; record [t, value and jets of I_M, beta, beta_dot, T_D, V_M].
+
+    rec: (n_out, 1 + 5*K) float array. alphas: codes of the differentiated parameters.
+    Returns the number of events (or -1 when it stopped at max_events or a non-finite state).
+    """
+    m = alphas.shape[0]
+    npair = m * (m + 1) // 2 if order == 2 else 0
+    pi = np.empty(npair, dtype=np.int64)
+    pj = np.empty(npair, dtype=np.int64)
+    q = 0
+    for i in range(m):
+        for j in range(i, m):
+            if order == 2:
+                pi[q] = i
+                pj[q] = j
+                q += 1
+    kk = 1 + m + npair
+    nf = filters.shape[0]
+    fb = N_BASE + fb_rel if (fb_rel >= 0 and p[K_S] != 0.0) else -1
+    ny = N_BASE + FILTER_STRIDE * nf
+    pja = np.zeros((3, kk))
+    pja[ALPHA_K_V, 0] = p[K_V]
+    pja[ALPHA_T_C, 0] = p[T_C]
+    pja[ALPHA_T_DL, 0] = p[T_DL]
+    for i in range(m):
+        pja[alphas[i], 1 + i] = 1.0
+    tmp = np.zeros((N_TMP, kk))
+    inv_tdl = np.zeros(kk)
+    one = np.zeros(kk)
+    one[0] = 1.0
+    jdiv(inv_tdl, one, pja[ALPHA_T_DL], m, pi, pj, tmp[0])
+    y = np.zeros((ny, kk))
+    y_new = np.zeros((ny, kk))
+    work = np.zeros((8, ny, kk))
+    js = np.zeros((6, ny, kk))
+    c_full = np.zeros(N_COEF)
+    c_part = np.zeros(N_COEF)
+    lam = -p[R_M] / p[L_M]
+    etd_coefficients(lam, dt, c_full)
+    y[I_M, 0] = initial_current(p, cfg, derivative_on_error)
+    s = 0.0
+    n0 = p[K_T] * y[I_M, 0] - y[T_D, 0]
+    if abs(n0) > max(p[T_S], p[T_C]):
+        s = sign(n0)
+    f = js[0]
+    v = jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f, True)
+    _record_jets(rec, 0, 0.0, y, tmp[10], kk)
+    events = 0
+    t = 0.0
+    for k in range(n_steps):
+        h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
+        while h_left > 0.0:
+            if h_left == dt:
+                jet_step(y, c_full, h_left, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, y_new)
+            else:
+                jet_partial_step(y, h_left, lam, c_part, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
+                                 work, y_new)
+            if not _switched(y_new, p, s):
+                h = h_left
+                h_left = 0.0
+                event = False
+            else:
+                h = _locate(y, h_left, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, lam, c_part,
+                            _margin(y_new, p, s), y_new)
+                h_left = h_left - h if h < h_left else 0.0
+                event = True
+            t += h
+            y[:, :] = y_new
+            if event:
+                events += 1
+                n_t = p[K_T] * y[I_M, 0] - y[T_D, 0]
+                if s != 0.0:
+                    s_new = 0.0 if abs(n_t) <= max(p[T_S], p[T_C]) else sign(n_t)
+                else:
+                    s_new = sign(n_t)
+                _jump(y, p, pja, inv_tdl, s, s_new, sign(n_t), cfg, fb, filters, nf, m, pi, pj, tmp, js)
+                s = s_new
+                if events >= max_events:
+                    return -1
+        if not math.isfinite(y[BETA, 0]):
+            return -1
+        if (k + 1) % out_every == 0:
+            v = jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f, True)
+            _record_jets(rec, (k + 1) // out_every, t, y, tmp[10], kk)
+    return events
+
+
+@njit
+def _record_jets(rec, row, t, y, vjet, kk):
+    if row >= rec.shape[0]:
+        return
+    rec[row, 0] = t
+    for st in range(4):
+        for q in range(kk):
+            rec[row, 1 + st * kk + q] = y[st, q]
+    for q in range(kk):
+        rec[row, 1 + 4 * kk + q] = vjet[q]
+
+
+def closed_loop_trajectory(p: Parameters, opts: SimOptions, *, dt_out_s: float, params: tuple[str, ...],
+                           order: int) -> pd.DataFrame:
+    """Trajectory with exact closed-loop sensitivities (see engine.simulate.trajectory)."""
+    from engine.params import PARAMETER_NAMES, ParameterError
+    from engine.simulate import _filter_codes, pack_options
+
+    if not params:
+        raise ParameterError("sensitivity_params", "empty", "a non-empty subset of " + ", ".join(SENSITIVITY_PARAMS))
+    codes, fb_rel = _filter_codes(opts)
+    if p.K_s == 0.0:
+        codes = codes[:0]
+        fb_rel = -1
+    alphas = np.array([SENSITIVITY_PARAMS.index(a) for a in params], dtype=np.int64)
+    out_every = max(1, int(round(dt_out_s / opts.dt_s)))
+    if abs(out_every * opts.dt_s - dt_out_s) > 1e-9 * dt_out_s:
+        raise ParameterError("dt_out_s", f"{dt_out_s} is not a multiple of dt_s={opts.dt_s}",
+                             f"a multiple of {opts.dt_s}")
+    m = len(params)
+    pairs = [(i, j) for i in range(m) for j in range(i, m)] if order == 2 else []
+    kk = 1 + m + len(pairs)
+    n_out = opts.n_steps // out_every + 1
+    rec = np.full((n_out, 1 + 5 * kk), np.nan)
+    table = np.array([getattr(p, n) for n in PARAMETER_NAMES], dtype=np.float64)
+    run_jets(table, alphas, pack_options(opts), opts.derivative == "error", fb_rel, codes, opts.n_steps, opts.dt_s,
+             opts.t_end_s, opts.max_events, out_every, order, rec)
+    value_cols = ["I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]
+    states = list(STATE_NAMES) + ["V_M"]
+    data = {"t_s": rec[:, 0]}
+    for st_i, st in enumerate(states):
+        base = 1 + st_i * kk
+        data[value_cols[st_i]] = rec[:, base]
+    for st_i, st in enumerate(states):
+        base = 1 + st_i * kk
+        for i, a in enumerate(params):
+            data[f"d{st}_d{a}"] = rec[:, base + 1 + i]
+        for q, (i, j) in enumerate(pairs):
+            data[f"d2{st}_d{params[i]}_d{params[j]}"] = rec[:, base + 1 + m + q]
+    return pd.DataFrame(data)
