@@ -130,7 +130,7 @@ def trajectory(params: Parameters | Mapping[str, float] | None = None, *, preset
         from engine.reference import reference_run
 
         res = reference_run(p, opts, t_out=_grid(opts, dt_out_s))
-        return pd.DataFrame({"t_s": res.t_s, **res.states})
+        return pd.DataFrame({"t_s": res.t_s, **{c: res.states[c] for c in REC_BASE[1:]}})
     if sensitivity == "closed_loop":
         from engine.closed_loop import closed_loop_trajectory
 

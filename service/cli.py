@@ -1,0 +1,437 @@
+"""Command-line interface: ``gimbal-mc simulate`` and ``gimbal-mc bench``.
+
+Bad input (unknown name, bad value, out of range) prints one line naming the field and
+its allowed range to stderr and returns exit code 2; it never prints a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import sys
+import time
+from typing import Any, Sequence
+
+EXIT_USAGE = 2
+
+
+class InputError(ValueError):
+    """Bad command-line input that the engine does not itself validate."""
+
+    def __init__(self, field: str, message: str, allowed: str = ""):
+        self.field = field
+        self.allowed = allowed
+        super().__init__(f"{field}: {message}" + (f" (allowed: {allowed})" if allowed else ""))
+
+
+# --------------------------------------------------------------------------- helpers
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON types; NaN, infinities and pandas NA become null."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if not isinstance(value, (int, float)) and hasattr(value, "item"):  # numpy scalar
+        value = value.item()
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    import pandas as pd
+
+    if value is pd.NA:
+        return None
+    return str(value)
+
+
+def _option_value(name: str, raw: str, default: Any) -> Any:
+    """Convert ``raw`` to the type of the SimOptions field whose default is ``default``."""
+    if isinstance(default, bool):
+        low = raw.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise InputError(name, f"not a boolean: {raw!r}", "true or false")
+    if isinstance(default, int):
+        try:
+            return int(raw)
+        except ValueError:
+            raise InputError(name, f"not an integer: {raw!r}", "an integer") from None
+    if isinstance(default, float):
+        try:
+            return float(raw)
+        except ValueError:
+            raise InputError(name, f"not a number: {raw!r}", "a number") from None
+    if isinstance(default, tuple):
+        return tuple(s.strip() for s in raw.split(",") if s.strip())
+    return raw
+
+
+def split_settings(settings: Sequence[str]) -> tuple[dict[str, float | str], dict[str, Any]]:
+    """Route ``NAME=VALUE`` strings to (parameters, options). Later settings win."""
+    from engine.params import OPTION_NAMES, PARAMETER_NAMES, SimOptions
+
+    defaults = {f.name: f.default for f in dataclasses.fields(SimOptions)}
+    params: dict[str, float | str] = {}
+    options: dict[str, Any] = {}
+    for item in settings:
+        name, sep, raw = item.partition("=")
+        name = name.strip()
+        if not sep or not name:
+            raise InputError("--set", f"expected NAME=VALUE, got {item!r}", "NAME=VALUE")
+        if name in PARAMETER_NAMES:
+            params[name] = raw.strip()  # validated (and converted) by engine.Parameters
+        elif name in OPTION_NAMES:
+            options[name] = _option_value(name, raw.strip(), defaults[name])
+        else:
+            raise InputError(name, "unknown parameter or option",
+                             "parameters " + ", ".join(PARAMETER_NAMES) + "; options " + ", ".join(OPTION_NAMES))
+    return params, options
+
+
+def _resolve(args: argparse.Namespace):
+    """(Parameters, SimOptions, option kwargs) from the preset, --set, --gain, --t-end, --dt."""
+    from engine.params import Parameters, load_preset, make_options
+
+    params, options = split_settings(args.set or [])
+    base = load_preset(args.preset)
+    p = Parameters.from_mapping(params, base)
+    if args.gain is not None:
+        if not math.isfinite(args.gain):
+            raise InputError("gain", f"must be finite, got {args.gain}", "finite")
+        p = p.replace(K_s=args.gain)
+    kw: dict[str, Any] = {"t_end_s": args.t_end}
+    if args.dt is not None:
+        kw["dt_s"] = args.dt
+    kw.update(options)  # --set wins over the flags
+    opts = make_options(**kw)
+    return p, opts, kw
+
+
+def _run_one(p, opts, kw: dict[str, Any], reference: bool) -> dict[str, Any]:
+    """Metrics, status and event count of one run as a plain dict."""
+    import engine
+    from engine.metrics import METRIC_NAMES
+
+    if reference:
+        from engine.reference import reference_run
+
+        res = reference_run(p, opts)
+        m = dict(res.metrics)
+        out = {name: m.get(name, math.nan) for name in METRIC_NAMES}
+        status = m.get("status", getattr(res, "status", None))
+        out["status"] = None if status is None else str(status)
+        events = getattr(res, "events", None)
+        out["event_count"] = m.get("event_count", None if events is None else len(events))
+        return out
+    t_end = kw.get("t_end_s", 150.0)
+    rest = {k: v for k, v in kw.items() if k != "t_end_s"}
+    df = engine.simulate(p.as_dict(), preset=p, t_end_s=t_end, **rest)
+    row = df.iloc[0]
+    out = {name: row[name] for name in METRIC_NAMES}
+    out["status"] = str(row["status"])
+    out["event_count"] = int(row["event_count"])
+    return out
+
+
+def _record(result: dict[str, Any], p, opts, engine_name: str) -> dict[str, Any]:
+    return {**result, "engine": engine_name, "parameters": p.as_dict(), "options": dataclasses.asdict(opts)}
+
+
+def _fmt(value: Any) -> str:
+    if value is None:
+        return "-"
+    try:
+        import pandas as pd
+
+        if value is pd.NA:
+            return "-"
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(value, str):
+        return value
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    if not math.isfinite(v):
+        return str(v)
+    if v == int(v) and abs(v) < 1e15 and not isinstance(value, float):
+        return str(int(v))
+    return f"{v:.6g}"
+
+
+# --------------------------------------------------------------------------- simulate
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from engine.metrics import METRIC_NAMES
+
+    p, opts, kw = _resolve(args)
+    engine_name = "reference" if args.reference else "fast"
+    if args.compare:
+        runs = [("W/O", p.replace(K_s=0.0)), ("W", p)]
+    else:
+        runs = [(None, p)]
+    records = []
+    for label, pp in runs:
+        records.append((label, pp, _record(_run_one(pp, opts, kw, args.reference), pp, opts, engine_name)))
+
+    if args.trajectory:
+        _write_trajectory(args, p, opts, kw)
+
+    if args.json:
+        if args.compare:
+            doc = {"compare": [dict(r, label=label) for label, _, r in records]}
+        else:
+            doc = records[0][2]
+        print(json.dumps(_jsonable(doc), indent=2, allow_nan=False))
+        return 0
+
+    from rich.console import Console
+    from rich.table import Table
+
+    changed = {k: v for k, v in p.as_dict().items() if v != _preset_value(args.preset, k)}
+    caption = f"preset {args.preset}, {engine_name} engine, t_end {opts.t_end_s:g} s, dt {opts.dt_s:g} s"
+    table = Table(title="gimbal-mc simulate")
+    table.add_column("metric")
+    for label, pp, _ in records:
+        table.add_column(f"{label} (K_s={pp.K_s:g})" if label else f"K_s={pp.K_s:g}", justify="right")
+    for name in (*METRIC_NAMES, "status", "event_count"):
+        table.add_row(name, *[_fmt(r[name]) for _, _, r in records])
+    console = Console()
+    console.print(table)
+    console.print(caption)
+    if changed:
+        console.print("changed from preset: " + ", ".join(f"{k}={v:g}" for k, v in changed.items()))
+    non_default = {k: v for k, v in kw.items() if k != "t_end_s"}
+    if non_default:
+        console.print("options: " + ", ".join(f"{k}={v}" for k, v in non_default.items()))
+    if args.trajectory:
+        console.print(f"trajectory written to {args.trajectory}")
+    return 0
+
+
+def _preset_value(preset: str, name: str) -> float:
+    from engine.params import load_preset
+
+    return getattr(load_preset(preset), name)
+
+
+def _write_trajectory(args: argparse.Namespace, p, opts, kw: dict[str, Any]) -> None:
+    import engine
+
+    dt_out = args.dt_out
+    if dt_out is None:
+        steps = max(1, round(0.1 / opts.dt_s))
+        dt_out = steps * opts.dt_s
+    sensitivity = None if args.sensitivity == "none" else args.sensitivity
+    if args.reference:
+        sensitivity = None
+    t_end = kw.get("t_end_s", 150.0)
+    rest = {k: v for k, v in kw.items() if k != "t_end_s"}
+    df = engine.trajectory(p, preset=p, t_end_s=t_end, dt_out_s=dt_out, sensitivity=sensitivity,
+                           reference=args.reference, **rest)
+    df.to_parquet(args.trajectory, index=False)
+
+
+# --------------------------------------------------------------------------- bench
+
+def bench_samples(n: int, seed: int, preset: str = "paper"):
+    """``n`` samples uniform within +-25% of nominal on the five friction parameters."""
+    import numpy as np
+    import pandas as pd
+    from engine.params import FRICTION_NAMES, load_preset
+
+    base = load_preset(preset)
+    rng = np.random.default_rng(seed)
+    cols = {name: getattr(base, name) * rng.uniform(0.75, 1.25, size=n) for name in FRICTION_NAMES}
+    return pd.DataFrame(cols)
+
+
+def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: int = 0,
+              preset: str = "paper", t_end_s: float = 150.0) -> dict[str, Any]:
+    import numba
+    import numpy as np
+
+    import engine
+    from engine._jit import set_threads
+    from engine.params import load_preset, make_options
+
+    if samples < 1:
+        raise InputError("samples", f"got {samples}", ">= 1")
+    if baseline_samples < 0:
+        raise InputError("baseline-samples", f"got {baseline_samples}", ">= 0")
+    max_threads = numba.config.NUMBA_NUM_THREADS
+    if threads is not None and not 1 <= threads <= max_threads:
+        raise InputError("threads", f"got {threads}", f"1..{max_threads}")
+    set_threads(threads)
+    base = load_preset(preset)
+    gains = (0.0, base.K_s)
+    df = bench_samples(max(samples, baseline_samples), seed, preset)
+    fast_df = df.iloc[:samples]
+
+    # warm-up: loads (or compiles) the kernels
+    for g in gains:
+        engine.simulate(fast_df.iloc[:2], preset=preset, gain=g, t_end_s=t_end_s)
+
+    fast = {}
+    per_gain = {}
+    for g in gains:
+        t0 = time.perf_counter()
+        fast[g] = engine.simulate(fast_df, preset=preset, gain=g, t_end_s=t_end_s)
+        per_gain[g] = time.perf_counter() - t0
+    fast_s = sum(per_gain.values())
+    events = np.concatenate([fast[g]["event_count"].to_numpy() for g in gains])
+    statuses = {}
+    for g in gains:
+        for s, c in fast[g]["status"].value_counts().items():
+            if c:
+                statuses[str(s)] = statuses.get(str(s), 0) + int(c)
+
+    out: dict[str, Any] = {
+        "samples": samples,
+        "gains": list(gains),
+        "t_end_s": t_end_s,
+        "seed": seed,
+        "threads": numba.get_num_threads(),
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                    "cpu_count": os.cpu_count(), "python": platform.python_version()},
+        "numba_version": numba.__version__,
+        "fast_seconds": fast_s,
+        "fast_paired_runs_per_s": samples / fast_s,
+        "fast_seconds_by_gain": {f"{g:g}": per_gain[g] for g in gains},
+        "fast_events_per_run_mean": float(events.mean()),
+        "fast_events_per_run_max": int(events.max()),
+        "fast_status_counts": statuses,
+    }
+    if baseline_samples == 0:
+        return out
+
+    from engine.reference import reference_run
+
+    opts = make_options(t_end_s=t_end_s)
+    sub = df.iloc[:baseline_samples]
+    ref_overshoot: dict[float, list[float]] = {g: [] for g in gains}
+    t0 = time.perf_counter()
+    for g in gains:
+        for _, row in sub.iterrows():
+            p = base.replace(**{k: float(v) for k, v in row.items()}, K_s=g)
+            res = reference_run(p, opts, method="LSODA", rtol=1e-6, atol=1e-9)
+            ref_overshoot[g].append(float(res.metrics["overshoot_pct"]))
+    base_s = time.perf_counter() - t0
+    if baseline_samples <= samples:
+        fast_sub = {g: fast[g]["overshoot_pct"].to_numpy()[:baseline_samples] for g in gains}
+    else:
+        fast_sub = {g: engine.simulate(sub, preset=preset, gain=g, t_end_s=t_end_s)["overshoot_pct"].to_numpy()
+                    for g in gains}
+    diffs = np.concatenate([np.abs(fast_sub[g] - np.asarray(ref_overshoot[g])) for g in gains])
+    out.update({
+        "baseline": "engine.reference.reference_run(method='LSODA', rtol=1e-6, atol=1e-9)",
+        "baseline_samples": baseline_samples,
+        "baseline_seconds": base_s,
+        "baseline_paired_runs_per_s": baseline_samples / base_s,
+        "speedup": (samples / fast_s) / (baseline_samples / base_s),
+        "max_abs_overshoot_diff_pct": float(np.nanmax(diffs)) if np.isfinite(diffs).any() else math.nan,
+    })
+    return out
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    res = run_bench(args.samples, args.baseline_samples, args.threads, seed=args.seed)
+    if args.json:
+        print(json.dumps(_jsonable(res), indent=2, allow_nan=False))
+        return 0
+    m = res["machine"]
+    rows = [
+        ("machine", f"{m['platform']}, {m['cpu_count']} CPUs"),
+        ("python / numba", f"{m['python']} / {res['numba_version']}"),
+        ("threads", str(res["threads"])),
+        ("samples (fast)", f"{res['samples']} x gains {res['gains']}"),
+        ("fast engine throughput", f"{res['fast_paired_runs_per_s']:.1f} paired runs/s ({res['fast_seconds']:.2f} s)"),
+        ("fast time by gain", ", ".join(f"K_s={k}: {v:.2f} s" for k, v in res["fast_seconds_by_gain"].items())),
+        ("events per run (mean / max)", f"{res['fast_events_per_run_mean']:.1f} / {res['fast_events_per_run_max']}"),
+        ("fast statuses", ", ".join(f"{k}: {v}" for k, v in res["fast_status_counts"].items())),
+    ]
+    if "baseline_samples" in res:
+        rows += [
+            ("baseline model", res["baseline"]),
+            ("samples (baseline)", f"{res['baseline_samples']} (first of the same set)"),
+            ("baseline throughput", f"{res['baseline_paired_runs_per_s']:.3f} paired runs/s ({res['baseline_seconds']:.2f} s)"),
+            ("speedup (fast / baseline)", f"{res['speedup']:.0f}x"),
+            ("max |overshoot diff| fast vs baseline", f"{res['max_abs_overshoot_diff_pct']:.3g} %-points"),
+        ]
+    width = max(len(k) for k, _ in rows)
+    print("gimbal-mc bench (paired run = one sample simulated at K_s=0 and at the preset's K_s)")
+    for k, v in rows:
+        print(f"  {k:<{width}}  {v}")
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gimbal-mc",
+                                     description="Beta gimbal step response with sensitivity feedback.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="one step-response simulation, metrics as a table or JSON")
+    sim.add_argument("--preset", default="paper", help="parameter preset (default: paper)")
+    sim.add_argument("--set", action="append", metavar="NAME=VALUE",
+                     help="override a parameter (K_V, T_C, ..., K_s, n_D) or a SimOptions field "
+                          "(e.g. v_limit_V=100, derivative=error); repeatable")
+    sim.add_argument("--gain", type=float, default=None, metavar="K", help="sensitivity-feedback gain K_s")
+    sim.add_argument("--t-end", type=float, default=150.0, metavar="S", help="horizon in s (default 150)")
+    sim.add_argument("--dt", type=float, default=None, metavar="S", help="integration step dt_s (default 0.01)")
+    sim.add_argument("--dt-out", type=float, default=None, metavar="S",
+                     help="trajectory output grid (default: the multiple of --dt nearest 0.1 s)")
+    sim.add_argument("--sensitivity", choices=("plant", "closed_loop", "none"), default="plant",
+                     help="sensitivity columns in the trajectory (default: plant)")
+    sim.add_argument("--reference", action="store_true", help="use the scipy reference model instead")
+    sim.add_argument("--compare", action="store_true", help="gain 0 (W/O) next to the preset's K_s (W)")
+    sim.add_argument("--trajectory", metavar="FILE.parquet", help="also write the trajectory to Parquet")
+    sim.add_argument("--json", action="store_true", help="print JSON (NaN and infinity as null)")
+    sim.set_defaults(func=cmd_simulate)
+
+    bench = sub.add_parser("bench", help="fast-engine throughput against the LSODA reference baseline")
+    bench.add_argument("--samples", type=int, default=2000, metavar="N", help="fast-engine samples (default 2000)")
+    bench.add_argument("--baseline-samples", type=int, default=10, metavar="M",
+                       help="reference (LSODA) samples, the first M of the same set (default 10)")
+    bench.add_argument("--threads", type=int, default=None, metavar="T", help="Numba threads (default: all)")
+    bench.add_argument("--seed", type=int, default=0, help="numpy Generator seed (default 0)")
+    bench.add_argument("--json", action="store_true", help="print JSON")
+    bench.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: usage errors exit 2, --help exits 0
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    from engine.params import ParameterError
+
+    try:
+        return args.func(args)
+    except (ParameterError, InputError) as exc:
+        print(f"gimbal-mc: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ModuleNotFoundError as exc:  # an optional engine part (reference, closed_loop) not in this build
+        if not (exc.name or "").startswith("engine."):
+            raise
+        print(f"gimbal-mc: error: {exc.name} is not available in this build", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,103 @@
+"""Closed-loop sensitivities equal finite differences of the simulation.
+
+Cases reverse direction but never stick (T_S = 0, so the holding limit is T_C and the
+net torque at each reversal exceeds it): the nominal preset (one reversal at the peak)
+and a heavy-inertia case with three reversals. Both run with the
+sensitivity feedback on (K_s = 50), so the fed-back filter is differentiated too.
+"""
+
+import numpy as np
+import pytest
+
+import engine
+from engine import trajectory
+
+STATES = {"I_M": "I_M_A", "beta": "beta_rad", "beta_dot": "beta_dot_rad_s", "T_D": "T_D_inlbf"}
+ALPHAS = ("K_V", "T_C", "T_DL")
+T_END = 40.0
+DT_OUT = 0.1
+CASES = {"nominal": {"T_S": 0.0}, "three_reversals": {"T_S": 0.0, "J_A": 8000.0}}
+
+
+def params(case):
+    return engine.load_preset().replace(**CASES[case])
+
+
+def run(p, **kw):
+    return trajectory(p, gain=50.0, t_end_s=T_END, dt_out_s=DT_OUT, **kw)
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def case(request):
+    p = params(request.param)
+    cl = run(p, sensitivity="closed_loop", order=2)
+    return request.param, p, cl
+
+
+def test_cases_reverse_but_never_stick(case):
+    name, p, _ = case
+    m = engine.simulate({k: [v] for k, v in p.as_dict().items()}, t_end_s=T_END)
+    assert m.stick_count.iloc[0] == 0
+    assert m.event_count.iloc[0] >= (4 if name == "three_reversals" else 2)  # breakaway + reversals
+
+
+def central_difference(p, alpha, fn, rel=1e-4):
+    v = getattr(p, alpha)
+    h = rel * v
+    return (fn(p.replace(**{alpha: v + h})) - fn(p.replace(**{alpha: v - h}))) / (2 * h)
+
+
+def assert_close_to_peak(fd, sens, tol, label):
+    peak = np.abs(sens).max()
+    assert peak > 0, label
+    err = np.abs(fd - sens).max() / peak
+    assert err <= tol, f"{label}: max error {err:.2e} of peak {peak:.3e}"
+
+
+@pytest.mark.parametrize("alpha", ALPHAS)
+def test_first_order_matches_fast_engine_differences(case, alpha):
+    name, p, cl = case
+    fd = central_difference(p, alpha, lambda q: run(q, sensitivity=None)[list(STATES.values())].to_numpy())
+    for j, st in enumerate(STATES):
+        assert_close_to_peak(fd[:, j], cl[f"d{st}_d{alpha}"].to_numpy(), 1e-3, f"{name} d{st}/d{alpha}")
+
+
+@pytest.mark.parametrize("alpha", ALPHAS)
+def test_second_order_matches_differences_of_first_order(case, alpha):
+    name, p, cl = case
+    pairs = [(st, b) for st in ("beta", "beta_dot") for b in ALPHAS]
+    cols = [f"d{st}_d{b}" for st, b in pairs]
+    # the last reversal of the heavy case nearly grazes, so third derivatives are large:
+    # a small step keeps the difference's truncation error below the tolerance
+    fd = central_difference(p, alpha, lambda q: run(q, sensitivity="closed_loop", order=1)[cols].to_numpy(),
+                            rel=1e-5)
+    for k, (st, b) in enumerate(pairs):
+        pair = sorted((alpha, b), key=ALPHAS.index)
+        sens = cl[f"d2{st}_d{pair[0]}_d{pair[1]}"].to_numpy()
+        assert_close_to_peak(fd[:, k], sens, 1e-3, f"{name} d2{st}/d{pair[0]}d{pair[1]}")
+
+
+def test_values_equal_the_fast_engine(case):
+    _, p, cl = case
+    fast = run(p, sensitivity=None)
+    np.testing.assert_allclose(cl[list(STATES.values())].to_numpy(), fast[list(STATES.values())].to_numpy(),
+                               rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("alpha", ALPHAS)
+def test_first_order_matches_reference_model_differences(alpha):
+    """Against the independent scipy model (Radau, rtol 1e-10): the derivative of the
+    true continuous response, including the event-time shifts."""
+    p = params("nominal")
+    cl = run(p, sensitivity="closed_loop", order=1, sensitivity_params=(alpha,))
+    fd = central_difference(p, alpha, lambda q: run(q, reference=True)[list(STATES.values())].to_numpy(), rel=1e-3)
+    for j, st in enumerate(STATES):
+        assert_close_to_peak(fd[:, j], cl[f"d{st}_d{alpha}"].to_numpy(), 1e-3, f"reference d{st}/d{alpha}")
+
+
+def test_subset_selection_pays_only_for_what_it_uses():
+    p = params("nominal")
+    one = run(p, sensitivity="closed_loop", order=1, sensitivity_params=("T_C",))
+    assert [c for c in one.columns if c.startswith("d")] == [f"d{s}_dT_C" for s in (*STATES, "V_M")]
+    full = run(p, sensitivity="closed_loop", order=2)
+    np.testing.assert_array_equal(one["dbeta_dT_C"].to_numpy(), full["dbeta_dT_C"].to_numpy())

@@ -1,0 +1,70 @@
+"""Parameter and option validation: every bad input names its field and the allowed range."""
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import engine
+from engine.params import PARAMETER_NAMES, ParameterError, Parameters, load_preset, make_options, parameter_table
+
+
+def test_paper_preset_has_the_papers_values():
+    p = load_preset("paper")
+    assert (p.K_V, p.T_C, p.T_DL, p.T_S, p.sigma) == (81.4, 6.0, 24.0, 12.0, 900.0)
+    assert (p.Kp, p.Ki, p.Kd, p.K_s) == (7430.0, 250.0, 17530.0, 50.0)
+    assert p.n_D == 2.0
+
+
+@pytest.mark.parametrize("field, value, allowed", [
+    ("J_A", -1.0, "> 0"), ("L_M", 0.0, "> 0"), ("R_M", -5.0, "> 0"), ("T_DL", 0.0, "> 0"),
+    ("sigma", 0.0, "> 0"), ("T_C", -0.1, ">= 0"), ("K_V", math.nan, ">= 0"), ("T_S", math.inf, ">= 0"),
+])
+def test_out_of_range_parameter_names_field_and_range(field, value, allowed):
+    with pytest.raises(ParameterError) as err:
+        load_preset().replace(**{field: value})
+    assert err.value.field == field
+    assert field in str(err.value) and allowed in str(err.value)
+
+
+def test_unknown_parameter_is_refused():
+    with pytest.raises(ParameterError) as err:
+        load_preset().replace(K_X=1.0)
+    assert err.value.field == "K_X"
+    with pytest.raises(ParameterError, match="K_Q"):
+        engine.simulate({"K_Q": [1.0]})
+
+
+def test_table_error_names_column_and_row():
+    samples = pd.DataFrame({"J_A": [100.0, 200.0, -3.0], "T_C": [1.0, 2.0, 3.0]})
+    with pytest.raises(ParameterError) as err:
+        parameter_table(samples, load_preset())
+    assert err.value.field == "J_A" and "row 2" in str(err.value)
+    with pytest.raises(ParameterError, match="T_C"):
+        engine.simulate({"T_C": [1.0, np.nan]})
+    with pytest.raises(ParameterError, match="T_C"):
+        engine.simulate({"T_C": ["a", "b"]})
+
+
+def test_missing_columns_take_the_preset_and_order_is_kept():
+    base = load_preset()
+    table = parameter_table({"T_C": [1.0, 2.0]}, base)
+    assert table.shape == (2, len(PARAMETER_NAMES))
+    assert list(table[:, PARAMETER_NAMES.index("T_C")]) == [1.0, 2.0]
+    assert np.all(table[:, PARAMETER_NAMES.index("J_A")] == base.J_A)
+
+
+@pytest.mark.parametrize("option, value", [
+    ("t_end_s", -1.0), ("dt_s", 0.0), ("derivative", "both"), ("feedback_param", "J_A"),
+    ("feedback_state", "z"), ("v_limit_V", -3.0), ("max_events", 0), ("q_weight", -1.0), ("bogus", 1),
+])
+def test_bad_options_name_the_field(option, value):
+    with pytest.raises(ParameterError) as err:
+        make_options(**{option: value})
+    assert err.value.field == option
+
+
+def test_parameters_from_mapping_requires_all_without_base():
+    with pytest.raises(ParameterError, match="missing"):
+        Parameters.from_mapping({"K_V": 1.0})
