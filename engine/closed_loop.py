@@ -1,11 +1,14 @@
 """Exact closed-loop sensitivities, first and second order, of the whole response.
 
 The closed loop (plant, PID integrator, voltage limit, and the plant-form filter that
-is fed back) is integrated with the fast engine's scheme (ETDRK4, the same step and
+is fed back) is integrated with the fast engine's scheme (ROS34PW2, the same step and
 the same in-step event location), but in truncated Taylor arithmetic ("jets"): every
 state carries its value, its gradient with respect to the chosen subset of
 alpha = (K_V, T_C, T_DL) and, for order 2, its Hessian. Differentiating the
-discrete scheme this way gives the derivative of what the engine computes.
+discrete scheme this way gives the derivative of what the engine computes, except
+that the W matrix stays at its nominal value (a W-method keeps its order with any
+matrix, so this is the derivative of an equally accurate discretisation; the
+difference is of the order of the integration error).
 
 Where the right-hand side switches (reversal, sticking, breakaway) the event time
 itself depends on alpha. There the jets are carried across with the second-order jump
@@ -30,8 +33,9 @@ from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CF
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
 from engine.control import initial_current
-from engine.integrate import (C_E, C_E2, C_F1, C_F2, C_F3, C_Q, N_COEF, SUBSTEPS, etd_coefficients, is_stiff,
-                              sign)
+from engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_B1, ROS_B2, ROS_B3, ROS_B4, ROS_G21,
+                              ROS_G31, ROS_G32, ROS_G41, ROS_G42, ROS_G43, SUBSTEPS, invert_stage_matrix,
+                              linear_part, sign, step_mode)
 from engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from engine.plant import dahl_shape, dahl_shape_slope
 
@@ -103,8 +107,8 @@ def _dahl_derivs(a, n):
 # ------------------------------------------------------------------ jet right-hand side
 
 @njit
-def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f, full):
-    """d/dt of the jet state y into f (non-stiff part, or everything when ``full``).
+def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f):
+    """d/dt of the jet state y into f.
 
     pj_alpha: (3, K) jets of K_V, T_C, T_DL; inv_tdl: jet of 1/T_DL.
     Returns the value of the applied voltage.
@@ -125,6 +129,7 @@ def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f,
     else:
         vm[:] = vc
     jlin(f[I_M], 1.0 / p[L_M], vm, -p[K_BEMF] / p[L_M], y[BETA_DOT], 0.0)
+    jlin(f[I_M], 1.0, f[I_M], -p[R_M] / p[L_M], y[I_M], 0.0)
     if saturated and p[KI] > 0.0:
         jlin(t2, 1.0, vm, -1.0, vc, 0.0)
         jlin(f[Z], 1.0, e, 1.0 / (p[KI] * cfg[CFG_AW]), t2, 0.0)
@@ -157,7 +162,7 @@ def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f,
         jconst(tau2, 0.0)
     for k in range(nf):
         b = N_BASE + FILTER_STRIDE * k
-        jlin(f[b], -p[K_BEMF] / p[L_M], y[b + 2], 0.0, y[b + 2], 0.0)
+        jlin(f[b], -p[K_BEMF] / p[L_M], y[b + 2], -p[R_M] / p[L_M], y[b], 0.0)
         f[b + 1][:] = y[b + 2]
         jmul(kvp, kv, y[b + 2], m, pi, pj)
         jlin(t2, p[K_T], y[b], -1.0, kvp, 0.0)
@@ -175,46 +180,51 @@ def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f,
             jmul(t1, tau2, y[T_D], m, pi, pj)
             jmul(t1, t1, inv_tdl, m, pi, pj)
             jlin(f[b + 3], 1.0, f[b + 3], -1.0, t1, 0.0)
-    if full:
-        lam = -p[R_M] / p[L_M]
-        for j in range(y.shape[0]):
-            if is_stiff(j):
-                jlin(f[j], 1.0, f[j], lam, y[j], 0.0)
     return vm[0]
 
 
 @njit
-def jet_step(u, c, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out):
-    """ETDRK4 step on jets (same weights as engine.integrate.etd_step)."""
-    n = u.shape[0]
-    nu, na, nb, nc, a, b, cc = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
-    hh = 0.5 * h
-    jet_rhs(u, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, nu, False)
-    for j in range(n):
-        if is_stiff(j):
-            a[j] = c[C_E2] * u[j] + c[C_Q] * nu[j]
-        else:
-            a[j] = u[j] + hh * nu[j]
-    jet_rhs(a, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, na, False)
-    for j in range(n):
-        if is_stiff(j):
-            b[j] = c[C_E2] * u[j] + c[C_Q] * na[j]
-        else:
-            b[j] = u[j] + hh * na[j]
-    jet_rhs(b, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, nb, False)
-    for j in range(n):
-        if is_stiff(j):
-            cc[j] = c[C_E2] * a[j] + c[C_Q] * (2.0 * nb[j] - nu[j])
-        else:
-            cc[j] = u[j] + h * nb[j]
-    jet_rhs(cc, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, nc, False)
-    h6 = h / 6.0
-    h3 = h / 3.0
-    for j in range(n):
-        if is_stiff(j):
-            out[j] = c[C_E] * u[j] + c[C_F1] * nu[j] + c[C_F2] * (na[j] + nb[j]) + c[C_F3] * nc[j]
-        else:
-            out[j] = u[j] + h6 * (nu[j] + nc[j]) + h3 * (na[j] + nb[j])
+def _jet_solve_stage(minv, jac, h, f, g, rhs, out):
+    """engine.integrate._solve_stage applied to every jet component."""
+    n, kk = f.shape
+    for i in range(n):
+        for q in range(kk):
+            acc = f[i, q]
+            for j in range(n):
+                acc += jac[i, j] * g[j, q]
+            rhs[i, q] = h * acc
+    for i in range(n):
+        for q in range(kk):
+            acc = 0.0
+            for j in range(n):
+                acc += minv[i, j] * rhs[j, q]
+            out[i, q] = acc
+
+
+@njit
+def jet_step(u, h, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out):
+    """engine.integrate.ros_step on jets; the W matrix is the nominal linear part."""
+    k1, k2, k3, k4, ys, g, f, rhs = work[0], work[1], work[2], work[3], work[4], work[5], work[6], work[7]
+    jet_rhs(u, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+    g[:, :] = 0.0
+    _jet_solve_stage(minv, jac, h, f, g, rhs, k1)
+    for j in range(u.shape[0]):
+        ys[j] = u[j] + ROS_A21 * k1[j]
+        g[j] = ROS_G21 * k1[j]
+    jet_rhs(ys, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+    _jet_solve_stage(minv, jac, h, f, g, rhs, k2)
+    for j in range(u.shape[0]):
+        ys[j] = u[j] + ROS_A31 * k1[j] + ROS_A32 * k2[j]
+        g[j] = ROS_G31 * k1[j] + ROS_G32 * k2[j]
+    jet_rhs(ys, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+    _jet_solve_stage(minv, jac, h, f, g, rhs, k3)
+    for j in range(u.shape[0]):
+        ys[j] = u[j] + k3[j]
+        g[j] = ROS_G41 * k1[j] + ROS_G42 * k2[j] + ROS_G43 * k3[j]
+    jet_rhs(ys, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+    _jet_solve_stage(minv, jac, h, f, g, rhs, k4)
+    for j in range(u.shape[0]):
+        out[j] = u[j] + ROS_B1 * k1[j] + ROS_B2 * k2[j] + ROS_B3 * k3[j] + ROS_B4 * k4[j]
 
 
 # ------------------------------------------------------------------ switching
@@ -259,10 +269,10 @@ def _flow_rate_of_change(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
     eps = 1e-6 / max(fmax, 1.0)
     for j in range(n):
         jconst(scratch[j], y[j, 0] + eps * f[j, 0])
-    jet_rhs(scratch, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, fp, True)
+    jet_rhs(scratch, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, fp)
     for j in range(n):
         jconst(scratch[j], y[j, 0] - eps * f[j, 0])
-    jet_rhs(scratch, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, fm, True)
+    jet_rhs(scratch, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, fm)
     out = np.empty(n)
     for j in range(n):
         out[j] = (fp[j, 0] - fm[j, 0]) / (2.0 * eps)
@@ -285,7 +295,7 @@ def _jump(y, p, pja, inv_tdl, s_old, s_new, s_n, cfg, fb, filters, nf, m, pi, pj
     """Carry the jets of y across a switch at the located time (in place)."""
     n = y.shape[0]
     f, scratch, fp, fm, yt, g, gd, delta, t3 = js[0], js[1], js[2], js[3], js[4], js[5, 0], js[5, 1], js[5, 2], js[5, 3]
-    jet_rhs(y, p, pja, inv_tdl, s_old, cfg, fb, filters, nf, m, pi, pj, tmp, f, True)
+    jet_rhs(y, p, pja, inv_tdl, s_old, cfg, fb, filters, nf, m, pi, pj, tmp, f)
     fdot = _flow_rate_of_change(y, p, pja, inv_tdl, s_old, cfg, fb, filters, nf, m, pi, pj, tmp, f, scratch, fp, fm)
     _event_function(y, p, pja, s_old, s_n, g)
     g[0] = 0.0  # the event is located at this instant
@@ -314,7 +324,7 @@ def _jump(y, p, pja, inv_tdl, s_old, s_new, s_n, cfg, fb, filters, nf, m, pi, pj
         jconst(yt[BETA_DOT], 0.0)
     else:
         yt[BETA_DOT, 0] = 0.0
-    jet_rhs(yt, p, pja, inv_tdl, s_new, cfg, fb, filters, nf, m, pi, pj, tmp, f, True)
+    jet_rhs(yt, p, pja, inv_tdl, s_new, cfg, fb, filters, nf, m, pi, pj, tmp, f)
     fdot = _flow_rate_of_change(yt, p, pja, inv_tdl, s_new, cfg, fb, filters, nf, m, pi, pj, tmp, f, scratch, fp,
                                 fm)
     _shift(yt, f, fdot, delta, -1.0, m, pi, pj, tmp, y)
@@ -325,19 +335,20 @@ def _jump(y, p, pja, inv_tdl, s_old, s_new, s_n, cfg, fb, filters, nf, m, pi, pj
 
 
 @njit
-def jet_partial_step(u, h, lam, c, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out):
+def jet_partial_step(u, h, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work,
+                     out):
     """engine.integrate.partial_step on jets."""
     hs = h / SUBSTEPS
-    etd_coefficients(lam, hs, c)
-    buf = work[7]
-    jet_step(u, c, hs, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+    invert_stage_matrix(jac, hs, mwork, minv)
+    buf = work[8]
+    jet_step(u, hs, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
     for _ in range(SUBSTEPS - 1):
         buf[:, :] = out
-        jet_step(buf, c, hs, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+        jet_step(buf, hs, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
 
 
 @njit
-def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, lam, c, g_hi, out):
+def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jac, minv, mwork, g_hi, out):
     lo = 0.0
     g_lo = _margin(u, p, s)
     hi = h
@@ -351,7 +362,7 @@ def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work
             t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
             if not (lo < t < hi):
                 t = 0.5 * (lo + hi)
-        jet_partial_step(u, t, lam, c, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+        jet_partial_step(u, t, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
         g = _margin(out, p, s)
         if _switched(out, p, s):
             hi = t
@@ -368,7 +379,7 @@ def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work
         if abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300:
             break
     if hi != t:
-        jet_partial_step(u, hi, lam, c, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+        jet_partial_step(u, hi, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
     return hi
 
 
@@ -408,37 +419,46 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     jdiv(inv_tdl, one, pja[ALPHA_T_DL], m, pi, pj, tmp[0])
     y = np.zeros((ny, kk))
     y_new = np.zeros((ny, kk))
-    work = np.zeros((8, ny, kk))
+    work = np.zeros((9, ny, kk))
     js = np.zeros((6, ny, kk))
-    c_full = np.zeros(N_COEF)
-    c_part = np.zeros(N_COEF)
-    lam = -p[R_M] / p[L_M]
-    etd_coefficients(lam, dt, c_full)
+    n_modes = N_MODES if math.isfinite(cfg[CFG_VLIM]) else 2
+    jacs = np.zeros((N_MODES, ny, ny))
+    minvs = np.zeros((N_MODES, ny, ny))
+    mwork = np.zeros((ny, ny))
+    minv_part = np.zeros((ny, ny))
+    for mode in range(n_modes):
+        linear_part(p, cfg, mode, fb, filters, nf, jacs[mode])
+        invert_stage_matrix(jacs[mode], dt, mwork, minvs[mode])
+    vals = np.zeros(ny)
     y[I_M, 0] = initial_current(p, cfg, derivative_on_error)
     s = 0.0
     n0 = p[K_T] * y[I_M, 0] - y[T_D, 0]
     if abs(n0) > max(p[T_S], p[T_C]):
         s = sign(n0)
     f = js[0]
-    v = jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f, True)
+    v = jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
     _record_jets(rec, 0, 0.0, y, tmp[10], kk)
     events = 0
     t = 0.0
     for k in range(n_steps):
         h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
         while h_left > 0.0:
+            for j in range(ny):
+                vals[j] = y[j, 0]
+            mode = step_mode(vals, p, s, cfg, fb)
             if h_left == dt:
-                jet_step(y, c_full, h_left, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, y_new)
+                jet_step(y, dt, minvs[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
+                         work, y_new)
             else:
-                jet_partial_step(y, h_left, lam, c_part, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
-                                 work, y_new)
+                jet_partial_step(y, h_left, jacs[mode], minv_part, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m,
+                                 pi, pj, tmp, work, y_new)
             if not _switched(y_new, p, s):
                 h = h_left
                 h_left = 0.0
                 event = False
             else:
-                h = _locate(y, h_left, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, lam, c_part,
-                            _margin(y_new, p, s), y_new)
+                h = _locate(y, h_left, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jacs[mode],
+                            minv_part, mwork, _margin(y_new, p, s), y_new)
                 h_left = h_left - h if h < h_left else 0.0
                 event = True
             t += h
@@ -457,7 +477,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
         if not math.isfinite(y[BETA, 0]):
             return -1
         if (k + 1) % out_every == 0:
-            v = jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f, True)
+            v = jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
             _record_jets(rec, (k + 1) // out_every, t, y, tmp[10], kk)
     return events
 

@@ -1,9 +1,10 @@
-"""The fast batch integrator: ETDRK4 with the electrical part exact, events inside steps.
+"""The fast batch integrator: a linearly implicit Rosenbrock-W method, events inside steps.
 
 Per sample, the augmented state y = [I_M, beta, beta_dot, T_D, z, filters...] is
-advanced on a fixed grid of step h = dt_s by Cox-Matthews ETDRK4: the stiff linear
-terms -R_M/L_M*I_M (and the same term of each filter's dI_M) are integrated exactly,
-so h is set by the mechanics, not by L_M/R_M. When a step crosses a switching surface
+advanced on a fixed grid of step h = dt_s by ROS34PW2, whose stage matrix
+(I - gamma*h*A)^-1 is built once per sample and mode from the closed loop's linear
+part A: the stiff electrical pole -R_M/L_M and its 1/L_M coupling to the controller
+are treated implicitly, so h is set by the mechanics, not by L_M/R_M. When a step crosses a switching surface
 (beta_dot = 0 while slipping; |K_T*I_M - T_D| = T_S_eff while stuck) the crossing is
 located by Illinois regula falsi on the integrator's own step map, the step is split
 there, the mode changes, and the rest of the step is taken in the new mode: the grid
@@ -20,62 +21,44 @@ import math
 import numpy as np
 
 from engine._jit import njit, pjit, prange
-from engine._layout import (BETA, BETA_DOT, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, FILTER_STRIDE, I_M, K_S, L_M,
-                            N_BASE, N_METRICS, R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, Z)
+from engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
+                            FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
+                            R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z)
 from engine.control import command_voltage, initial_current, integrator_rate, limit_voltage
 from engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
 from engine.plant import holding_limit, holding_torque, plant_rhs
 from engine.sensitivity import filter_rhs
 
-# ETD coefficient slots
-C_E, C_E2, C_Q, C_F1, C_F2, C_F3 = range(6)
-N_COEF = 6
 # trajectory record columns before the filter states
 REC_BASE = ("t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V")
 
+# ROS34PW2 (Rang & Angermann 2005): a 4-stage, third-order, L-stable, stiffly accurate
+# Rosenbrock-W method. "W": it keeps its order with any matrix in place of the
+# Jacobian, so the matrix can be the constant linear part of the closed loop
+# (precomputed once per sample and mode) while the Dahl terms stay explicit.
+ROS_GAMMA = 0.435866521508459
+ROS_A21 = 0.871733043016918
+ROS_A31 = 0.844570600153694
+ROS_A32 = -0.11299064236397981
+ROS_G21 = -0.871733043016918
+ROS_G31 = -0.903380570130441
+ROS_G32 = 0.054180672388095
+ROS_G41 = 0.242123807060953
+ROS_G42 = -1.223250583904515
+ROS_G43 = 0.545260255335102
+ROS_B1 = 0.242123807060953
+ROS_B2 = -1.223250583904515
+ROS_B3 = 1.545260255335102
+ROS_B4 = 0.435866521508459
 
-@njit
-def phi_functions(z):
-    """(e^z, phi1, phi2, phi3) of z <= 0; series near 0, where the closed forms cancel."""
-    if abs(z) < 1.0:
-        p1 = 0.0
-        p2 = 0.0
-        p3 = 0.0
-        term = 1.0  # z^j / j!
-        for j in range(25):
-            p1 += term / (j + 1)
-            p2 += term / ((j + 1) * (j + 2))
-            p3 += term / ((j + 1) * (j + 2) * (j + 3))
-            term *= z / (j + 1)
-        return math.exp(z), p1, p2, p3
-    e = math.exp(z)
-    p1 = (e - 1.0) / z
-    p2 = (p1 - 1.0) / z
-    p3 = (p2 - 0.5) / z
-    return e, p1, p2, p3
-
-
-@njit
-def etd_coefficients(lam, h, c):
-    """ETDRK4 weights for a component with linear rate ``lam`` (1/s) and step h (s)."""
-    e, p1, p2, p3 = phi_functions(lam * h)
-    e2, q1, _, _ = phi_functions(0.5 * lam * h)
-    c[C_E] = e
-    c[C_E2] = e2
-    c[C_Q] = 0.5 * h * q1
-    c[C_F1] = h * (p1 - 3.0 * p2 + 4.0 * p3)
-    c[C_F2] = 2.0 * h * (p2 - 2.0 * p3)
-    c[C_F3] = h * (4.0 * p3 - p2)
-
-
-@njit
-def is_stiff(j):
-    return j == I_M or (j >= N_BASE and (j - N_BASE) % FILTER_STRIDE == 0)
+# linear-part modes: slipping or stuck, voltage free or limited
+MODE_SLIP, MODE_STICK, MODE_SLIP_SAT, MODE_STICK_SAT = range(4)
+N_MODES = 4
 
 
 @njit
 def closed_loop_rhs(y, p, s, cfg, fb, filters, nf, out):
-    """Non-stiff part of d/dt y into out; returns the applied voltage V_M."""
+    """d/dt y into out; returns the applied voltage V_M."""
     v_cmd = command_voltage(y, p, cfg, fb)
     v = limit_voltage(v_cmd, cfg)
     plant_rhs(y, p, s, v, out)
@@ -91,56 +74,159 @@ def applied_voltage(y, p, cfg, fb):
 
 
 @njit
-def etd_step(u, c, h, p, s, cfg, fb, filters, nf, work, out):
-    """One ETDRK4 step of size h from u into out. ``work`` is (8, len(u)) scratch (rows 0-6 used)."""
+def linear_part(p, cfg, mode, fb, filters, nf, out):
+    """The closed loop's linear terms as a matrix (the W-method's "Jacobian").
+
+    Everything but the Dahl law and the filters' Dahl rows, which depend on the state
+    and stay explicit: the stiff electrical pole and its coupling to the controller
+    (the 1/L_M terms) are all here, which is what lets the step ignore L_M/R_M.
+    """
+    out[:, :] = 0.0
+    inv_l = 1.0 / p[L_M]
+    stuck = mode == MODE_STICK or mode == MODE_STICK_SAT
+    saturated = mode == MODE_SLIP_SAT or mode == MODE_STICK_SAT
+    out[I_M, I_M] = -p[R_M] * inv_l
+    out[I_M, BETA_DOT] = -p[K_BEMF] * inv_l
+    # dV_cmd/dy
+    dv_b = -p[KP]
+    dv_w = -p[KD]
+    dv_z = p[KI]
+    if not saturated:
+        out[I_M, BETA] += dv_b * inv_l
+        out[I_M, BETA_DOT] += dv_w * inv_l
+        out[I_M, Z] += dv_z * inv_l
+        if fb >= 0:
+            out[I_M, fb] -= p[K_S] * inv_l
+    out[Z, BETA] = -1.0
+    if saturated and p[KI] > 0.0:
+        # back-calculation: dz/dt gains -(dV_cmd/dy)/(Ki*T_t)
+        c = -1.0 / (p[KI] * cfg[CFG_AW])
+        out[Z, BETA] += c * dv_b
+        out[Z, BETA_DOT] += c * dv_w
+        out[Z, Z] += c * dv_z
+        if fb >= 0:
+            out[Z, fb] -= c * p[K_S]
+    if not stuck:
+        out[BETA, BETA_DOT] = 1.0
+        out[BETA_DOT, I_M] = p[K_T] / p[J_A]
+        out[BETA_DOT, BETA_DOT] = -p[K_V] / p[J_A]
+        out[BETA_DOT, T_D] = -1.0 / p[J_A]
+    for k in range(nf):
+        b = N_BASE + FILTER_STRIDE * k
+        out[b, b] = -p[R_M] * inv_l
+        out[b, b + 2] = -p[K_BEMF] * inv_l
+        out[b + 1, b + 2] = 1.0
+        out[b + 2, b] = p[K_T] / p[J_A]
+        out[b + 2, b + 2] = -p[K_V] / p[J_A]
+        out[b + 2, b + 3] = -1.0 / p[J_A]
+        if filters[k] == ALPHA_K_V and not stuck:
+            out[b + 2, BETA_DOT] = -1.0 / p[J_A]
+
+
+@njit
+def invert_stage_matrix(jac, h, work, out):
+    """out = (I - gamma*h*jac)^-1 by Gauss-Jordan with partial pivoting; work: (n, n)."""
+    n = jac.shape[0]
+    gh = ROS_GAMMA * h
+    for i in range(n):
+        for j in range(n):
+            work[i, j] = -gh * jac[i, j]
+            out[i, j] = 0.0
+        work[i, i] += 1.0
+        out[i, i] = 1.0
+    for col in range(n):
+        piv = col
+        best = abs(work[col, col])
+        for r in range(col + 1, n):
+            if abs(work[r, col]) > best:
+                best = abs(work[r, col])
+                piv = r
+        if piv != col:
+            for j in range(n):
+                work[col, j], work[piv, j] = work[piv, j], work[col, j]
+                out[col, j], out[piv, j] = out[piv, j], out[col, j]
+        d = 1.0 / work[col, col]
+        for j in range(n):
+            work[col, j] *= d
+            out[col, j] *= d
+        for r in range(n):
+            if r != col:
+                f = work[r, col]
+                if f != 0.0:
+                    for j in range(n):
+                        work[r, j] -= f * work[col, j]
+                        out[r, j] -= f * out[col, j]
+
+
+@njit
+def _solve_stage(minv, jac, h, f, g, rhs, out):
+    """out = minv @ (h*f + h*jac@g), the W-method's stage solve."""
+    n = f.shape[0]
+    for i in range(n):
+        acc = f[i]
+        for j in range(n):
+            acc += jac[i, j] * g[j]
+        rhs[i] = h * acc
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += minv[i, j] * rhs[j]
+        out[i] = acc
+
+
+@njit
+def ros_step(u, h, minv, jac, p, s, cfg, fb, filters, nf, work, out):
+    """One ROS34PW2 step of size h from u into out. ``work``: (9, len(u)) scratch, rows 0-7 used."""
     n = u.shape[0]
-    nu, na, nb, nc, a, b, cc = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
-    hh = 0.5 * h
-    closed_loop_rhs(u, p, s, cfg, fb, filters, nf, nu)
+    k1, k2, k3, k4, ys, g, f, rhs = work[0], work[1], work[2], work[3], work[4], work[5], work[6], work[7]
+    closed_loop_rhs(u, p, s, cfg, fb, filters, nf, f)
     for j in range(n):
-        if is_stiff(j):
-            a[j] = c[C_E2] * u[j] + c[C_Q] * nu[j]
-        else:
-            a[j] = u[j] + hh * nu[j]
-    closed_loop_rhs(a, p, s, cfg, fb, filters, nf, na)
+        g[j] = 0.0
+    _solve_stage(minv, jac, h, f, g, rhs, k1)
     for j in range(n):
-        if is_stiff(j):
-            b[j] = c[C_E2] * u[j] + c[C_Q] * na[j]
-        else:
-            b[j] = u[j] + hh * na[j]
-    closed_loop_rhs(b, p, s, cfg, fb, filters, nf, nb)
+        ys[j] = u[j] + ROS_A21 * k1[j]
+        g[j] = ROS_G21 * k1[j]
+    closed_loop_rhs(ys, p, s, cfg, fb, filters, nf, f)
+    _solve_stage(minv, jac, h, f, g, rhs, k2)
     for j in range(n):
-        if is_stiff(j):
-            cc[j] = c[C_E2] * a[j] + c[C_Q] * (2.0 * nb[j] - nu[j])
-        else:
-            cc[j] = u[j] + h * nb[j]
-    closed_loop_rhs(cc, p, s, cfg, fb, filters, nf, nc)
-    h6 = h / 6.0
-    h3 = h / 3.0
+        ys[j] = u[j] + ROS_A31 * k1[j] + ROS_A32 * k2[j]
+        g[j] = ROS_G31 * k1[j] + ROS_G32 * k2[j]
+    closed_loop_rhs(ys, p, s, cfg, fb, filters, nf, f)
+    _solve_stage(minv, jac, h, f, g, rhs, k3)
     for j in range(n):
-        if is_stiff(j):
-            out[j] = c[C_E] * u[j] + c[C_F1] * nu[j] + c[C_F2] * (na[j] + nb[j]) + c[C_F3] * nc[j]
-        else:
-            out[j] = u[j] + h6 * (nu[j] + nc[j]) + h3 * (na[j] + nb[j])
+        ys[j] = u[j] + k3[j]
+        g[j] = ROS_G41 * k1[j] + ROS_G42 * k2[j] + ROS_G43 * k3[j]
+    closed_loop_rhs(ys, p, s, cfg, fb, filters, nf, f)
+    _solve_stage(minv, jac, h, f, g, rhs, k4)
+    for j in range(n):
+        out[j] = u[j] + ROS_B1 * k1[j] + ROS_B2 * k2[j] + ROS_B3 * k3[j] + ROS_B4 * k4[j]
 
 
-#: A partial step next to a switch is taken as this many equal sub-steps. The switch
-#: time depends on the parameters, and the step map's derivative with respect to its
-#: own length is only second-order accurate in the stiff current (ETDRK4's stiff order
-#: reduction); sub-steps make that error 4^2 smaller at the cost of a few steps per event.
+#: A partial step next to a switch is taken as this many equal sub-steps: the switch
+#: time depends on the parameters, and sub-steps shrink the local error of the two
+#: partial steps around it (this matters for the sensitivities across the switch).
 SUBSTEPS = 4
 
 
 @njit
-def partial_step(u, h, lam, c, p, s, cfg, fb, filters, nf, work, out):
-    """A step of length h (not the grid step) taken as SUBSTEPS ETDRK4 sub-steps."""
+def partial_step(u, h, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, out):
+    """A step of length h (not the grid step) taken as SUBSTEPS sub-steps."""
     hs = h / SUBSTEPS
-    etd_coefficients(lam, hs, c)
-    buf = work[7]
-    etd_step(u, c, hs, p, s, cfg, fb, filters, nf, work, out)
+    invert_stage_matrix(jac, hs, mwork, minv)
+    buf = work[8]
+    ros_step(u, hs, minv, jac, p, s, cfg, fb, filters, nf, work, out)
     for _ in range(SUBSTEPS - 1):
         buf[:] = out
-        etd_step(buf, c, hs, p, s, cfg, fb, filters, nf, work, out)
+        ros_step(buf, hs, minv, jac, p, s, cfg, fb, filters, nf, work, out)
+
+
+@njit
+def step_mode(y, p, s, cfg, fb):
+    """Which linear part applies from state y: stuck or slipping, voltage limited or not."""
+    sat = abs(command_voltage(y, p, cfg, fb)) > cfg[CFG_VLIM]
+    if s == 0.0:
+        return MODE_STICK_SAT if sat else MODE_STICK
+    return MODE_SLIP_SAT if sat else MODE_SLIP
 
 
 @njit
@@ -158,7 +244,7 @@ def switched(y, p, s):
 
 
 @njit
-def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, lam, c, work, out):
+def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minv, mwork, work, out):
     """Step size in (0, h] at which the step map from u crosses the switching surface.
 
     Illinois regula falsi on g(step(u, t)); leaves the state at the returned step in out,
@@ -176,7 +262,7 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, lam, c, work, out):
             t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
             if not (lo < t < hi):
                 t = 0.5 * (lo + hi)
-        partial_step(u, t, lam, c, p, s, cfg, fb, filters, nf, work, out)
+        partial_step(u, t, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, out)
         g = switching_margin(out, p, s)
         if switched(out, p, s):
             hi = t
@@ -193,7 +279,7 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, lam, c, work, out):
         if abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300:
             break
     if hi != t:
-        partial_step(u, hi, lam, c, p, s, cfg, fb, filters, nf, work, out)
+        partial_step(u, hi, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, out)
     return hi
 
 
@@ -214,12 +300,16 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     ny = N_BASE + FILTER_STRIDE * nf
     y = np.zeros(ny)
     y_new = np.zeros(ny)
-    work = np.zeros((8, ny))
-    c_full = np.zeros(N_COEF)
-    c_part = np.zeros(N_COEF)
+    work = np.zeros((9, ny))
     acc = np.zeros(ACC_SIZE)
-    lam = -p[R_M] / p[L_M]
-    etd_coefficients(lam, dt, c_full)
+    n_modes = N_MODES if math.isfinite(cfg[CFG_VLIM]) else 2
+    jacs = np.zeros((N_MODES, ny, ny))
+    minvs = np.zeros((N_MODES, ny, ny))
+    mwork = np.zeros((ny, ny))
+    minv_part = np.zeros((ny, ny))
+    for mode in range(n_modes):
+        linear_part(p, cfg, mode, fb, filters, nf, jacs[mode])
+        invert_stage_matrix(jacs[mode], dt, mwork, minvs[mode])
     y[I_M] = initial_current(p, cfg, derivative_on_error)
     r = cfg[CFG_STEP]
     q = cfg[CFG_Q]
@@ -239,17 +329,18 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     for k in range(n_steps):
         h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
         while h_left > 0.0:
+            mode = step_mode(y, p, s, cfg, fb)
             if h_left == dt:
-                etd_step(y, c_full, h_left, p, s, cfg, fb, filters, nf, work, y_new)
+                ros_step(y, dt, minvs[mode], jacs[mode], p, s, cfg, fb, filters, nf, work, y_new)
             else:
-                partial_step(y, h_left, lam, c_part, p, s, cfg, fb, filters, nf, work, y_new)
+                partial_step(y, h_left, jacs[mode], minv_part, mwork, p, s, cfg, fb, filters, nf, work, y_new)
             if not switched(y_new, p, s):
                 h = h_left
                 h_left = 0.0
                 event = False
             else:
                 h = locate_switch(y, h_left, switching_margin(y_new, p, s), p, s, cfg, fb, filters, nf,
-                                  lam, c_part, work, y_new)
+                                  jacs[mode], minv_part, mwork, work, y_new)
                 h_left = h_left - h if h < h_left else 0.0
                 event = True
             v_new = applied_voltage(y_new, p, cfg, fb)

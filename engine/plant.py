@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 from engine._jit import njit
-from engine._layout import BETA, BETA_DOT, I_M, J_A, K_BEMF, K_T, K_V, L_M, N_D, SIGMA, T_C, T_D, T_DL, T_S
+from engine._layout import BETA, BETA_DOT, I_M, J_A, K_BEMF, K_T, K_V, L_M, N_D, R_M, SIGMA, T_C, T_D, T_DL, T_S
 
 
 @njit
@@ -44,12 +44,9 @@ def holding_limit(p):
 
 @njit
 def plant_rhs(y, p, s, v, out):
-    """Write d/dt of [I_M, beta, beta_dot, T_D] into out[0:4].
-
-    out[I_M] omits the stiff -R_M/L_M*I_M term, which the integrator applies exactly.
-    """
+    """Write d/dt of [I_M, beta, beta_dot, T_D] into out[0:4] (applied voltage v)."""
     w = y[BETA_DOT]
-    out[I_M] = (v - p[K_BEMF] * w) / p[L_M]
+    out[I_M] = (v - p[K_BEMF] * w - p[R_M] * y[I_M]) / p[L_M]
     if s == 0.0:
         out[BETA] = 0.0
         out[BETA_DOT] = 0.0

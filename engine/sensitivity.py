@@ -27,13 +27,10 @@ def dahl_taus(y, p, s):
 
 @njit
 def filter_rhs(y, p, s, alpha, k, out):
-    """d/dt of the filter at y[k:k+4] for parameter code ``alpha`` into out[k:k+4].
-
-    out[k] omits the stiff -R_M/L_M*dI_M term (applied exactly by the integrator).
-    """
+    """d/dt of the filter at y[k:k+4] for parameter code ``alpha`` into out[k:k+4]."""
     tau1, tau2 = dahl_taus(y, p, s)
     pi, pw, pt = y[k], y[k + 2], y[k + 3]
-    out[k] = -p[K_BEMF] / p[L_M] * pw
+    out[k] = -(p[K_BEMF] * pw + p[R_M] * pi) / p[L_M]
     out[k + 1] = pw
     dw = (p[K_T] * pi - p[K_V] * pw - pt) / p[J_A]
     dt = tau1 * pw + tau2 * pt
@@ -67,5 +64,4 @@ def plant_jacobian(x: np.ndarray, p: np.ndarray, s: float) -> tuple[np.ndarray, 
         y[4 + j] = 1.0
         filter_rhs(y, p, s, ALPHA_K_V, 4, out)
         jac[:, j] = out[4:] - forcing[:, ALPHA_K_V]
-    jac[0, 0] -= p[R_M] / p[L_M]  # the stiff term the integrator applies exactly
     return jac, forcing

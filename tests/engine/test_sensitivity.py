@@ -54,7 +54,6 @@ def test_eq3_is_the_jacobian_of_eq1(direction):
     def f(x, pv):
         out = np.zeros(4)
         plant_rhs(x, pv, direction, 0.0, out)
-        out[0] -= pv[PARAMETER_NAMES.index("R_M")] / pv[PARAMETER_NAMES.index("L_M")] * x[0]
         return out
 
     for x in random_states(rng, prm, 10):
