@@ -34,7 +34,7 @@ from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CF
                             T_DL, T_S, Z)
 from engine.control import initial_current
 from engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_B1, ROS_B2, ROS_B3, ROS_B4, ROS_G21,
-                              ROS_G31, ROS_G32, ROS_G41, ROS_G42, ROS_G43, SUBSTEPS, invert_stage_matrix,
+                              ROS_G31, ROS_G32, ROS_G41, ROS_G42, ROS_G43, SUBSTEPS, graded_size, invert_stage_matrix,
                               linear_part, sign, step_mode)
 from engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from engine.plant import dahl_shape, dahl_shape_slope
@@ -440,27 +440,48 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     _record_jets(rec, 0, 0.0, y, tmp[10], kk)
     events = 0
     t = 0.0
+    grade_h = 0.0  # engine.integrate.simulate_sample's graded sub-steps after a switch
+    grade_i = 0
+    grade_next = False
     for k in range(n_steps):
         h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
+        if grade_next:
+            grade_h = h_left
+            grade_i = 0
+            grade_next = False
         while h_left > 0.0:
             for j in range(ny):
                 vals[j] = y[j, 0]
             mode = step_mode(vals, p, s, cfg, fb)
-            if h_left == dt:
+            if grade_h > 0.0:
+                h_try = graded_size(grade_h, grade_i, h_left)
+                invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
+                jet_step(y, h_try, minv_part, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
+                         work, y_new)
+            elif h_left == dt:
+                h_try = dt
                 jet_step(y, dt, minvs[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
                          work, y_new)
             else:
+                h_try = h_left
                 jet_partial_step(y, h_left, jacs[mode], minv_part, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m,
                                  pi, pj, tmp, work, y_new)
             if not _switched(y_new, p, s):
-                h = h_left
-                h_left = 0.0
+                h = h_try
+                h_left = h_left - h if h < h_left else 0.0
                 event = False
+                if grade_h > 0.0:
+                    grade_i += 1
+                    if h_left == 0.0:
+                        grade_h = 0.0
             else:
-                h = _locate(y, h_left, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jacs[mode],
+                h = _locate(y, h_try, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jacs[mode],
                             minv_part, mwork, _margin(y_new, p, s), y_new)
                 h_left = h_left - h if h < h_left else 0.0
                 event = True
+                grade_h = h_left
+                grade_i = 0
+                grade_next = True
             t += h
             y[:, :] = y_new
             if event:

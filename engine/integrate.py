@@ -220,6 +220,23 @@ def partial_step(u, h, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, out):
         ros_step(buf, hs, minv, jac, p, s, cfg, fb, filters, nf, work, out)
 
 
+#: After a switch, the rest of the step and the whole next step are taken in this many
+#: geometrically growing sub-steps (ratio 2, the first 1/255 of the segment): the
+#: electrical transient that a switch starts (time constant L_M/R_M, far below the
+#: step) is then resolved instead of only damped, so the sensitivities of the current
+#: are right just after the switch too. The sizes are smooth in the switch time.
+GRADED_SUBSTEPS = 8
+
+
+@njit
+def graded_size(grade_h, grade_i, h_left):
+    """Size of graded sub-step ``grade_i`` of a segment of length grade_h (the last ends it)."""
+    if grade_i >= GRADED_SUBSTEPS - 1:
+        return h_left
+    h = grade_h * (2.0 ** grade_i) / (2.0 ** GRADED_SUBSTEPS - 1.0)
+    return h if h < h_left else h_left
+
+
 @njit
 def step_mode(y, p, s, cfg, fb):
     """Which linear part applies from state y: stuck or slipping, voltage limited or not."""
@@ -326,23 +343,43 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     events = 0
     status = -1
     t = 0.0
+    grade_h = 0.0  # > 0: the segment being taken in graded sub-steps after a switch
+    grade_i = 0
+    grade_next = False
     for k in range(n_steps):
         h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
+        if grade_next:
+            grade_h = h_left
+            grade_i = 0
+            grade_next = False
         while h_left > 0.0:
             mode = step_mode(y, p, s, cfg, fb)
-            if h_left == dt:
+            if grade_h > 0.0:
+                h_try = graded_size(grade_h, grade_i, h_left)
+                invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
+                ros_step(y, h_try, minv_part, jacs[mode], p, s, cfg, fb, filters, nf, work, y_new)
+            elif h_left == dt:
+                h_try = dt
                 ros_step(y, dt, minvs[mode], jacs[mode], p, s, cfg, fb, filters, nf, work, y_new)
             else:
+                h_try = h_left
                 partial_step(y, h_left, jacs[mode], minv_part, mwork, p, s, cfg, fb, filters, nf, work, y_new)
             if not switched(y_new, p, s):
-                h = h_left
-                h_left = 0.0
+                h = h_try
+                h_left = h_left - h if h < h_left else 0.0
                 event = False
+                if grade_h > 0.0:
+                    grade_i += 1
+                    if h_left == 0.0:
+                        grade_h = 0.0
             else:
-                h = locate_switch(y, h_left, switching_margin(y_new, p, s), p, s, cfg, fb, filters, nf,
+                h = locate_switch(y, h_try, switching_margin(y_new, p, s), p, s, cfg, fb, filters, nf,
                                   jacs[mode], minv_part, mwork, work, y_new)
                 h_left = h_left - h if h < h_left else 0.0
                 event = True
+                grade_h = h_left
+                grade_i = 0
+                grade_next = True
             v_new = applied_voltage(y_new, p, cfg, fb)
             metrics_update(acc, t, h, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
                            y_new[I_M], r, q, rw, s == 0.0)
