@@ -5,6 +5,8 @@
 - ``fastmath=False``: results must be bitwise identical whatever the batch size, the
   chunking and the thread count; fast-math lets LLVM reassociate and vectorise
   differently for different loop shapes, which breaks that.
+- ``inline``: hot per-step helpers are inlined at IR level (see :func:`inline`);
+  out-of-line calls with array arguments were most of a step's cost.
 - ``parallel``: only the batch kernel's outer loop over samples is a ``prange``;
   each sample is integrated independently, so thread scheduling cannot change a bit.
 """
@@ -24,6 +26,12 @@ def njit(fn=None, **kw):
     if fn is None:
         return lambda f: numba.njit(**opts)(f)
     return numba.njit(**opts)(fn)
+
+
+def inline(fn):
+    """Small hot helpers: inlined into the caller at Numba-IR level, so a call passes no
+    array structures and the views it would create cost no reference counting."""
+    return numba.njit(cache=CACHE, fastmath=FASTMATH, nogil=True, error_model="numpy")(fn)
 
 
 def pjit(fn):

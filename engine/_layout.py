@@ -8,6 +8,10 @@ plant-form filter occupies 4 slots [dI_M, dbeta, dbeta_dot, dT_D] / d alpha.
 # parameters (params.PARAMETER_NAMES order)
 K_V, T_C, T_DL, T_S, SIGMA, R_M, L_M, K_BEMF, K_T, J_A, KP, KI, KD, K_S, N_D = range(15)
 N_PARAMS = 15
+# derived constants appended by integrate.extend_parameters (divisions are slow on the
+# hot path, so reciprocals are taken once per sample)
+INV_L_M, INV_J_A, INV_T_DL, AW_GAIN = range(15, 19)
+N_EXTENDED = 19
 
 # augmented state
 I_M, BETA, BETA_DOT, T_D, Z = range(5)

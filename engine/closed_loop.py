@@ -33,8 +33,8 @@ from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CF
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
 from engine.control import initial_current
-from engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_B1, ROS_B2, ROS_B3, ROS_B4, ROS_G21,
-                              ROS_G31, ROS_G32, ROS_G41, ROS_G42, ROS_G43, SUBSTEPS, graded_size, invert_stage_matrix,
+from engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
+                              ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, graded_size, invert_stage_matrix,
                               linear_part, sign, step_mode)
 from engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from engine.plant import dahl_shape, dahl_shape_slope
@@ -184,47 +184,42 @@ def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
 
 
 @njit
-def _jet_solve_stage(minv, jac, h, f, g, rhs, out):
-    """engine.integrate._solve_stage applied to every jet component."""
-    n, kk = f.shape
-    for i in range(n):
+def _jet_stage(minv, h, work, k, c1, c2, c3):
+    """engine.integrate._stage applied to every jet component."""
+    n, kk = work.shape[1], work.shape[2]
+    inv_h = 1.0 / h
+    for j in range(n):
         for q in range(kk):
-            acc = f[i, q]
-            for j in range(n):
-                acc += jac[i, j] * g[j, q]
-            rhs[i, q] = h * acc
+            work[7, j, q] = work[6, j, q] + (c1 * work[0, j, q] + c2 * work[1, j, q] + c3 * work[2, j, q]) * inv_h
     for i in range(n):
         for q in range(kk):
             acc = 0.0
             for j in range(n):
-                acc += minv[i, j] * rhs[j, q]
-            out[i, q] = acc
+                acc += minv[j, i] * work[7, j, q]  # minv is stored transposed
+            work[k, i, q] = acc
 
 
 @njit
 def jet_step(u, h, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out):
     """engine.integrate.ros_step on jets; the W matrix is the nominal linear part."""
-    k1, k2, k3, k4, ys, g, f, rhs = work[0], work[1], work[2], work[3], work[4], work[5], work[6], work[7]
+    ys, f = work[4], work[6]
     jet_rhs(u, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
-    g[:, :] = 0.0
-    _jet_solve_stage(minv, jac, h, f, g, rhs, k1)
+    work[0:3] = 0.0
+    _jet_stage(minv, h, work, 0, 0.0, 0.0, 0.0)
     for j in range(u.shape[0]):
-        ys[j] = u[j] + ROS_A21 * k1[j]
-        g[j] = ROS_G21 * k1[j]
+        ys[j] = u[j] + ROS_A21 * work[0, j]
     jet_rhs(ys, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
-    _jet_solve_stage(minv, jac, h, f, g, rhs, k2)
+    _jet_stage(minv, h, work, 1, ROS_C21, 0.0, 0.0)
     for j in range(u.shape[0]):
-        ys[j] = u[j] + ROS_A31 * k1[j] + ROS_A32 * k2[j]
-        g[j] = ROS_G31 * k1[j] + ROS_G32 * k2[j]
+        ys[j] = u[j] + ROS_A31 * work[0, j] + ROS_A32 * work[1, j]
     jet_rhs(ys, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
-    _jet_solve_stage(minv, jac, h, f, g, rhs, k3)
+    _jet_stage(minv, h, work, 2, ROS_C31, ROS_C32, 0.0)
     for j in range(u.shape[0]):
-        ys[j] = u[j] + k3[j]
-        g[j] = ROS_G41 * k1[j] + ROS_G42 * k2[j] + ROS_G43 * k3[j]
+        ys[j] = u[j] + ROS_A41 * work[0, j] + ROS_A42 * work[1, j] + ROS_A43 * work[2, j]
     jet_rhs(ys, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
-    _jet_solve_stage(minv, jac, h, f, g, rhs, k4)
+    _jet_stage(minv, h, work, 3, ROS_C41, ROS_C42, ROS_C43)
     for j in range(u.shape[0]):
-        out[j] = u[j] + ROS_B1 * k1[j] + ROS_B2 * k2[j] + ROS_B3 * k3[j] + ROS_B4 * k4[j]
+        out[j] = ys[j] + work[3, j]
 
 
 # ------------------------------------------------------------------ switching

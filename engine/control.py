@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import math
 
-from engine._jit import njit
-from engine._layout import BETA, BETA_DOT, CFG_AW, CFG_STEP, CFG_VLIM, K_S, KD, KI, KP, L_M, Z
+from engine._jit import inline, njit
+from engine._layout import AW_GAIN, BETA, BETA_DOT, CFG_STEP, CFG_VLIM, K_S, KD, KI, KP, L_M, Z
 
 
-@njit
+@inline
 def command_voltage(y, p, cfg, fb):
     """V_cmd = Kp*e + Ki*z - Kd*beta_dot - K_s*y[fb] (fb < 0: no feedback), volts."""
     e = cfg[CFG_STEP] - y[BETA]
@@ -18,7 +18,7 @@ def command_voltage(y, p, cfg, fb):
     return v
 
 
-@njit
+@inline
 def limit_voltage(v_cmd, cfg):
     lim = cfg[CFG_VLIM]
     if v_cmd > lim:
@@ -28,12 +28,12 @@ def limit_voltage(v_cmd, cfg):
     return v_cmd
 
 
-@njit
+@inline
 def integrator_rate(y, p, cfg, v, v_cmd):
-    """dz/dt = e + back-calculation (V_M - V_cmd)/(Ki*T_t), rad."""
+    """dz/dt = e + back-calculation (V_M - V_cmd)/(Ki*T_t), rad (``p`` extended)."""
     e = cfg[CFG_STEP] - y[BETA]
-    if v != v_cmd and p[KI] > 0.0:
-        e += (v - v_cmd) / (p[KI] * cfg[CFG_AW])
+    if v != v_cmd:
+        e += (v - v_cmd) * p[AW_GAIN]
     return e
 
 

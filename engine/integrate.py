@@ -20,10 +20,11 @@ import math
 
 import numpy as np
 
-from engine._jit import njit, pjit, prange
+from engine._jit import inline, njit, pjit, prange
 from engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
-                            R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z)
+                            R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
+                            INV_T_DL, N_EXTENDED, N_PARAMS, T_DL)
 from engine.control import command_voltage, initial_current, integrator_rate, limit_voltage
 from engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
 from engine.plant import holding_limit, holding_torque, plant_rhs
@@ -36,41 +37,78 @@ REC_BASE = ("t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V")
 # Rosenbrock-W method. "W": it keeps its order with any matrix in place of the
 # Jacobian, so the matrix can be the constant linear part of the closed loop
 # (precomputed once per sample and mode) while the Dahl terms stay explicit.
-ROS_GAMMA = 0.435866521508459
-ROS_A21 = 0.871733043016918
-ROS_A31 = 0.844570600153694
-ROS_A32 = -0.11299064236397981
-ROS_G21 = -0.871733043016918
-ROS_G31 = -0.903380570130441
-ROS_G32 = 0.054180672388095
-ROS_G41 = 0.242123807060953
-ROS_G42 = -1.223250583904515
-ROS_G43 = 0.545260255335102
-ROS_B1 = 0.242123807060953
-ROS_B2 = -1.223250583904515
-ROS_B3 = 1.545260255335102
-ROS_B4 = 0.435866521508459
+# Tableau (alpha, gamma_ij, b) as published; it is run in the transformed form of
+# Hairer & Wanner (IV.7.24), which needs no Jacobian product per stage:
+#   (1/(gamma h) I - A) u_i = f(y + sum a_ij u_j) + sum (c_ij/h) u_j,  y1 = y + sum m_i u_i.
+def _transformed_tableau():
+    gamma = 0.435866521508459
+    alpha = np.zeros((4, 4))
+    alpha[1, 0] = 0.871733043016918
+    alpha[2, 0] = 0.844570600153694
+    alpha[2, 1] = -0.11299064236397981
+    alpha[3, 2] = 1.0
+    big_gamma = np.diag([gamma] * 4)
+    big_gamma[1, 0] = -0.871733043016918
+    big_gamma[2, 0] = -0.903380570130441
+    big_gamma[2, 1] = 0.054180672388095
+    big_gamma[3, 0] = 0.242123807060953
+    big_gamma[3, 1] = -1.223250583904515
+    big_gamma[3, 2] = 0.545260255335102
+    b = np.array([0.242123807060953, -1.223250583904515, 1.545260255335102, 0.435866521508459])
+    inv = np.linalg.inv(big_gamma)
+    return gamma, alpha @ inv, np.diag(1.0 / np.diag(big_gamma)) - inv, b @ inv
+
+
+_G, _A, _C, _M = _transformed_tableau()
+ROS_GAMMA = float(_G)
+ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43 = (float(_A[1, 0]), float(_A[2, 0]), float(_A[2, 1]),
+                                                          float(_A[3, 0]), float(_A[3, 1]), float(_A[3, 2]))
+ROS_C21, ROS_C31, ROS_C32, ROS_C41, ROS_C42, ROS_C43 = (float(_C[1, 0]), float(_C[2, 0]), float(_C[2, 1]),
+                                                          float(_C[3, 0]), float(_C[3, 1]), float(_C[3, 2]))
+ROS_M1, ROS_M2, ROS_M3, ROS_M4 = (float(v) for v in _M)
+del _G, _A, _C, _M
 
 # linear-part modes: slipping or stuck, voltage free or limited
 MODE_SLIP, MODE_STICK, MODE_SLIP_SAT, MODE_STICK_SAT = range(4)
 N_MODES = 4
 
 
-@njit
+@inline
+def filters_rhs(y, p, s, filters, nf, out):
+    """The plant-form filters' rates. Out of line on purpose: inlined, the filter code
+    slows the filterless (gain 0) right-hand side threefold even when nf == 0."""
+    for k in range(nf):
+        filter_rhs(y, p, s, filters[k], N_BASE + FILTER_STRIDE * k, out)
+
+
+@inline
 def closed_loop_rhs(y, p, s, cfg, fb, filters, nf, out):
     """d/dt y into out; returns the applied voltage V_M."""
     v_cmd = command_voltage(y, p, cfg, fb)
     v = limit_voltage(v_cmd, cfg)
     plant_rhs(y, p, s, v, out)
     out[Z] = integrator_rate(y, p, cfg, v, v_cmd)
-    for k in range(nf):
-        filter_rhs(y, p, s, filters[k], N_BASE + FILTER_STRIDE * k, out)
+    if filters is not None:
+        filters_rhs(y, p, s, filters, nf, out)
     return v
 
 
-@njit
+@inline
 def applied_voltage(y, p, cfg, fb):
     return limit_voltage(command_voltage(y, p, cfg, fb), cfg)
+
+
+@njit
+def extend_parameters(p, cfg):
+    """The parameter row with the derived constants of engine._layout appended."""
+    pe = np.empty(N_EXTENDED)
+    for j in range(N_PARAMS):
+        pe[j] = p[j]
+    pe[INV_L_M] = 1.0 / p[L_M]
+    pe[INV_J_A] = 1.0 / p[J_A]
+    pe[INV_T_DL] = 1.0 / p[T_DL]
+    pe[AW_GAIN] = 1.0 / (p[KI] * cfg[CFG_AW]) if p[KI] > 0.0 else 0.0
+    return pe
 
 
 @njit
@@ -125,7 +163,10 @@ def linear_part(p, cfg, mode, fb, filters, nf, out):
 
 @njit
 def invert_stage_matrix(jac, h, work, out):
-    """out = (I - gamma*h*jac)^-1 by Gauss-Jordan with partial pivoting; work: (n, n)."""
+    """out = ((I/(gamma*h) - jac)^-1)^T by Gauss-Jordan with partial pivoting; work: (n, n).
+
+    Transposed, for the column-by-column product in _stage.
+    """
     n = jac.shape[0]
     gh = ROS_GAMMA * h
     for i in range(n):
@@ -133,7 +174,7 @@ def invert_stage_matrix(jac, h, work, out):
             work[i, j] = -gh * jac[i, j]
             out[i, j] = 0.0
         work[i, i] += 1.0
-        out[i, i] = 1.0
+        out[i, i] = gh
     for col in range(n):
         piv = col
         best = abs(work[col, col])
@@ -156,50 +197,59 @@ def invert_stage_matrix(jac, h, work, out):
                     for j in range(n):
                         work[r, j] -= f * work[col, j]
                         out[r, j] -= f * out[col, j]
-
-
-@njit
-def _solve_stage(minv, jac, h, f, g, rhs, out):
-    """out = minv @ (h*f + h*jac@g), the W-method's stage solve."""
-    n = f.shape[0]
     for i in range(n):
-        acc = f[i]
-        for j in range(n):
-            acc += jac[i, j] * g[j]
-        rhs[i] = h * acc
+        for j in range(i + 1, n):
+            out[i, j], out[j, i] = out[j, i], out[i, j]
+
+
+@inline
+def _stage(minv_t, mi, h, work, k, n, f, c1, c2, c3):
+    """work[k] = minv @ (f + (c1*u1 + c2*u2 + c3*u3)/h), u_i in rows 0-2 of ``work``.
+
+    ``minv_t[mi]`` is the stage matrix transposed, so the product runs column by
+    column: each output row is its own accumulator, and the additions of a row do not
+    wait on one another as in a row-by-row dot product. Arrays are indexed in place,
+    never sliced: a slice is a new array object, and its reference counting (atomic
+    operations) was once half of a step's cost.
+    """
+    inv_h = 1.0 / h
     for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += minv[i, j] * rhs[j]
-        out[i] = acc
+        work[k, i] = 0.0
+    for j in range(n):
+        x = f[j] + (c1 * work[0, j] + c2 * work[1, j] + c3 * work[2, j]) * inv_h
+        for i in range(n):
+            work[k, i] += minv_t[mi, j, i] * x
 
 
-@njit
-def ros_step(u, h, minv, jac, p, s, cfg, fb, filters, nf, work, out):
-    """One ROS34PW2 step of size h from u into out. ``work``: (9, len(u)) scratch, rows 0-7 used."""
+@inline
+def ros_step(u, h, minv_t, mi, p, s, cfg, fb, filters, nf, work, ys, f, out):
+    """One ROS34PW2 step of size h from u into out.
+
+    ``minv_t[mi]``: (I/(gamma h) - A)^-1 transposed (invert_stage_matrix), A the
+    linear part. ``p``: extended parameters. ``work``: (4, n) stage increments
+    u1..u4; ``ys``, ``f``: (n,) stage state and right-hand side.
+    """
     n = u.shape[0]
-    k1, k2, k3, k4, ys, g, f, rhs = work[0], work[1], work[2], work[3], work[4], work[5], work[6], work[7]
     closed_loop_rhs(u, p, s, cfg, fb, filters, nf, f)
     for j in range(n):
-        g[j] = 0.0
-    _solve_stage(minv, jac, h, f, g, rhs, k1)
+        work[0, j] = 0.0
+        work[1, j] = 0.0
+        work[2, j] = 0.0
+    _stage(minv_t, mi, h, work, 0, n, f, 0.0, 0.0, 0.0)
     for j in range(n):
-        ys[j] = u[j] + ROS_A21 * k1[j]
-        g[j] = ROS_G21 * k1[j]
+        ys[j] = u[j] + ROS_A21 * work[0, j]
     closed_loop_rhs(ys, p, s, cfg, fb, filters, nf, f)
-    _solve_stage(minv, jac, h, f, g, rhs, k2)
+    _stage(minv_t, mi, h, work, 1, n, f, ROS_C21, 0.0, 0.0)
     for j in range(n):
-        ys[j] = u[j] + ROS_A31 * k1[j] + ROS_A32 * k2[j]
-        g[j] = ROS_G31 * k1[j] + ROS_G32 * k2[j]
+        ys[j] = u[j] + ROS_A31 * work[0, j] + ROS_A32 * work[1, j]
     closed_loop_rhs(ys, p, s, cfg, fb, filters, nf, f)
-    _solve_stage(minv, jac, h, f, g, rhs, k3)
+    _stage(minv_t, mi, h, work, 2, n, f, ROS_C31, ROS_C32, 0.0)
     for j in range(n):
-        ys[j] = u[j] + k3[j]
-        g[j] = ROS_G41 * k1[j] + ROS_G42 * k2[j] + ROS_G43 * k3[j]
+        ys[j] = u[j] + ROS_A41 * work[0, j] + ROS_A42 * work[1, j] + ROS_A43 * work[2, j]
     closed_loop_rhs(ys, p, s, cfg, fb, filters, nf, f)
-    _solve_stage(minv, jac, h, f, g, rhs, k4)
+    _stage(minv_t, mi, h, work, 3, n, f, ROS_C41, ROS_C42, ROS_C43)
     for j in range(n):
-        out[j] = u[j] + ROS_B1 * k1[j] + ROS_B2 * k2[j] + ROS_B3 * k3[j] + ROS_B4 * k4[j]
+        out[j] = ys[j] + work[3, j]  # stiffly accurate: m = (a_4., 1)
 
 
 #: A partial step next to a switch is taken as this many equal sub-steps: the switch
@@ -209,15 +259,14 @@ SUBSTEPS = 4
 
 
 @njit
-def partial_step(u, h, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, out):
-    """A step of length h (not the grid step) taken as SUBSTEPS sub-steps."""
+def partial_step(u, h, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out):
+    """A step of length h (not the grid step) taken as SUBSTEPS sub-steps; minv: (1, n, n)."""
     hs = h / SUBSTEPS
-    invert_stage_matrix(jac, hs, mwork, minv)
-    buf = work[8]
-    ros_step(u, hs, minv, jac, p, s, cfg, fb, filters, nf, work, out)
+    invert_stage_matrix(jac, hs, mwork, minv[0])
+    ros_step(u, hs, minv, 0, p, s, cfg, fb, filters, nf, work, ys, f, out)
     for _ in range(SUBSTEPS - 1):
         buf[:] = out
-        ros_step(buf, hs, minv, jac, p, s, cfg, fb, filters, nf, work, out)
+        ros_step(buf, hs, minv, 0, p, s, cfg, fb, filters, nf, work, ys, f, out)
 
 
 #: After a switch, the rest of the step and the whole next step are taken in this many
@@ -228,7 +277,7 @@ def partial_step(u, h, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, out):
 GRADED_SUBSTEPS = 8
 
 
-@njit
+@inline
 def graded_size(grade_h, grade_i, h_left):
     """Size of graded sub-step ``grade_i`` of a segment of length grade_h (the last ends it)."""
     if grade_i >= GRADED_SUBSTEPS - 1:
@@ -237,7 +286,7 @@ def graded_size(grade_h, grade_i, h_left):
     return h if h < h_left else h_left
 
 
-@njit
+@inline
 def step_mode(y, p, s, cfg, fb):
     """Which linear part applies from state y: stuck or slipping, voltage limited or not."""
     sat = abs(command_voltage(y, p, cfg, fb)) > cfg[CFG_VLIM]
@@ -246,7 +295,7 @@ def step_mode(y, p, s, cfg, fb):
     return MODE_SLIP_SAT if sat else MODE_SLIP
 
 
-@njit
+@inline
 def switching_margin(y, p, s):
     """>= 0 inside the current mode, < 0 (stuck) or <= 0 (slipping) once it must switch."""
     if s != 0.0:
@@ -254,14 +303,14 @@ def switching_margin(y, p, s):
     return holding_limit(p) - abs(holding_torque(y, p))
 
 
-@njit
+@inline
 def switched(y, p, s):
     g = switching_margin(y, p, s)
     return g <= 0.0 if s != 0.0 else g < 0.0
 
 
 @njit
-def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minv, mwork, work, out):
+def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minv, mwork, work, ys, f, buf, out):
     """Step size in (0, h] at which the step map from u crosses the switching surface.
 
     Illinois regula falsi on g(step(u, t)); leaves the state at the returned step in out,
@@ -279,7 +328,7 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minv, mwork, work
             t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
             if not (lo < t < hi):
                 t = 0.5 * (lo + hi)
-        partial_step(u, t, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, out)
+        partial_step(u, t, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
         g = switching_margin(out, p, s)
         if switched(out, p, s):
             hi = t
@@ -296,11 +345,11 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minv, mwork, work
         if abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300:
             break
     if hi != t:
-        partial_step(u, hi, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, out)
+        partial_step(u, hi, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
     return hi
 
 
-@njit
+@inline
 def sign(x):
     return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
 
@@ -315,15 +364,19 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     """
     fb = N_BASE + fb_rel if (fb_rel >= 0 and p[K_S] != 0.0) else -1
     ny = N_BASE + FILTER_STRIDE * nf
+    p = extend_parameters(p, cfg)
     y = np.zeros(ny)
     y_new = np.zeros(ny)
-    work = np.zeros((9, ny))
+    work = np.zeros((4, ny))
+    ys = np.zeros(ny)
+    f = np.zeros(ny)
+    buf = np.zeros(ny)
     acc = np.zeros(ACC_SIZE)
     n_modes = N_MODES if math.isfinite(cfg[CFG_VLIM]) else 2
     jacs = np.zeros((N_MODES, ny, ny))
     minvs = np.zeros((N_MODES, ny, ny))
     mwork = np.zeros((ny, ny))
-    minv_part = np.zeros((ny, ny))
+    minv_part = np.zeros((1, ny, ny))
     for mode in range(n_modes):
         linear_part(p, cfg, mode, fb, filters, nf, jacs[mode])
         invert_stage_matrix(jacs[mode], dt, mwork, minvs[mode])
@@ -354,16 +407,17 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             grade_next = False
         while h_left > 0.0:
             mode = step_mode(y, p, s, cfg, fb)
-            if grade_h > 0.0:
-                h_try = graded_size(grade_h, grade_i, h_left)
-                invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
-                ros_step(y, h_try, minv_part, jacs[mode], p, s, cfg, fb, filters, nf, work, y_new)
-            elif h_left == dt:
-                h_try = dt
-                ros_step(y, dt, minvs[mode], jacs[mode], p, s, cfg, fb, filters, nf, work, y_new)
+            if grade_h > 0.0 or h_left != dt:
+                # a graded sub-step after a switch, or the horizon's last, shorter step
+                h_try = graded_size(grade_h, grade_i, h_left) if grade_h > 0.0 else h_left
+                invert_stage_matrix(jacs[mode], h_try, mwork, minv_part[0])
+                stage_matrices = minv_part
+                mi = 0
             else:
-                h_try = h_left
-                partial_step(y, h_left, jacs[mode], minv_part, mwork, p, s, cfg, fb, filters, nf, work, y_new)
+                h_try = dt
+                stage_matrices = minvs
+                mi = mode
+            ros_step(y, h_try, stage_matrices, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
             if not switched(y_new, p, s):
                 h = h_try
                 h_left = h_left - h if h < h_left else 0.0
@@ -374,7 +428,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                         grade_h = 0.0
             else:
                 h = locate_switch(y, h_try, switching_margin(y_new, p, s), p, s, cfg, fb, filters, nf,
-                                  jacs[mode], minv_part, mwork, work, y_new)
+                                  jacs[mode], minv_part, mwork, work, ys, f, buf, y_new)
                 h_left = h_left - h if h < h_left else 0.0
                 event = True
                 grade_h = h_left

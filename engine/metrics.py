@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from engine._jit import njit
+from engine._jit import inline, njit
 from engine._layout import (M_COST, M_ENERGY, M_IAE, M_ISE, M_OVERSHOOT, M_PEAK_I, M_PEAK_TIME, M_PEAK_V,
                             M_RISE, M_SSE, M_STICKS, M_STUCK_TIME, M_TS2, M_TS5, ST_OK, ST_UNSETTLED,
                             ST_UNSETTLED_2PCT)
@@ -62,7 +62,7 @@ def hermite_crossing(t0, h, b0, b1, w0, w1, level):
     return t0 + 0.5 * (lo + hi) * h
 
 
-@njit
+@inline
 def _abs_integral(e0, e1, h):
     """Exact integral of |e| for e linear between e0 and e1 over h."""
     if e0 * e1 >= 0.0:
@@ -70,7 +70,7 @@ def _abs_integral(e0, e1, h):
     return 0.5 * (e0 * e0 + e1 * e1) / abs(e0 - e1) * h
 
 
-@njit
+@inline
 def metrics_update(acc, t0, h, b0, b1, w0, w1, v0, v1, i1, r, q, rw, stuck):
     """Fold the step [t0, t0+h] (beta, beta_dot, V_M at both ends; I_M at the end) in."""
     t1 = t0 + h
@@ -114,7 +114,7 @@ def metrics_update(acc, t0, h, b0, b1, w0, w1, v0, v1, i1, r, q, rw, stuck):
             acc[slot] = hermite_crossing(t0, h, b0, b1, w0, w1, level)
 
 
-@njit
+@inline
 def metrics_stick(acc):
     acc[A_STICK] += 1.0
 

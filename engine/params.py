@@ -184,7 +184,7 @@ class SimOptions:
     """
 
     t_end_s: float = 150.0
-    dt_s: float = 0.01
+    dt_s: float = 0.05
     step_rad: float = 1.0
     derivative: str = "rate"  # "rate": -Kd*beta_dot; "error": Kd*de/dt (ideal: an impulse at t=0)
     v_limit_V: float = math.inf  # voltage limit; inf = none (the paper states none)

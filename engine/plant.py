@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import math
 
-from engine._jit import njit
-from engine._layout import BETA, BETA_DOT, I_M, J_A, K_BEMF, K_T, K_V, L_M, N_D, R_M, SIGMA, T_C, T_D, T_DL, T_S
+from engine._jit import inline, njit
+from engine._layout import (BETA, BETA_DOT, I_M, INV_J_A, INV_L_M, INV_T_DL, K_BEMF, K_T, K_V, N_D, R_M, SIGMA, T_C,
+                            T_D, T_S)
 
 
-@njit
+@inline
 def dahl_shape(a, n):
     """D(a) = |a|^n sgn(a), the Dahl law's shape (n = 2 as printed)."""
     if n == 2.0:
@@ -22,7 +23,7 @@ def dahl_shape(a, n):
     return math.copysign(abs(a) ** n, a)
 
 
-@njit
+@inline
 def dahl_shape_slope(a, n):
     """D'(a) = n |a|^(n-1)."""
     if n == 2.0:
@@ -30,29 +31,32 @@ def dahl_shape_slope(a, n):
     return n * abs(a) ** (n - 1.0)
 
 
-@njit
+@inline
 def holding_torque(y, p):
     """Net torque static friction must hold at rest: K_T*I_M - T_D, in-lbf."""
     return p[K_T] * y[I_M] - y[T_D]
 
 
-@njit
+@inline
 def holding_limit(p):
     """T_S_eff = max(T_S, T_C), in-lbf (Coulomb friction holds |N| <= T_C at rest)."""
     return max(p[T_S], p[T_C])
 
 
-@njit
+@inline
 def plant_rhs(y, p, s, v, out):
-    """Write d/dt of [I_M, beta, beta_dot, T_D] into out[0:4] (applied voltage v)."""
+    """Write d/dt of [I_M, beta, beta_dot, T_D] into out[0:4] (applied voltage v).
+
+    ``p``: extended parameters (integrate.extend_parameters).
+    """
     w = y[BETA_DOT]
-    out[I_M] = (v - p[K_BEMF] * w - p[R_M] * y[I_M]) / p[L_M]
+    out[I_M] = (v - p[K_BEMF] * w - p[R_M] * y[I_M]) * p[INV_L_M]
     if s == 0.0:
         out[BETA] = 0.0
         out[BETA_DOT] = 0.0
         out[T_D] = 0.0
         return
     out[BETA] = w
-    out[BETA_DOT] = (p[K_T] * y[I_M] - p[K_V] * w - p[T_C] * s - y[T_D]) / p[J_A]
-    a = 1.0 - y[T_D] * s / p[T_DL]
+    out[BETA_DOT] = (p[K_T] * y[I_M] - p[K_V] * w - p[T_C] * s - y[T_D]) * p[INV_J_A]
+    a = 1.0 - y[T_D] * s * p[INV_T_DL]
     out[T_D] = p[SIGMA] * dahl_shape(a, p[N_D]) * w

@@ -10,36 +10,37 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine._jit import njit
-from engine._layout import (ALPHA_K_V, ALPHA_T_C, BETA_DOT, J_A, K_BEMF, K_T, K_V, L_M, N_D, R_M, SIGMA,
-                            T_D, T_DL)
+from engine._jit import inline, njit
+from engine._layout import (ALPHA_K_V, ALPHA_T_C, BETA_DOT, INV_J_A, INV_L_M, INV_T_DL, K_BEMF, K_T, K_V, N_D,
+                            R_M, SIGMA, T_D)
+from engine._layout import N_CFG
 from engine.plant import dahl_shape, dahl_shape_slope
 
 
-@njit
+@inline
 def dahl_taus(y, p, s):
     """(tau1, tau2) of eq. 3 at state y with sgn(x3) = s."""
-    a = 1.0 - y[T_D] * s / p[T_DL]
+    a = 1.0 - y[T_D] * s * p[INV_T_DL]
     tau1 = p[SIGMA] * dahl_shape(a, p[N_D])
-    tau2 = -p[SIGMA] * dahl_shape_slope(a, p[N_D]) * s * y[BETA_DOT] / p[T_DL]
+    tau2 = -p[SIGMA] * dahl_shape_slope(a, p[N_D]) * s * y[BETA_DOT] * p[INV_T_DL]
     return tau1, tau2
 
 
-@njit
+@inline
 def filter_rhs(y, p, s, alpha, k, out):
     """d/dt of the filter at y[k:k+4] for parameter code ``alpha`` into out[k:k+4]."""
     tau1, tau2 = dahl_taus(y, p, s)
     pi, pw, pt = y[k], y[k + 2], y[k + 3]
-    out[k] = -(p[K_BEMF] * pw + p[R_M] * pi) / p[L_M]
+    out[k] = -(p[K_BEMF] * pw + p[R_M] * pi) * p[INV_L_M]
     out[k + 1] = pw
-    dw = (p[K_T] * pi - p[K_V] * pw - pt) / p[J_A]
+    dw = (p[K_T] * pi - p[K_V] * pw - pt) * p[INV_J_A]
     dt = tau1 * pw + tau2 * pt
     if alpha == ALPHA_K_V:
-        dw -= y[BETA_DOT] / p[J_A]
+        dw -= y[BETA_DOT] * p[INV_J_A]
     elif alpha == ALPHA_T_C:
-        dw -= s / p[J_A]
+        dw -= s * p[INV_J_A]
     else:
-        dt -= tau2 * y[T_D] / p[T_DL]
+        dt -= tau2 * y[T_D] * p[INV_T_DL]
     out[k + 2] = dw
     out[k + 3] = dt
 
@@ -49,7 +50,11 @@ def plant_jacobian(x: np.ndarray, p: np.ndarray, s: float) -> tuple[np.ndarray, 
 
     Reads the filter's own equations back by probing ``filter_rhs`` with unit vectors,
     so it tests what the kernel integrates, not a second transcription of eq. 3.
+    ``p``: the N_PARAMS parameter row.
     """
+    from engine.integrate import extend_parameters
+
+    p = extend_parameters(np.asarray(p, dtype=np.float64), np.ones(N_CFG))
     y = np.zeros(4 + 4)
     y[:4] = x
     out = np.zeros(8)

@@ -96,8 +96,9 @@ def _check_friction_logic(res, p):
 @pytest.mark.parametrize("k_s", [0.0, 50.0])
 def test_nominal_paper_runs(k_s):
     p = load_preset("paper").replace(K_s=k_s)
-    res = reference_run(p, make_options(t_end_s=150.0))
-    assert res.t_s.shape == (15001,)
+    opts = make_options(t_end_s=150.0)
+    res = reference_run(p, opts)
+    assert res.t_s.shape == (opts.n_steps + 1,)
     for col in ("I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"):
         assert res.states[col].shape == res.t_s.shape
         assert np.all(np.isfinite(res.states[col])), col

@@ -4,7 +4,8 @@ Jacobian of eq. 1's moving-case right-hand side."""
 import numpy as np
 import pytest
 
-from engine._layout import N_PARAMS
+from engine._layout import N_CFG, N_PARAMS
+from engine.integrate import extend_parameters
 from engine.params import PARAMETER_NAMES, load_preset
 from engine.plant import plant_rhs
 from engine.sensitivity import plant_jacobian
@@ -53,7 +54,7 @@ def test_eq3_is_the_jacobian_of_eq1(direction):
 
     def f(x, pv):
         out = np.zeros(4)
-        plant_rhs(x, pv, direction, 0.0, out)
+        plant_rhs(x, extend_parameters(pv, np.ones(N_CFG)), direction, 0.0, out)
         return out
 
     for x in random_states(rng, prm, 10):
