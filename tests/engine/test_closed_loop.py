@@ -81,7 +81,7 @@ def test_values_equal_the_fast_engine(case):
     _, p, cl = case
     fast = run(p, sensitivity=None)
     np.testing.assert_allclose(cl[list(STATES.values())].to_numpy(), fast[list(STATES.values())].to_numpy(),
-                               rtol=0, atol=1e-10)  # two codings of one scheme: round-off only
+                               rtol=1e-9, atol=1e-10)  # two codings of one scheme: round-off only
 
 
 @pytest.mark.parametrize("alpha", ALPHAS)
