@@ -437,7 +437,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     t = 0.0
     grade_h = 0.0  # engine.integrate.simulate_sample's graded sub-steps after a switch
     grade_i = 0
-    grade_next = False
+    grade_next = True  # the start is a switch too: the current rises with L_M/R_M
     for k in range(n_steps):
         h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
         if grade_next:

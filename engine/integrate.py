@@ -398,7 +398,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     t = 0.0
     grade_h = 0.0  # > 0: the segment being taken in graded sub-steps after a switch
     grade_i = 0
-    grade_next = False
+    grade_next = True  # the start is a switch too: the current rises with L_M/R_M
     for k in range(n_steps):
         h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
         if grade_next:

@@ -1,0 +1,90 @@
+"""Batch integrator: determinism, failure as data, options that change the control law."""
+
+import numba
+import numpy as np
+import pandas as pd
+import pytest
+
+import engine
+from engine.params import FRICTION_NAMES, load_preset, make_options
+from engine.reference import reference_run
+
+
+def samples(n, seed=3, level=0.5):
+    base = load_preset()
+    rng = np.random.default_rng(seed)
+    return pd.DataFrame({k: getattr(base, k) * rng.uniform(1 - level, 1 + level, n) for k in FRICTION_NAMES})
+
+
+def as_array(df):
+    return df.drop(columns=["status"]).to_numpy(dtype=float), df.status.to_numpy()
+
+
+def test_bitwise_identical_whatever_batch_size_chunking_and_threads():
+    s = samples(48)
+    full, st = as_array(engine.simulate(s, gain=50.0, t_end_s=60.0))
+    chunks = [engine.simulate(s.iloc[a:b], gain=50.0, t_end_s=60.0) for a, b in ((0, 5), (5, 6), (6, 48))]
+    chunked, st2 = as_array(pd.concat(chunks))
+    previous = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        single, st3 = as_array(engine.simulate(s, gain=50.0, t_end_s=60.0))
+    finally:
+        numba.set_num_threads(previous)
+    reordered, st4 = as_array(engine.simulate(s.iloc[::-1], gain=50.0, t_end_s=60.0).iloc[::-1])
+    for other in (chunked, single, reordered):
+        assert np.array_equal(full, other, equal_nan=True)
+    assert (st == st2).all() and (st == st3).all() and (st == st4).all()
+
+
+def test_a_failing_sample_is_a_status_and_the_batch_goes_on():
+    s = pd.DataFrame({"Kd": [17530.0, 0.0, 17530.0], "Kp": [7430.0, 7430.0, 7430.0], "Ki": [250.0, 2.5e6, 250.0]})
+    out = engine.simulate(s, gain=0.0, t_end_s=150.0)
+    assert list(out.status[[0, 2]]) == ["ok", "ok"]
+    assert out.status[1] in ("diverged", "nonfinite")
+    assert out.iloc[1][list(engine.METRIC_NAMES)].isna().all()
+    limited = engine.simulate(s.iloc[:1], gain=0.0, max_events=1)
+    assert limited.status[0] == "event_limit"
+
+
+def test_unsettled_is_reported_not_invented():
+    short = engine.simulate(None, gain=0.0, t_end_s=10.0).iloc[0]
+    assert short.status == "unsettled" and np.isnan(short.settling_time_5pct_s)
+    mid = engine.simulate(None, gain=0.0, t_end_s=50.0).iloc[0]
+    assert mid.status == "unsettled_2pct"
+    assert np.isnan(mid.settling_time_2pct_s) and mid.settling_time_5pct_s < 50.0
+
+
+@pytest.mark.parametrize("options", [
+    {"v_limit_V": 2000.0},
+    {"v_limit_V": 2000.0, "anti_windup_time_s": 5.0},
+    {"derivative": "error"},
+    {"step_rad": -0.5},
+    {"feedback_param": "T_C", "feedback_state": "beta"},
+])
+def test_control_options_agree_with_the_reference(options):
+    p = load_preset()
+    fast = engine.simulate(None, gain=50.0, t_end_s=80.0, **options).iloc[0]
+    ref = reference_run(p.replace(K_s=50.0), make_options(t_end_s=80.0, **options))
+    assert abs(fast.overshoot_pct - ref.metrics["overshoot_pct"]) < 0.1
+    assert fast.stick_count == ref.metrics["stick_count"]
+    assert abs(fast.peak_voltage_V - ref.metrics["peak_voltage_V"]) <= 1e-3 * ref.metrics["peak_voltage_V"] + 1.0
+
+
+def test_voltage_limit_is_respected_and_changes_the_response():
+    free = engine.simulate(None, gain=0.0).iloc[0]
+    limited = engine.simulate(None, gain=0.0, v_limit_V=1000.0).iloc[0]
+    assert limited.peak_voltage_V <= 1000.0 + 1e-9 < free.peak_voltage_V
+    assert limited.rise_time_s > free.rise_time_s
+
+
+def test_trajectory_columns_and_grid():
+    traj = engine.trajectory(gain=50.0, t_end_s=10.0, dt_out_s=0.5, sensitivity="plant", sensitivity_params=("K_V",))
+    assert list(traj.columns) == ["t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V",
+                                  "dI_M_dK_V", "dbeta_dK_V", "dbeta_dot_dK_V", "dT_D_dK_V"]
+    np.testing.assert_allclose(traj.t_s, np.arange(21) * 0.5, atol=1e-9)
+    # while the gimbal moves forward, more viscous friction slows it: d(beta_dot)/dK_V < 0
+    moving = traj.beta_dot_rad_s > 1e-3
+    assert moving.any() and (traj.dbeta_dot_dK_V[moving & (traj.t_s < 5.0)] < 0).all()
+    with pytest.raises(engine.ParameterError, match="dt_out_s"):
+        engine.trajectory(dt_out_s=0.07)

@@ -1,0 +1,82 @@
+"""The fast engine against the independent reference model (scipy Radau, rtol 1e-10).
+
+20 random samples within +-25% of all five friction parameters, gain 0 (W/O) and 50 (W).
+"""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import engine
+from engine.params import FRICTION_NAMES, load_preset, make_options
+from engine.reference import reference_run
+
+T_END = 100.0
+N = 20
+
+
+def friction_samples(seed=2026, n=N, level=0.25):
+    base = load_preset()
+    rng = np.random.default_rng(seed)
+    return pd.DataFrame({k: getattr(base, k) * rng.uniform(1 - level, 1 + level, n) for k in FRICTION_NAMES})
+
+
+@pytest.fixture(scope="module", params=[0.0, 50.0], ids=["W/O", "W"])
+def paired(request):
+    gain = request.param
+    samples = friction_samples()
+    fast = engine.simulate(samples, gain=gain, t_end_s=T_END)
+    opts = make_options(t_end_s=T_END)
+    base = load_preset().replace(K_s=gain)
+    refs = [reference_run(base.replace(**{k: float(v) for k, v in row.items()}), opts)
+            for _, row in samples.iterrows()]
+    return gain, samples, fast, refs
+
+
+def test_overshoot_and_stick_count_agree_on_every_sample(paired):
+    _, _, fast, refs = paired
+    ref = pd.DataFrame([r.metrics for r in refs])
+    assert (fast.status == "ok").all()
+    np.testing.assert_allclose(fast.overshoot_pct, ref.overshoot_pct, rtol=0, atol=0.1)
+    np.testing.assert_array_equal(fast.stick_count.to_numpy(), ref.stick_count.to_numpy())
+
+
+def band_edge_touch(ref, band, t_fast, t_ref):
+    """True when, between the two settling estimates, the reference error only grazes the
+    band edge (within 1e-4 rad of it) instead of leaving it: a band-edge crossing."""
+    lo, hi = sorted((t_fast, t_ref))
+    t = np.linspace(lo - 1.0, hi + 1.0, 2001)
+    e = np.abs(ref.state_at(t)["beta_rad"] - 1.0)
+    return abs(e.max() - band) < 1e-4 if np.any(e > band) else True
+
+
+@pytest.mark.parametrize("col, band", [("settling_time_2pct_s", 0.02), ("settling_time_5pct_s", 0.05)])
+def test_settling_times_agree(paired, col, band):
+    _, _, fast, refs = paired
+    ref = np.array([r.metrics[col] for r in refs])
+    diff = np.abs(fast[col].to_numpy() - ref)
+    bad = np.flatnonzero(~(diff <= 0.2))
+    assert len(bad) <= 1, f"{col}: {len(bad)} samples off by more than 0.2 s: {diff[bad]}"
+    for i in bad:
+        assert band_edge_touch(refs[i], band, fast[col].iloc[i], ref[i]), f"sample {i} is a model difference"
+
+
+def test_other_metrics_agree(paired):
+    _, _, fast, refs = paired
+    ref = pd.DataFrame([r.metrics for r in refs])
+    np.testing.assert_allclose(fast.rise_time_s, ref.rise_time_s, atol=1e-3)
+    np.testing.assert_allclose(fast.peak_time_s, ref.peak_time_s, atol=1e-3)
+    np.testing.assert_allclose(fast.steady_state_error_rad, ref.steady_state_error_rad, atol=1e-6)
+    np.testing.assert_allclose(fast.iae, ref.iae, rtol=1e-3)
+    np.testing.assert_allclose(fast.ise, ref.ise, rtol=1e-3)
+    np.testing.assert_allclose(fast.time_stuck_s, ref.time_stuck_s, atol=0.05)
+
+
+def test_step_is_not_limited_by_the_electrical_time_constant():
+    """L_M/R_M = 1 us against a 0.05 s step: still stable and accurate (stiff part implicit)."""
+    p = load_preset().replace(L_M=1e-4)
+    fast = engine.simulate({"L_M": [1e-4]}, gain=50.0, t_end_s=40.0)
+    ref = reference_run(p.replace(K_s=50.0), make_options(t_end_s=40.0))
+    assert fast.status.iloc[0] in ("ok", "unsettled_2pct")
+    assert abs(fast.overshoot_pct.iloc[0] - ref.metrics["overshoot_pct"]) < 0.1
+    assert fast.stick_count.iloc[0] == ref.metrics["stick_count"]
