@@ -8,10 +8,10 @@ Public API: :func:`simulate`, :func:`trajectory`, :class:`Parameters`,
 from engine.metrics import METRIC_NAMES, STATUS_NAMES
 from engine.params import (FRICTION_NAMES, PARAMETER_NAMES, PRESETS, SENSITIVITY_PARAMS, ParameterError,
                            Parameters, SimOptions, load_preset, make_options, preset_document)
-from engine.simulate import simulate, trajectory
+from engine.simulate import simulate, simulate_with_trajectories, trajectory, warmup
 
 __all__ = [
-    "simulate", "trajectory", "Parameters", "SimOptions", "ParameterError", "load_preset", "make_options",
+    "simulate", "simulate_with_trajectories", "trajectory", "warmup", "Parameters", "SimOptions", "ParameterError", "load_preset", "make_options",
     "preset_document", "PRESETS", "PARAMETER_NAMES", "FRICTION_NAMES", "SENSITIVITY_PARAMS", "METRIC_NAMES",
     "STATUS_NAMES",
 ]

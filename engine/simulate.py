@@ -78,7 +78,36 @@ def simulate(samples: Any = None, *, preset: str | Parameters = "paper", gain: f
     table = parameter_table({} if samples is None else samples, base)
     if gain is not None:
         table[:, PARAMETER_NAMES.index("K_s")] = _gain(gain)
-    res = run_table(table, opts)
+    return _metrics_frame(run_table(table, opts), samples)
+
+
+def simulate_with_trajectories(samples: Any = None, *, record: Sequence[int], dt_out_s: float = 1.0,
+                               preset: str | Parameters = "paper", gain: float | None = None, t_end_s: float = 150.0,
+                               **options: Any) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """:func:`simulate` plus decimated trajectories of the samples at positions ``record``.
+
+    Returns (metrics, trajectories); trajectories is long format: ``sample`` (position
+    in ``samples``) then the trajectory columns of :func:`trajectory` (states only), on a
+    grid of ``dt_out_s`` (a multiple of dt_s). Memory is O(len(record) x steps/decimation).
+    """
+    base = _base_parameters(preset)
+    opts = make_options(t_end_s=t_end_s, **options)
+    table = parameter_table({} if samples is None else samples, base)
+    if gain is not None:
+        table[:, PARAMETER_NAMES.index("K_s")] = _gain(gain)
+    record = [int(i) for i in record]
+    res = run_table(table, opts, record=record, dt_out_s=dt_out_s)
+    metrics = _metrics_frame(res, samples)
+    frames = []
+    for slot, i in enumerate(record):
+        part = pd.DataFrame(res["records"][slot][:, :len(REC_BASE)], columns=list(REC_BASE))
+        part.insert(0, "sample", i)
+        frames.append(part)
+    traj = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=["sample", *REC_BASE])
+    return metrics, traj
+
+
+def _metrics_frame(res: dict[str, np.ndarray], samples: Any) -> pd.DataFrame:
     df = pd.DataFrame(res["metrics"], columns=list(METRIC_NAMES))
     df["stick_count"] = df["stick_count"].astype("Int64")
     df["status"] = pd.Categorical.from_codes(res["status"].astype(np.int64), categories=list(STATUS_NAMES))
@@ -86,6 +115,14 @@ def simulate(samples: Any = None, *, preset: str | Parameters = "paper", gain: f
     if hasattr(samples, "index"):
         df.index = samples.index
     return df
+
+
+def warmup() -> None:
+    """Compile (or load from the cache) every kernel a batch can need, so that worker
+    processes forked or spawned afterwards do not each pay for compilation."""
+    simulate({"K_s": [0.0, 50.0]}, t_end_s=0.2)
+    simulate({"K_s": [50.0]}, t_end_s=0.2, v_limit_V=100.0)
+    trajectory(t_end_s=0.2, sensitivity="plant")
 
 
 def _gain(gain: Any) -> float:

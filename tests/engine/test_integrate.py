@@ -88,3 +88,13 @@ def test_trajectory_columns_and_grid():
     assert moving.any() and (traj.dbeta_dot_dK_V[moving & (traj.t_s < 5.0)] < 0).all()
     with pytest.raises(engine.ParameterError, match="dt_out_s"):
         engine.trajectory(dt_out_s=0.07)
+
+
+def test_decimated_trajectories_of_chosen_samples_match_single_runs():
+    s = samples(6)
+    metrics, traj = engine.simulate_with_trajectories(s, record=[1, 4], dt_out_s=1.0, gain=50.0, t_end_s=30.0)
+    assert list(traj["sample"].unique()) == [1, 4] and len(traj) == 2 * 31
+    pd.testing.assert_frame_equal(metrics, engine.simulate(s, gain=50.0, t_end_s=30.0))
+    one = engine.trajectory({k: s.iloc[4][k] for k in s.columns}, gain=50.0, t_end_s=30.0, dt_out_s=1.0,
+                            sensitivity=None)
+    np.testing.assert_array_equal(traj[traj["sample"] == 4].drop(columns="sample").to_numpy(), one.to_numpy())
