@@ -80,3 +80,17 @@ def test_step_is_not_limited_by_the_electrical_time_constant():
     assert fast.status.iloc[0] in ("ok", "unsettled_2pct")
     assert abs(fast.overshoot_pct.iloc[0] - ref.metrics["overshoot_pct"]) < 0.1
     assert fast.stick_count.iloc[0] == ref.metrics["stick_count"]
+
+
+def test_stick_slip_hunting_without_chatter():
+    """Static friction far above Coulomb with a strong integrator: the gimbal sticks and
+    slips around the target. Each stick and breakaway is one located event, exactly as
+    in the reference; nothing chatters at the boundary."""
+    changes = {"T_S": 40.0, "T_C": 2.0, "Ki": 2500.0}
+    fast = engine.simulate({k: [v] for k, v in changes.items()}, gain=0.0, t_end_s=150.0).iloc[0]
+    ref = reference_run(load_preset().replace(K_s=0.0, **changes), make_options(t_end_s=150.0))
+    assert ref.metrics["stick_count"] >= 5
+    assert fast.stick_count == ref.metrics["stick_count"]
+    assert fast.event_count == len(ref.events)
+    assert abs(fast.time_stuck_s - ref.metrics["time_stuck_s"]) < 0.05
+    assert abs(fast.overshoot_pct - ref.metrics["overshoot_pct"]) < 0.1
