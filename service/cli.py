@@ -391,7 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "(e.g. v_limit_V=100, derivative=error); repeatable")
     sim.add_argument("--gain", type=float, default=None, metavar="K", help="sensitivity-feedback gain K_s")
     sim.add_argument("--t-end", type=float, default=150.0, metavar="S", help="horizon in s (default 150)")
-    sim.add_argument("--dt", type=float, default=None, metavar="S", help="integration step dt_s (default 0.01)")
+    sim.add_argument("--dt", type=float, default=None, metavar="S", help="integration step dt_s (default: SimOptions.dt_s, 0.05)")
     sim.add_argument("--dt-out", type=float, default=None, metavar="S",
                      help="trajectory output grid (default: the multiple of --dt nearest 0.1 s)")
     sim.add_argument("--sensitivity", choices=("plant", "closed_loop", "none"), default="plant",
