@@ -1,4 +1,4 @@
-"""Command-line interface: ``gimbal-mc simulate`` and ``gimbal-mc bench``.
+"""Command-line interface: ``gimbal-mc simulate``, ``bench``, ``run`` and ``summarize``.
 
 Bad input (unknown name, bad value, out of range) prints one line naming the field and
 its allowed range to stderr and returns exit code 2; it never prints a traceback.
@@ -7,6 +7,7 @@ its allowed range to stderr and returns exit code 2; it never prints a traceback
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import dataclasses
 import json
 import math
@@ -377,6 +378,80 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- campaigns
+
+def _load_spec(path: str):
+    from pydantic import ValidationError
+
+    from jobs.spec import SpecFileError, load_spec
+
+    try:
+        return load_spec(path)
+    except ValidationError as exc:
+        lines = [f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in exc.errors()]
+        raise InputError("spec", f"{path}: " + "; ".join(lines)) from None
+    except (SpecFileError, OSError) as exc:
+        raise InputError("spec", str(exc)) from None
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from jobs.run import CampaignError, run_campaign
+
+    spec = _load_spec(args.spec)
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[rate]:.0f} samples/s"), TimeRemainingColumn())
+    with Progress(*columns, disable=args.quiet, transient=False) as bar:
+        task = bar.add_task(spec.name, total=spec.design_size(), rate=0.0)
+
+        def progress(done: int, total: int, seconds: float) -> None:
+            bar.update(task, completed=done, rate=done / seconds if seconds > 0 else 0.0)
+
+        try:
+            result = run_campaign(spec, Path(args.out), chunk=args.chunk, resume=args.resume, progress=progress)
+        except CampaignError as exc:
+            raise InputError(exc.field, str(exc).split(": ", 1)[1]) from None
+    if args.quiet:
+        return 0
+    print(f"{result.n_samples} samples x {len(spec.gains)} gains -> {result.out / 'runs.parquet'} "
+          f"({result.chunks_run} chunks run in {result.seconds:.1f} s)")
+    return cmd_summarize(argparse.Namespace(dir=args.out, json=False))
+
+
+def cmd_summarize(args: argparse.Namespace) -> int:
+    import pandas as pd
+    from rich.console import Console
+    from rich.table import Table
+
+    path = Path(args.dir) / "summary.parquet"
+    if not path.exists():
+        raise InputError("dir", f"{path} not found (is the campaign complete?)")
+    summary = pd.read_parquet(path)
+    headline = ["settling_time_2pct_s", "settling_time_5pct_s", "overshoot_pct", "quadratic_cost"]
+    marginal = summary[(summary["table"] == "marginal") & summary["metric"].isin(headline)]
+    paired = summary[(summary["table"] == "paired") & summary["metric"].isin(headline)]
+    if args.json:
+        print(json.dumps({"marginal": _jsonable(marginal.to_dict("records")),
+                          "paired": _jsonable(paired.to_dict("records"))}, indent=2))
+        return 0
+    table = Table(title=f"campaign {Path(args.dir).name}: per gain")
+    for col in ("gain", "metric", "n", "mean", "p50", "p95", "max", "tolerance_upper"):
+        table.add_column(col, justify="right")
+    for _, row in marginal.iterrows():
+        table.add_row(*(_fmt(row[c]) for c in ("gain", "metric", "n", "mean", "p50", "p95", "max", "tolerance_upper")))
+    benefit = Table(title="paired against gain 0 (negative = better)")
+    for col in ("gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high", "win_rate"):
+        benefit.add_column(col, justify="right")
+    for _, row in paired.iterrows():
+        benefit.add_row(*(_fmt(row[c]) for c in ("gain", "metric", "n_pairs", "mean_difference", "mean_ci_low",
+                                                 "mean_ci_high", "win_rate")))
+    console = Console()
+    console.print(table)
+    console.print(benefit)
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
@@ -410,6 +485,19 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seed", type=int, default=0, help="numpy Generator seed (default 0)")
     bench.add_argument("--json", action="store_true", help="print JSON")
     bench.set_defaults(func=cmd_bench)
+
+    run = sub.add_parser("run", help="run a campaign spec (TOML, YAML or JSON) into a results directory")
+    run.add_argument("spec", help="campaign spec file")
+    run.add_argument("--out", required=True, metavar="DIR", help="results directory")
+    run.add_argument("--chunk", type=int, default=2000, metavar="N", help="samples per chunk (default 2000)")
+    run.add_argument("--resume", action="store_true", help="finish an interrupted run of the same spec")
+    run.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    run.set_defaults(func=cmd_run)
+
+    summ = sub.add_parser("summarize", help="print a completed campaign's headline table")
+    summ.add_argument("dir", help="results directory")
+    summ.add_argument("--json", action="store_true", help="print JSON")
+    summ.set_defaults(func=cmd_summarize)
     return parser
 
 

@@ -1,0 +1,650 @@
+"""The campaign specification: one pydantic model, read from TOML, YAML or JSON files,
+and the same schema as the REST body.
+
+A campaign is a set of parameter samples (drawn from per-parameter dispersions, or a
+one-at-a-time / grid design), each simulated at every gain in ``gains`` (common random
+numbers: every gain sees the same samples), then judged against ``requirements``.
+
+Choices this module fixes (see also :mod:`jobs.sampling`):
+
+- Percent dispersions are relative to the preset's nominal value of the parameter.
+- ``uniform{pct}``: uniform on ``nominal * (1 - pct/100) .. nominal * (1 + pct/100)``.
+- ``normal{sigma_pct}``: normal, mean ``nominal``, standard deviation ``sigma_pct`` % of
+  nominal.
+- ``truncnormal{sigma_pct, low_pct, high_pct}``: that normal truncated to
+  ``nominal * (1 - low_pct/100) .. nominal * (1 + high_pct/100)`` (both given as
+  distances from nominal, >= 0).
+- ``lognormal{sigma_pct}``: median ``nominal``, log-standard-deviation
+  ``sigma_pct / 100``: ``ln X ~ N(ln nominal, sigma_pct/100)`` (``scipy.stats.lognorm(s=
+  sigma_pct/100, scale=nominal)``). For small ``sigma_pct`` this is close to a
+  coefficient of variation of ``sigma_pct`` %.
+- A dispersion whose support reaches outside the parameter's physical range (the
+  bounds in ``engine.params.PARAMETER_SPECS``) is refused unless ``truncate = true``;
+  with ``truncate`` the distribution is truncated to the physical range (conditioned
+  on it, not clipped: no probability mass piles up at the bound). ``normal`` always
+  needs ``truncate`` (every parameter but ``K_s`` has a lower bound); ``lognormal`` is
+  positive, so it needs it only for ``n_D`` (>= 1).
+- ``one_at_a_time{pct=20, levels?}``: the nominal case plus, for each such parameter,
+  one case per level (default ``[+pct, -pct]``), the other parameters at nominal:
+  ``1 + sum(len(levels))`` cases, labelled ``"nominal"``, ``"K_V+20%"``, ``"K_V-20%"``...
+  On ``K_V, T_C, T_DL, T_S`` at 20 % this is the paper's 9 cases.
+- ``grid{pct_values}``: the Cartesian product of the listed levels over the grid
+  parameters (PARAMETER_NAMES order, the last one varying fastest).
+- Designs (``one_at_a_time``, ``grid``) are not mixed with random dispersions, and not
+  with each other; ``fixed`` combines with anything. ``n_samples`` may be left out for
+  a design (its size is the design's).
+- ``correlation.matrix`` is a **Spearman rank** correlation matrix between the listed
+  (continuously dispersed) parameters, imposed with a Gaussian copula; it is converted
+  to the copula's Pearson correlation by ``2 sin(pi rho_s / 6)``.
+- ``saltelli``: ``n_samples`` is SALib's base sample count ``N``; the design has
+  ``N * (D + 2)`` rows (``calc_second_order = False``: first-order and total indices),
+  ``D`` the number of dispersed parameters, all of which must be ``uniform``.
+- ``K_s`` cannot be dispersed or fixed: the gains set it per run.
+- ``requirements``: ``"<metric> <op> <limit>"`` with op one of ``<=, <, >=, >``; a NaN
+  metric (e.g. an unsettled response's settling time) fails every requirement.
+- ``adaptive``: sampling continues past ``n_samples`` (up to ``max_samples``) until the
+  ``confidence`` half-width of the mean benefit of ``metric`` (W/O minus W) is below
+  ``target_halfwidth_s``. Only for the ``random`` and ``sobol`` samplers, whose sample
+  ``i`` does not depend on the design size.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import operator
+import re
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Callable, Literal, Mapping, Union
+
+import numpy as np
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, WithJsonSchema, field_validator,
+                      model_serializer, model_validator)
+from pydantic_core import InitErrorDetails, PydanticCustomError
+
+from engine.metrics import METRIC_NAMES
+from engine.params import (PARAMETER_NAMES, PRESETS, SPEC_BY_NAME, ParameterError, ParameterSpec, SimOptions,
+                           load_preset, make_options)
+
+#: Largest design (rows of the sample table) a campaign may have.
+MAX_SAMPLES = 10_000_000
+#: Largest seed (TOML integers are signed 64-bit).
+MAX_SEED = 2**63 - 1
+#: Saltelli design: second-order indices are not computed (N * (D + 2) rows).
+SALTELLI_SECOND_ORDER = False
+
+SAMPLERS = ("random", "lhs", "sobol", "saltelli")
+CONTINUOUS_KINDS = ("uniform", "normal", "truncnormal", "lognormal")
+DESIGN_KINDS = ("one_at_a_time", "grid")
+REQUIREMENT_OPS: dict[str, Callable[[Any, Any], Any]] = {
+    "<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt,
+}
+#: The parameter the gains set; it cannot be dispersed.
+GAIN_PARAMETER = "K_s"
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+PositivePct = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegativePct = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+
+
+def _custom(kind: str, template: str, **ctx: Any) -> PydanticCustomError:
+    """A pydantic error whose message is ``template.format(**ctx)`` (str.format, so ``{x!r}`` works)."""
+    return PydanticCustomError(kind, template.format(**ctx))
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --------------------------------------------------------------------------- dispersions
+
+class Fixed(_Strict):
+    """The parameter takes ``value`` (default: the preset's nominal) in every sample."""
+
+    kind: Literal["fixed"] = "fixed"
+    value: Finite | None = None
+
+
+class Uniform(_Strict):
+    """Uniform on nominal * (1 -/+ pct/100)."""
+
+    kind: Literal["uniform"] = "uniform"
+    pct: PositivePct
+    truncate: bool = False
+
+
+class Normal(_Strict):
+    """Normal, mean nominal, standard deviation sigma_pct % of nominal."""
+
+    kind: Literal["normal"] = "normal"
+    sigma_pct: PositivePct
+    truncate: bool = False
+
+
+class TruncNormal(_Strict):
+    """Normal(nominal, sigma_pct %) truncated to nominal * (1 - low_pct/100) .. nominal * (1 + high_pct/100)."""
+
+    kind: Literal["truncnormal"] = "truncnormal"
+    sigma_pct: PositivePct
+    low_pct: NonNegativePct
+    high_pct: NonNegativePct
+    truncate: bool = False
+
+    @model_validator(mode="after")
+    def _width(self) -> "TruncNormal":
+        if self.low_pct + self.high_pct <= 0:
+            raise ValueError("low_pct + high_pct must be > 0 (the truncation interval is empty)")
+        return self
+
+
+class LogNormal(_Strict):
+    """Median nominal, log-standard-deviation sigma_pct / 100."""
+
+    kind: Literal["lognormal"] = "lognormal"
+    sigma_pct: PositivePct
+    truncate: bool = False
+
+
+class OneAtATime(_Strict):
+    """One case per level (percent change from nominal), the other parameters at nominal."""
+
+    kind: Literal["one_at_a_time"] = "one_at_a_time"
+    pct: PositivePct = 20.0
+    levels: list[Finite] | None = Field(default=None, min_length=1)
+
+    @field_validator("levels")
+    @classmethod
+    def _levels(cls, v: list[float] | None) -> list[float] | None:
+        if v is None:
+            return v
+        if any(x == 0 for x in v):
+            raise ValueError("a level of 0 % is the nominal case, which is always run")
+        if len(set(v)) != len(v):
+            raise ValueError(f"levels must be distinct, got {v}")
+        return v
+
+    def level_list(self) -> list[float]:
+        return list(self.levels) if self.levels is not None else [self.pct, -self.pct]
+
+
+class Grid(_Strict):
+    """Levels (percent change from nominal) of a full-factorial grid."""
+
+    kind: Literal["grid"] = "grid"
+    pct_values: list[Finite] = Field(min_length=1)
+
+    @field_validator("pct_values")
+    @classmethod
+    def _distinct(cls, v: list[float]) -> list[float]:
+        if len(set(v)) != len(v):
+            raise ValueError(f"pct_values must be distinct, got {v}")
+        return v
+
+
+Dispersion = Annotated[Union[Fixed, Uniform, Normal, TruncNormal, LogNormal, OneAtATime, Grid],
+                       Field(discriminator="kind")]
+
+
+# --------------------------------------------------------------------------- correlation
+
+class Correlation(_Strict):
+    """Spearman rank correlation between dispersed parameters, imposed by a Gaussian copula."""
+
+    params: list[str] = Field(min_length=2)
+    matrix: list[list[Finite]]
+
+    @model_validator(mode="after")
+    def _check(self) -> "Correlation":
+        n = len(self.params)
+        if len(set(self.params)) != n:
+            raise ValueError(f"params must be distinct, got {self.params}")
+        if len(self.matrix) != n or any(len(row) != n for row in self.matrix):
+            raise ValueError(f"matrix must be {n} x {n} (one row and column per entry of params)")
+        m = np.asarray(self.matrix, dtype=float)
+        for i in range(n):
+            if m[i, i] != 1.0:
+                raise ValueError(f"matrix[{i}][{i}] = {m[i, i]:g}: the diagonal must be 1")
+            for j in range(i + 1, n):
+                if abs(m[i, j] - m[j, i]) > 1e-12:
+                    raise ValueError(f"matrix[{i}][{j}] = {m[i, j]:g} but matrix[{j}][{i}] = {m[j, i]:g}: "
+                                     "the matrix must be symmetric")
+                if not -1.0 < m[i, j] < 1.0:
+                    raise ValueError(f"matrix[{i}][{j}] = {m[i, j]:g}: off-diagonal entries must lie in (-1, 1)")
+        if np.linalg.eigvalsh(m).min() <= 1e-10:
+            raise ValueError("matrix is not positive definite (smallest eigenvalue "
+                             f"{np.linalg.eigvalsh(m).min():.3g})")
+        if np.linalg.eigvalsh(self.pearson()).min() <= 1e-10:
+            raise ValueError("matrix is not positive definite once converted to the copula's Pearson "
+                             "correlation 2 sin(pi rho / 6)")
+        return self
+
+    def pearson(self) -> np.ndarray:
+        """The Gaussian copula's correlation matrix, 2 sin(pi rho_s / 6)."""
+        m = np.asarray(self.matrix, dtype=float)
+        p = 2.0 * np.sin(np.pi * m / 6.0)
+        np.fill_diagonal(p, 1.0)
+        return (p + p.T) / 2.0
+
+    def cholesky(self) -> np.ndarray:
+        return np.linalg.cholesky(self.pearson())
+
+
+# --------------------------------------------------------------------------- requirements
+
+_REQUIREMENT_FORM = "'<metric> <op> <limit>', e.g. 'settling_time_2pct_s <= 40'"
+_REQ_RE = re.compile(r"^\s*(?P<metric>[A-Za-z_][A-Za-z0-9_]*)\s*(?P<op>[<>=!]*)\s*(?P<limit>.*?)\s*$")
+
+
+def parse_requirement(text: str) -> dict[str, Any]:
+    """``"settling_time_2pct_s <= 40"`` -> ``{"metric": ..., "op": "<=", "limit": 40.0}``."""
+    m = _REQ_RE.match(text)
+    if m is None or not m.group("op") and not m.group("limit"):
+        raise _custom("requirement_syntax", "requirement {text!r} is not of the form {form}", text=text,
+                      form=_REQUIREMENT_FORM)
+    metric, op, limit_text = m.group("metric"), m.group("op"), m.group("limit")
+    _check_metric(metric, f"requirement {text!r}")
+    if op not in REQUIREMENT_OPS:
+        raise _custom("requirement_operator", "requirement {text!r}: unsupported operator {op!r} (allowed: {allowed})",
+                      text=text, op=op, allowed=", ".join(REQUIREMENT_OPS))
+    try:
+        limit = float(limit_text)
+    except ValueError:
+        limit = math.nan
+    if not math.isfinite(limit):
+        raise _custom("requirement_limit", "requirement {text!r}: the limit {limit!r} is not a finite number",
+                      text=text, limit=limit_text)
+    return {"metric": metric, "op": op, "limit": limit}
+
+
+def _check_metric(metric: str, where: str) -> None:
+    if metric not in METRIC_NAMES:
+        raise _custom("unknown_metric", "{where}: unknown metric {metric!r} (allowed: {allowed})", where=where,
+                      metric=metric, allowed=", ".join(METRIC_NAMES))
+
+
+class Requirement(_Strict):
+    """A limit on one metric. Written as ``"settling_time_2pct_s <= 40"``."""
+
+    metric: str
+    op: Literal["<=", "<", ">=", ">"]
+    limit: Finite
+
+    @model_validator(mode="before")
+    @classmethod
+    def _parse(cls, data: Any) -> Any:
+        if isinstance(data, str):
+            return parse_requirement(data)
+        return data
+
+    @field_validator("metric")
+    @classmethod
+    def _metric(cls, v: str) -> str:
+        _check_metric(v, "requirement")
+        return v
+
+    @model_serializer(mode="plain")
+    def _as_text(self) -> str:
+        return str(self)
+
+    def __str__(self) -> str:
+        return f"{self.metric} {self.op} {self.limit!r}"
+
+    def check(self, values: Any) -> np.ndarray:
+        """Boolean array: which values meet the requirement (NaN never does)."""
+        v = np.asarray(values, dtype=np.float64)
+        with np.errstate(invalid="ignore"):
+            return np.asarray(REQUIREMENT_OPS[self.op](v, self.limit), dtype=bool)
+
+
+RequirementField = Annotated[Requirement, WithJsonSchema({
+    "anyOf": [
+        {"type": "string", "pattern": r"^\s*[A-Za-z_][A-Za-z0-9_]*\s*(<=|<|>=|>)\s*\S+\s*$",
+         "examples": ["settling_time_2pct_s <= 40", "overshoot_pct <= 15"]},
+        {"type": "object", "additionalProperties": False, "required": ["metric", "op", "limit"],
+         "properties": {"metric": {"enum": list(METRIC_NAMES)}, "op": {"enum": list(REQUIREMENT_OPS)},
+                        "limit": {"type": "number"}}},
+    ],
+    "title": "Requirement",
+})]
+
+
+# --------------------------------------------------------------------------- adaptive
+
+class Adaptive(_Strict):
+    """Stop when the confidence half-width of the mean benefit of ``metric`` is below the target."""
+
+    target_halfwidth_s: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    max_samples: Annotated[int, Field(ge=1, le=MAX_SAMPLES)]
+    metric: str = "settling_time_2pct_s"
+    confidence: Annotated[float, Field(gt=0, lt=1)] = 0.95
+
+    @field_validator("metric")
+    @classmethod
+    def _metric(cls, v: str) -> str:
+        _check_metric(v, "adaptive.metric")
+        return v
+
+
+# --------------------------------------------------------------------------- the campaign
+
+@functools.lru_cache(maxsize=8)
+def _nominal(preset: str) -> dict[str, float]:
+    return load_preset(preset).as_dict()
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.6g}"
+
+
+def _violates(spec: ParameterSpec, value: float, attained: bool = True) -> bool:
+    """True if ``value`` (a support end, attained or only approached) is outside the physical range."""
+    if attained and spec.strict:
+        return not value > spec.lower
+    return not value >= spec.lower
+
+
+class CampaignSpec(BaseModel):
+    """A dispersion campaign. See the module docstring for the meaning of every field."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: Annotated[str, Field(min_length=1, max_length=200)]
+    seed: Annotated[int, Field(ge=0, le=MAX_SEED)]
+    n_samples: Annotated[int, Field(ge=1, le=MAX_SAMPLES)] | None = None
+    preset: str = "paper"
+    t_end_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 150.0
+    options: dict[str, Any] = Field(default_factory=dict)
+    dispersions: dict[str, Dispersion] = Field(default_factory=dict)
+    correlation: Correlation | None = None
+    sampler: Literal["random", "lhs", "sobol", "saltelli"] = "random"
+    gains: list[Finite] = Field(default_factory=lambda: [0.0, 50.0], min_length=1)
+    requirements: list[RequirementField] = Field(default_factory=list)
+    adaptive: Adaptive | None = None
+
+    # ------------------------------------------------------------------ field checks
+
+    @field_validator("preset")
+    @classmethod
+    def _preset(cls, v: str) -> str:
+        if v not in PRESETS:
+            raise _custom("unknown_preset", "unknown preset {preset!r} (allowed: {allowed})", preset=v,
+                          allowed=", ".join(PRESETS))
+        return v
+
+    @field_validator("gains")
+    @classmethod
+    def _gains(cls, v: list[float]) -> list[float]:
+        if 0.0 not in v:
+            raise _custom(
+                "gains_without_reference",
+                "gains {gains} must include 0: K_s = 0 is the W/O (no sensitivity feedback) reference every "
+                "other gain is compared with", gains=v)
+        if len(set(v)) != len(v):
+            raise _custom("duplicate_gains", "gains {gains} must be distinct", gains=v)
+        return [float(g) + 0.0 for g in v]  # + 0.0 turns -0.0 into 0.0
+
+    # ------------------------------------------------------------------ cross checks
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> "CampaignSpec":
+        errors: list[InitErrorDetails] = []
+
+        def err(_loc: tuple, _kind: str, _template: str, _input: Any, **ctx: Any) -> None:
+            errors.append(InitErrorDetails(type=_custom(_kind, _template, **ctx), loc=_loc, input=_input))
+
+        self._check_options(err)
+        nominal = _nominal(self.preset)
+        for name, d in self.dispersions.items():
+            self._check_dispersion(name, d, nominal, err)
+        if not errors:
+            self._check_design(err)
+        if errors:
+            raise ValidationError.from_exception_data(type(self).__name__, errors)
+        return self
+
+    def _check_options(self, err: Callable[..., None]) -> None:
+        if "t_end_s" in self.options:
+            err(("options", "t_end_s"), "option_conflict", "set t_end_s at the top level of the spec, not in options",
+                self.options["t_end_s"])
+            return
+        try:
+            make_options(t_end_s=self.t_end_s, **self._given_options())
+        except ParameterError as e:
+            loc = ("t_end_s",) if e.field == "t_end_s" else ("options", e.field)
+            message = str(e).removeprefix(f"{e.field}: ")
+            err(loc, "invalid_option", "{where}: {message}", self.options.get(e.field, self.t_end_s),
+                where=".".join(loc), message=message)
+        except TypeError as e:  # e.g. a non-list plant_sensitivities
+            err(("options",), "invalid_option", "options: {message}", self.options, message=str(e))
+
+    def _check_dispersion(self, name: str, d: Any, nominal: dict[str, float], err: Callable[..., None]) -> None:
+        loc = ("dispersions", name)
+        if name not in SPEC_BY_NAME:
+            err(loc, "unknown_parameter", "dispersions.{name}: unknown parameter {name!r} (allowed: {allowed})", name,
+                name=name, allowed=", ".join(p for p in PARAMETER_NAMES if p != GAIN_PARAMETER))
+            return
+        if name == GAIN_PARAMETER:
+            err(loc, "gain_parameter", "dispersions.{name}: K_s is set per run by gains; list the gains to compare "
+                "in gains instead", name, name=name)
+            return
+        pspec = SPEC_BY_NAME[name]
+        nom = nominal[name]
+        unit = f" {pspec.unit}" if pspec.unit else ""
+        where = f"dispersions.{name}"
+
+        def nonphysical(what: str, value: float, hint: str) -> None:
+            err(loc, "non_physical_dispersion",
+                "{where}: {what} reaches {value}{unit}, outside the physical range of {name} ({allowed}); {hint}",
+                d.kind, where=where, what=what, value=_fmt(value), unit=unit, name=name, allowed=pspec.allowed,
+                hint=hint)
+
+        truncate_hint = ("set truncate = true to truncate the distribution to the physical range, "
+                         "or narrow it")
+        if d.kind == "fixed":
+            if d.value is not None and _violates(pspec, d.value):
+                err(loc + ("value",), "non_physical_value", "{where}.value: {value}{unit} is outside the physical "
+                    "range of {name} ({allowed})", d.value, where=where, value=_fmt(d.value), unit=unit, name=name,
+                    allowed=pspec.allowed)
+            return
+        if not nom > 0:
+            err(loc, "zero_nominal", "{where}: a percent dispersion needs a positive nominal value; the preset's "
+                "{name} is {nominal}", d.kind, where=where, name=name, nominal=_fmt(nom))
+            return
+        if d.kind == "uniform":
+            low = nom * (1 - d.pct / 100)
+            if not d.truncate and _violates(pspec, low):
+                nonphysical(f"uniform ±{_fmt(d.pct)}% of nominal {_fmt(nom)}{unit}", low, truncate_hint)
+        elif d.kind == "normal":
+            if not d.truncate and pspec.lower > -math.inf:
+                err(loc, "non_physical_dispersion",
+                    "{where}: a normal distribution is unbounded and can make {name} leave its physical range "
+                    "({allowed}); set truncate = true (normal truncated at the bound), or use truncnormal or "
+                    "lognormal", d.kind, where=where, name=name, allowed=pspec.allowed)
+        elif d.kind == "truncnormal":
+            low = nom * (1 - d.low_pct / 100)
+            if not d.truncate and _violates(pspec, low):
+                nonphysical(f"truncnormal down to -{_fmt(d.low_pct)}% of nominal {_fmt(nom)}{unit}", low,
+                            "set truncate = true to truncate at the physical bound, or reduce low_pct")
+        elif d.kind == "lognormal":
+            if not d.truncate and _violates(pspec, 0.0, attained=False):
+                nonphysical("lognormal (support from 0)", 0.0, truncate_hint)
+        elif d.kind in DESIGN_KINDS:
+            levels = d.level_list() if d.kind == "one_at_a_time" else d.pct_values
+            for level in levels:
+                value = nom * (1 + level / 100)
+                if _violates(pspec, value):
+                    nonphysical(f"the {level:+g}% level of nominal {_fmt(nom)}{unit}", value,
+                                "remove or reduce that level (a design level cannot be truncated)")
+                    break
+
+    def _check_design(self, err: Callable[..., None]) -> None:
+        kinds = {d.kind for d in self.dispersions.values()}
+        continuous = kinds & set(CONTINUOUS_KINDS)
+        designs = kinds & set(DESIGN_KINDS)
+        if len(designs) > 1:
+            err(("dispersions",), "mixed_design", "dispersions: one_at_a_time and grid cannot be combined in one "
+                "campaign", None)
+            return
+        if designs and continuous:
+            err(("dispersions",), "mixed_design", "dispersions: a {design} design cannot be combined with random "
+                "dispersions ({kinds}); run them as separate campaigns", None, design=designs.pop(),
+                kinds=", ".join(sorted(continuous)))
+            return
+        design = self.design
+        if self.correlation is not None:
+            for p in self.correlation.params:
+                d = self.dispersions.get(p)
+                if d is None or d.kind not in CONTINUOUS_KINDS:
+                    err(("correlation", "params"), "correlation_param", "correlation.params: {name!r} is not "
+                        "dispersed with a continuous distribution ({kinds})", p, name=p,
+                        kinds=", ".join(CONTINUOUS_KINDS))
+                    return
+            if self.sampler == "saltelli":
+                err(("correlation",), "correlation_saltelli", "correlation: the saltelli sampler (Sobol indices) "
+                    "needs independent parameters; remove the correlation or use another sampler", None)
+        if design in DESIGN_KINDS + ("nominal",):
+            what = "nothing is dispersed" if design == "nominal" else f"the {design} design"
+            if self.sampler != "random":
+                err(("sampler",), "sampler_design", "sampler: {what}: the sampler applies only to random "
+                    "dispersions", self.sampler, what=what)
+            if self.n_samples is not None and self.n_samples != self.design_size():
+                err(("n_samples",), "n_samples_design", "n_samples: {what} has {size} case(s); leave n_samples out "
+                    "or set it to {size}", self.n_samples, what=what, size=self.design_size())
+            if self.adaptive is not None:
+                err(("adaptive",), "adaptive_design", "adaptive: {what}: adaptive stopping needs random "
+                    "dispersions", None, what=what)
+            return
+        if self.n_samples is None:
+            err(("n_samples",), "missing", "n_samples: required when parameters are randomly dispersed", None)
+            return
+        if self.sampler == "saltelli":
+            bad = [p for p, d in self.dispersions.items() if d.kind not in ("uniform", "fixed")]
+            if bad:
+                err(("sampler",), "saltelli_uniform", "sampler: saltelli (Sobol indices) takes uniform dispersions "
+                    "only, not: {names}", self.sampler, names=", ".join(bad))
+                return
+            if self.design_size() > MAX_SAMPLES:
+                err(("n_samples",), "too_many_samples", "n_samples: the saltelli design has N * (D + 2) = {size} "
+                    "rows, more than {cap}", self.n_samples, size=self.design_size(), cap=MAX_SAMPLES)
+        if self.adaptive is not None:
+            if self.sampler not in ("random", "sobol"):
+                err(("adaptive",), "adaptive_sampler", "adaptive: adaptive stopping needs a sampler whose sample i "
+                    "does not depend on the sample count (random or sobol), not {sampler}", None,
+                    sampler=self.sampler)
+            elif self.adaptive.max_samples < self.n_samples:
+                err(("adaptive", "max_samples"), "adaptive_cap", "adaptive.max_samples ({cap}) must be >= n_samples "
+                    "({n})", self.adaptive.max_samples, cap=self.adaptive.max_samples, n=self.n_samples)
+
+    # ------------------------------------------------------------------ constructors
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any]) -> "CampaignSpec":
+        """Validate a mapping (a parsed file or a REST body)."""
+        return cls.model_validate(dict(data))
+
+    # ------------------------------------------------------------------ derived
+
+    def _given_options(self) -> dict[str, Any]:
+        return {k: v for k, v in self.options.items() if v is not None}
+
+    def sim_options(self) -> SimOptions:
+        return make_options(t_end_s=self.t_end_s, **self._given_options())
+
+    def simulate_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``engine.simulate`` (all but ``gain``)."""
+        return {"preset": self.preset, "t_end_s": self.t_end_s, **self._given_options()}
+
+    def nominal(self) -> dict[str, float]:
+        """The preset's parameter values."""
+        return dict(_nominal(self.preset))
+
+    @property
+    def design(self) -> str:
+        """``"one_at_a_time"``, ``"grid"``, ``"nominal"`` (nothing dispersed) or ``"sampled"`` (random
+        dispersions, drawn by ``sampler``)."""
+        kinds = {d.kind for d in self.dispersions.values()}
+        for k in DESIGN_KINDS:
+            if k in kinds:
+                return k
+        return "sampled" if kinds & set(CONTINUOUS_KINDS) else "nominal"
+
+    def dispersed_params(self) -> tuple[str, ...]:
+        """Continuously dispersed parameters, PARAMETER_NAMES order (the sampler's dimensions)."""
+        return tuple(p for p in PARAMETER_NAMES if p in self.dispersions
+                     and self.dispersions[p].kind in CONTINUOUS_KINDS)
+
+    def design_params(self) -> tuple[str, ...]:
+        """Parameters of a one_at_a_time or grid design, PARAMETER_NAMES order."""
+        return tuple(p for p in PARAMETER_NAMES if p in self.dispersions
+                     and self.dispersions[p].kind in DESIGN_KINDS)
+
+    def fixed_params(self) -> dict[str, float]:
+        nominal = _nominal(self.preset)
+        return {p: (d.value if d.value is not None else nominal[p]) for p in PARAMETER_NAMES
+                if (d := self.dispersions.get(p)) is not None and d.kind == "fixed"}
+
+    def parameter_columns(self) -> list[str]:
+        """The parameter columns of :func:`jobs.sampling.draw` (pass ``df[cols]`` to ``engine.simulate``)."""
+        return [p for p in PARAMETER_NAMES if p in self.dispersions]
+
+    def design_size(self) -> int:
+        """Rows of the sample table: n_samples, the design's case count, or N * (D + 2) for saltelli."""
+        design = self.design
+        if design == "nominal":
+            return 1
+        if design == "one_at_a_time":
+            return 1 + sum(len(self.dispersions[p].level_list()) for p in self.design_params())
+        if design == "grid":
+            return math.prod(len(self.dispersions[p].pct_values) for p in self.design_params())
+        assert self.n_samples is not None
+        if self.sampler == "saltelli":
+            d = len(self.dispersed_params())
+            return self.n_samples * (2 * d + 2 if SALTELLI_SECOND_ORDER else d + 2)
+        return self.n_samples
+
+    def max_size(self) -> int:
+        """The most rows that may be drawn: adaptive.max_samples with adaptive stopping, else design_size()."""
+        return self.adaptive.max_samples if self.adaptive is not None else self.design_size()
+
+    def saltelli_problem(self) -> dict[str, Any]:
+        """SALib's problem dict (names and bounds of the uniform dispersions)."""
+        from jobs.sampling import uniform_bounds
+
+        names = list(self.dispersed_params())
+        return {"num_vars": len(names), "names": names, "bounds": [list(uniform_bounds(self, p)) for p in names]}
+
+
+# --------------------------------------------------------------------------- files
+
+class SpecFileError(ValueError):
+    """A spec file cannot be read or parsed (validation errors are pydantic ValidationErrors)."""
+
+
+def load_spec(path: str | Path) -> CampaignSpec:
+    """Read a campaign spec from a .toml, .yaml/.yml or .json file."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise SpecFileError(f"{path}: cannot read: {e}") from e
+    try:
+        if suffix == ".toml":
+            data = tomllib.loads(text)
+        elif suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        elif suffix == ".json":
+            data = json.loads(text)
+        else:
+            raise SpecFileError(f"{path}: unknown spec format {suffix!r} (allowed: .toml, .yaml, .yml, .json)")
+    except SpecFileError:
+        raise
+    except Exception as e:  # tomllib.TOMLDecodeError, yaml.YAMLError, json.JSONDecodeError
+        raise SpecFileError(f"{path}: cannot parse: {e}") from e
+    if not isinstance(data, dict):
+        raise SpecFileError(f"{path}: the top level must be a table/mapping, got {type(data).__name__}")
+    return CampaignSpec.from_mapping(data)

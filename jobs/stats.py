@@ -1,0 +1,413 @@
+"""Statistics of a Monte Carlo campaign's ``runs`` table.
+
+``runs`` is long: one row per (sample, gain) with ``sample`` (int), ``gain`` (float; 0 is the
+"W/O" baseline), the dispersed parameters, the metric columns of :data:`engine.METRIC_NAMES`
+(units in the names: s, pct, rad, V, A, V2s; NaN where undefined, e.g. the settling time of an
+unsettled run) and ``status``. Every metric is "smaller is better".
+
+Functions (each returns a tidy DataFrame):
+
+* :func:`summarize` -- one row per (gain, metric), one column per statistic (marginal
+  distribution, bootstrap CIs, Wilks 95/95 upper tolerance bound, optional compliance).
+* :func:`compliance` -- one row per (gain, requirement): probability of meeting it, with an
+  exact Clopper-Pearson CI.
+* :func:`paired_benefit` -- one row per (gain != baseline, metric): the paired difference
+  gain - baseline on the same samples (common random numbers).
+* :func:`status_counts` -- one row per gain, a column per status.
+
+Documented choices
+------------------
+* Missing values: NaN and +-inf are "missing"; marginal statistics use the finite values only
+  and count the others in ``n_nan``. For compliance a missing metric is NOT compliant.
+* Percentiles: numpy's default (linear interpolation between order statistics, Hyndman-Fan 7).
+* Bootstrap: :func:`scipy.stats.bootstrap`, ``method="percentile"`` by default (BCa needs a
+  jackknife, O(n^2), ~10x slower at n = 20000 and undefined for constant data; pass
+  ``method="BCa"`` for small tables), vectorized, ``n_boot`` resamples, seeded per
+  (gain, metric) so a result does not depend on which other metrics are asked for. When a
+  group has more than ``max_boot_values`` (20000) finite values the bootstrap runs on a
+  seeded subsample of that size, without replacement: the interval is then slightly wider
+  (conservative) than the full-data one; ``n_boot_values`` reports the size used.
+* Tolerance bound: Wilks' one-sided non-parametric bound, see :func:`wilks_upper_index`.
+* Binomial CIs: Clopper-Pearson (exact, never below nominal coverage) for requirement
+  compliance; Wilson score (close to nominal, no continuity correction) for win rates.
+* Paired mean difference: Student t interval (``mean_ci_*``) and percentile bootstrap
+  (``mean_boot_*``). Median difference: the distribution-free sign-test (binomial
+  order-statistic) interval, whose exact coverage (>= nominal) is in ``median_ci_level``.
+  Wins are pairs where the gain is strictly smaller (better) by more than ``tie_tol``; ties
+  are reported separately (``n_ties``, ``tie_rate``), not counted as half wins.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+import warnings
+import zlib
+from typing import Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+from scipy import stats as sps
+
+import engine
+
+OPS: dict[str, Callable] = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt}
+FAILED_STATUSES = ("diverged", "nonfinite", "event_limit")
+MAX_BOOT_VALUES = 20000
+PERCENTILES = {"p05": 5.0, "p50": 50.0, "p95": 95.0, "p99": 99.0}
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def metric_columns(runs: pd.DataFrame, metrics: Sequence[str] | None = None) -> list[str]:
+    """The metric columns to analyse: ``metrics`` (all must exist) or every METRIC_NAMES column present."""
+    if metrics is None:
+        return [m for m in engine.METRIC_NAMES if m in runs.columns]
+    missing = [m for m in metrics if m not in runs.columns]
+    if missing:
+        raise ValueError(f"metrics not in runs: {missing}")
+    return list(metrics)
+
+
+def gains(runs: pd.DataFrame) -> list[float]:
+    """The distinct gains of ``runs``, ascending."""
+    return sorted(float(g) for g in pd.unique(runs["gain"]))
+
+
+def group_rng(seed: int, *keys) -> np.random.Generator:
+    """A generator seeded by ``seed`` and the group's keys (stable across runs and selections)."""
+    key = zlib.crc32(repr(tuple(float(k) if isinstance(k, (int, float, np.number)) else k
+                                for k in keys)).encode())
+    return np.random.default_rng([int(seed), key])
+
+
+def finite(values) -> np.ndarray:
+    """The finite entries of ``values`` as a float array."""
+    x = np.asarray(values, dtype=float)
+    return x[np.isfinite(x)]
+
+
+# ----------------------------------------------------------------------------- order statistics
+
+
+def wilks_upper_index(n: int, coverage: float = 0.95, confidence: float = 0.95) -> int | None:
+    """1-based rank r of the order statistic X_(r) that is a one-sided upper tolerance bound.
+
+    r is the smallest rank with P(at least ``coverage`` of the population lies below X_(r))
+    >= ``confidence``. Since F(X_(r)) ~ Beta(r, n - r + 1), that probability is
+    P(Binomial(n, coverage) <= r - 1). Returns None when even the maximum (r = n) does not
+    reach the confidence (n < 59 at 95/95). n = 59 -> 59 (max), 93 -> 92, 124 -> 122.
+    """
+    if n < 1:
+        return None
+    cdf = sps.binom.cdf(np.arange(n), n, coverage)  # cdf[r - 1] = P(Bin <= r - 1)
+    ok = np.flatnonzero(cdf >= confidence)
+    return int(ok[0]) + 1 if ok.size else None
+
+
+def wilks_upper_bound(values, coverage: float = 0.95, confidence: float = 0.95) -> float:
+    """Wilks' upper tolerance bound of the finite ``values`` (same unit); NaN when too few."""
+    x = np.sort(finite(values))
+    r = wilks_upper_index(x.size, coverage, confidence)
+    return float(x[r - 1]) if r is not None else math.nan
+
+
+def sign_test_median_ci(values, confidence: float = 0.95) -> tuple[float, float, float]:
+    """Distribution-free CI of the median: (low, high, exact coverage) from order statistics.
+
+    [X_(k), X_(n-k+1)] with the largest k such that P(Binomial(n, 1/2) <= k - 1) <=
+    (1 - confidence)/2; its coverage 1 - 2 P(Bin <= k - 1) is >= ``confidence`` (for
+    continuous data). NaNs when n is too small (n < 6 at 95%).
+    """
+    x = np.sort(finite(values))
+    n = x.size
+    if n == 0:
+        return math.nan, math.nan, math.nan
+    cdf = sps.binom.cdf(np.arange(n), n, 0.5)
+    ok = np.flatnonzero(cdf <= (1.0 - confidence) / 2.0)
+    if not ok.size:
+        return math.nan, math.nan, math.nan
+    k = int(ok[-1]) + 1
+    return float(x[k - 1]), float(x[n - k]), float(1.0 - 2.0 * cdf[k - 1])
+
+
+# ----------------------------------------------------------------------------- binomial CIs
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a proportion (no continuity correction); NaNs when n = 0."""
+    if n <= 0:
+        return math.nan, math.nan
+    z = sps.norm.ppf(0.5 + confidence / 2.0)
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def clopper_pearson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) interval of a proportion from beta quantiles; NaNs when n = 0."""
+    if n <= 0:
+        return math.nan, math.nan
+    a = 1.0 - confidence
+    low = 0.0 if successes == 0 else float(sps.beta.ppf(a / 2, successes, n - successes + 1))
+    high = 1.0 if successes == n else float(sps.beta.ppf(1 - a / 2, successes + 1, n - successes))
+    return low, high
+
+
+# ----------------------------------------------------------------------------- bootstrap
+
+
+def _mean_p95(x, axis=-1):
+    return np.stack([np.mean(x, axis=axis), np.percentile(x, 95.0, axis=axis)])
+
+
+def _mean(x, axis=-1):
+    return np.mean(x, axis=axis)
+
+
+def bootstrap_ci(values, statistic: Callable = _mean, *, confidence: float = 0.95, n_boot: int = 2000,
+                 rng: np.random.Generator | int = 0, method: str = "percentile",
+                 max_values: int = MAX_BOOT_VALUES) -> tuple[np.ndarray, np.ndarray, int]:
+    """Bootstrap CI of a vectorized ``statistic(x, axis)`` (scalar or k-vector) of the finite values.
+
+    Returns (low, high, n_used) with low/high arrays of the statistic's shape, NaN when fewer
+    than 2 finite values. More than ``max_values`` values -> a seeded subsample of that size.
+    """
+    rng = np.random.default_rng(rng)
+    x = finite(values)
+    if x.size > max_values:
+        x = rng.choice(x, size=max_values, replace=False)
+    shape = np.shape(statistic(x[:1] if x.size else np.zeros(1)))
+    if x.size < 2:
+        return np.full(shape, np.nan), np.full(shape, np.nan), int(x.size)
+    batch = max(1, min(n_boot, 1_000_000 // x.size))
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore")
+        res = sps.bootstrap((x,), statistic, n_resamples=n_boot, batch=batch, vectorized=True,
+                            confidence_level=confidence, method=method, rng=rng)
+    ci = res.confidence_interval
+    return np.asarray(ci.low, dtype=float), np.asarray(ci.high, dtype=float), int(x.size)
+
+
+def t_interval(values, confidence: float = 0.95) -> tuple[float, float]:
+    """Student t interval of the mean of the finite values; NaNs when fewer than 2."""
+    x = finite(values)
+    if x.size < 2:
+        return math.nan, math.nan
+    half = sps.t.ppf(0.5 + confidence / 2.0, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
+    return float(x.mean() - half), float(x.mean() + half)
+
+
+# ----------------------------------------------------------------------------- requirements
+
+
+def requirement_label(req: Mapping) -> str:
+    """A requirement's name: its ``name`` key, else e.g. ``"settling_time_2pct_s <= 30"``."""
+    return str(req.get("name") or f"{req['metric']} {req['op']} {float(req['limit']):g}")
+
+
+def check_requirements(runs: pd.DataFrame, requirements: Iterable[Mapping]) -> list[Mapping]:
+    """Validate ``{metric, op, limit}`` dicts (extra keys ignored); ValueError if malformed."""
+    out = []
+    for req in requirements:
+        if not {"metric", "op", "limit"} <= set(req):
+            raise ValueError(f"requirement needs metric, op and limit: {req!r}")
+        if req["op"] not in OPS:
+            raise ValueError(f"requirement op must be one of {sorted(OPS)}: {req!r}")
+        if req["metric"] not in runs.columns:
+            raise ValueError(f"requirement metric not in runs: {req['metric']!r}")
+        if not np.isfinite(float(req["limit"])):
+            raise ValueError(f"requirement limit must be finite: {req!r}")
+        out.append(req)
+    return out
+
+
+def compliant(frame: pd.DataFrame, req: Mapping, failed_statuses: Sequence[str] = FAILED_STATUSES) -> np.ndarray:
+    """Boolean per row: the requirement holds. Missing metric values, and rows whose ``status``
+    is one of ``failed_statuses`` (a diverged run), are NOT compliant."""
+    x = frame[req["metric"]].to_numpy(dtype=float)
+    with np.errstate(invalid="ignore"):
+        ok = OPS[req["op"]](x, float(req["limit"])) & np.isfinite(x)
+    if "status" in frame.columns and failed_statuses:
+        ok &= ~frame["status"].isin(list(failed_statuses)).to_numpy()
+    return ok
+
+
+def compliance(runs: pd.DataFrame, requirements: Iterable[Mapping], confidence: float = 0.95, *,
+               failed_statuses: Sequence[str] = FAILED_STATUSES) -> pd.DataFrame:
+    """Probability of meeting each requirement, per gain, with a Clopper-Pearson CI.
+
+    Rows (gain, requirement, metric, op, limit, n, successes, probability, ci_low, ci_high):
+    n counts every row of the gain (missing metrics included, as failures).
+    """
+    reqs = check_requirements(runs, requirements)
+    rows = []
+    for gain, frame in runs.groupby("gain", sort=True):
+        for req in reqs:
+            ok = compliant(frame, req, failed_statuses)
+            k, n = int(ok.sum()), int(ok.size)
+            low, high = clopper_pearson_interval(k, n, confidence)
+            rows.append({"gain": float(gain), "requirement": requirement_label(req), "metric": req["metric"],
+                         "op": req["op"], "limit": float(req["limit"]), "n": n, "successes": k,
+                         "probability": k / n if n else math.nan, "ci_low": low, "ci_high": high})
+    return pd.DataFrame(rows, columns=["gain", "requirement", "metric", "op", "limit", "n", "successes",
+                                       "probability", "ci_low", "ci_high"])
+
+
+# ----------------------------------------------------------------------------- marginal summary
+
+
+def describe(values, *, confidence: float = 0.95, n_boot: int = 2000, rng=0, method: str = "percentile",
+             max_boot_values: int = MAX_BOOT_VALUES, tolerance: tuple[float, float] = (0.95, 0.95)) -> dict:
+    """Statistics of one group's values (unit of the metric); see :func:`summarize` for the keys."""
+    raw = np.asarray(values, dtype=float)
+    x = finite(raw)
+    out = {"n": int(x.size), "n_nan": int(raw.size - x.size)}
+    if x.size:
+        out.update(mean=float(x.mean()), std=float(x.std(ddof=1)) if x.size > 1 else math.nan,
+                   min=float(x.min()), max=float(x.max()))
+        out.update({k: float(np.percentile(x, q)) for k, q in PERCENTILES.items()})
+    else:
+        out.update({k: math.nan for k in ("mean", "std", "min", "max", *PERCENTILES)})
+    low, high, used = bootstrap_ci(x, _mean_p95, confidence=confidence, n_boot=n_boot, rng=rng,
+                                   method=method, max_values=max_boot_values)
+    out.update(mean_ci_low=float(low[0]), mean_ci_high=float(high[0]), p95_ci_low=float(low[1]),
+               p95_ci_high=float(high[1]), n_boot_values=used)
+    r = wilks_upper_index(x.size, *tolerance)
+    out.update(tolerance_upper=float(np.sort(x)[r - 1]) if r else math.nan, tolerance_rank=r or 0)
+    return out
+
+
+SUMMARY_COLUMNS = ["gain", "metric", "n", "n_nan", "mean", "std", "min", "p05", "p50", "p95", "p99", "max",
+                   "mean_ci_low", "mean_ci_high", "p95_ci_low", "p95_ci_high", "n_boot_values",
+                   "tolerance_upper", "tolerance_rank"]
+REQUIREMENT_COLUMNS = ["requirement", "p_comply", "p_comply_low", "p_comply_high"]
+
+
+def _joint_compliance(frame, reqs, confidence, failed_statuses) -> dict:
+    ok = np.logical_and.reduce([compliant(frame, r, failed_statuses) for r in reqs])
+    k, n = int(ok.sum()), int(ok.size)
+    low, high = clopper_pearson_interval(k, n, confidence)
+    return {"requirement": " & ".join(requirement_label(r) for r in reqs),
+            "p_comply": k / n if n else math.nan, "p_comply_low": low, "p_comply_high": high}
+
+
+def summarize(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None, requirements: Iterable[Mapping] = (),
+              confidence: float = 0.95, n_boot: int = 2000, seed: int = 0, method: str = "percentile",
+              max_boot_values: int = MAX_BOOT_VALUES, tolerance: tuple[float, float] = (0.95, 0.95),
+              failed_statuses: Sequence[str] = FAILED_STATUSES) -> pd.DataFrame:
+    """Marginal statistics per gain and metric: one row per (gain, metric), a column per statistic.
+
+    Columns (values in the metric's unit unless said): gain, metric, n (finite values), n_nan
+    (NaN or inf), mean, std (ddof=1), min, p05, p50, p95, p99, max, mean_ci_low/high and
+    p95_ci_low/high (bootstrap, ``confidence``), n_boot_values (values the bootstrap used),
+    tolerance_upper (Wilks one-sided upper bound at ``tolerance`` = (coverage, confidence),
+    NaN when n is too small), tolerance_rank (its 1-based order-statistic rank, 0 if none).
+    With ``requirements`` also: requirement, p_comply, p_comply_low/high -- the probability
+    that every requirement on the row's metric holds (Clopper-Pearson CI; NaN metric = fail);
+    rows of metrics without a requirement have NaN there. Per-requirement results: :func:`compliance`.
+    """
+    cols = metric_columns(runs, metrics)
+    reqs = check_requirements(runs, requirements)
+    rows = []
+    for gain, frame in runs.groupby("gain", sort=True):
+        for m in cols:
+            row = {"gain": float(gain), "metric": m}
+            row.update(describe(frame[m], confidence=confidence, n_boot=n_boot, rng=group_rng(seed, gain, m),
+                                method=method, max_boot_values=max_boot_values, tolerance=tolerance))
+            mine = [r for r in reqs if r["metric"] == m]
+            if mine:
+                row.update(_joint_compliance(frame, mine, confidence, failed_statuses))
+            rows.append(row)
+    columns = SUMMARY_COLUMNS + (REQUIREMENT_COLUMNS if reqs else [])
+    return pd.DataFrame(rows, columns=columns)
+
+
+def status_counts(runs: pd.DataFrame) -> pd.DataFrame:
+    """Rows per gain: n and the count of each status of engine.STATUS_NAMES (others in ``other``)."""
+    rows = []
+    for gain, frame in runs.groupby("gain", sort=True):
+        counts = frame["status"].value_counts()
+        row = {"gain": float(gain), "n": int(len(frame))}
+        row.update({s: int(counts.get(s, 0)) for s in engine.STATUS_NAMES})
+        row["other"] = int(len(frame) - sum(row[s] for s in engine.STATUS_NAMES))
+        rows.append(row)
+    return pd.DataFrame(rows, columns=["gain", "n", *engine.STATUS_NAMES, "other"])
+
+
+# ----------------------------------------------------------------------------- paired benefit
+
+
+def paired_wide(runs: pd.DataFrame, metrics: Sequence[str]) -> pd.DataFrame:
+    """Metrics per sample (index) and (metric, gain) column; ValueError on duplicate (sample, gain)."""
+    if runs.duplicated(["sample", "gain"]).any():
+        raise ValueError("runs has duplicate (sample, gain) rows")
+    frame = runs.assign(gain=runs["gain"].astype(float))
+    return frame.set_index(["sample", "gain"])[list(metrics)].unstack("gain").sort_index()
+
+
+def pair_statistics(gain_values, base_values, *, confidence: float = 0.95, n_boot: int = 2000, rng=0,
+                    tie_tol: float = 0.0, max_boot_values: int = MAX_BOOT_VALUES) -> dict:
+    """Paired comparison of one metric: difference d = gain - baseline per sample (metric unit).
+
+    Keys: n_pairs (both finite), mean_difference, mean_ci_low/high (t), mean_boot_low/high
+    (percentile bootstrap), median_difference, median_ci_low/high/level (sign test),
+    n_wins (d < -tie_tol), n_ties (|d| <= tie_tol), n_losses, win_rate, win_ci_low/high
+    (Wilson), tie_rate, n_only_gain_settled (baseline missing, gain finite),
+    n_only_baseline_settled (the reverse), n_neither.
+    """
+    g = np.asarray(gain_values, dtype=float)
+    b = np.asarray(base_values, dtype=float)
+    fg, fb = np.isfinite(g), np.isfinite(b)
+    d = g[fg & fb] - b[fg & fb]
+    n = int(d.size)
+    wins, ties = int(np.sum(d < -tie_tol)), int(np.sum(np.abs(d) <= tie_tol))
+    t_low, t_high = t_interval(d, confidence)
+    b_low, b_high, _ = bootstrap_ci(d, _mean, confidence=confidence, n_boot=n_boot, rng=rng,
+                                    max_values=max_boot_values)
+    m_low, m_high, m_level = sign_test_median_ci(d, confidence)
+    w_low, w_high = wilson_interval(wins, n, confidence)
+    return {"n_pairs": n, "mean_difference": float(d.mean()) if n else math.nan,
+            "mean_ci_low": t_low, "mean_ci_high": t_high, "mean_boot_low": float(b_low), "mean_boot_high": float(b_high),
+            "median_difference": float(np.median(d)) if n else math.nan,
+            "median_ci_low": m_low, "median_ci_high": m_high, "median_ci_level": m_level,
+            "n_wins": wins, "n_ties": ties, "n_losses": n - wins - ties,
+            "win_rate": wins / n if n else math.nan, "win_ci_low": w_low, "win_ci_high": w_high,
+            "tie_rate": ties / n if n else math.nan,
+            "n_only_gain_settled": int(np.sum(fg & ~fb)), "n_only_baseline_settled": int(np.sum(~fg & fb)),
+            "n_neither": int(np.sum(~fg & ~fb))}
+
+
+PAIRED_COLUMNS = ["gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high", "mean_boot_low",
+                  "mean_boot_high", "median_difference", "median_ci_low", "median_ci_high", "median_ci_level",
+                  "n_wins", "n_ties", "n_losses", "win_rate", "win_ci_low", "win_ci_high", "tie_rate",
+                  "n_only_gain_settled", "n_only_baseline_settled", "n_neither"]
+
+
+def paired_benefit(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None, confidence: float = 0.95,
+                   n_boot: int = 2000, seed: int = 0, baseline_gain: float = 0.0, tie_tol: float = 0.0,
+                   max_boot_values: int = MAX_BOOT_VALUES) -> pd.DataFrame:
+    """Paired benefit of each gain versus ``baseline_gain`` on the same samples.
+
+    One row per (gain != baseline, metric), columns :data:`PAIRED_COLUMNS` (see
+    :func:`pair_statistics`). Differences are gain - baseline in the metric's unit: negative
+    is an improvement. A sample missing for one gain counts like a missing value.
+    """
+    cols = metric_columns(runs, metrics)
+    wide = paired_wide(runs, cols)
+    all_gains = gains(runs)
+    base = float(baseline_gain)
+    if base not in all_gains:
+        raise ValueError(f"baseline gain {base:g} not in runs (gains {all_gains})")
+    rows = []
+    for gain in (g for g in all_gains if g != base):
+        for m in cols:
+            row = {"gain": gain, "metric": m}
+            row.update(pair_statistics(wide[(m, gain)], wide[(m, base)], confidence=confidence, n_boot=n_boot,
+                                       rng=group_rng(seed, gain, m, "paired"), tie_tol=tie_tol,
+                                       max_boot_values=max_boot_values))
+            rows.append(row)
+    return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
