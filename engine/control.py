@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from engine._jit import inline, njit
+from engine._jit import borrow, inline, njit
 from engine._layout import AW_GAIN, BETA, BETA_DOT, CFG_STEP, CFG_VLIM, K_S, KD, KI, KP, L_M, Z
 
 
@@ -37,7 +37,7 @@ def integrator_rate(y, p, cfg, v, v_cmd):
     return e
 
 
-@njit
+@borrow
 def initial_current(p, cfg, derivative_on_error):
     """I_M(0+): the ideal derivative on the error turns the step into an impulse
     Kd*step*delta(t), which charges the inductance at once; a voltage limit clips it."""

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from engine._jit import inline, njit, pjit, prange
+from engine._jit import borrow, inline, njit, pjit, prange
 from engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
@@ -71,12 +71,14 @@ del _G, _A, _C, _M
 # linear-part modes: slipping or stuck, voltage free or limited
 MODE_SLIP, MODE_STICK, MODE_SLIP_SAT, MODE_STICK_SAT = range(4)
 N_MODES = 4
+#: slot of the stage-matrix stack after the N_MODES grid-step matrices: the matrix of a
+#: step of another length (graded, partial or last step), rebuilt when needed
+PARTIAL = N_MODES
 
 
 @inline
 def filters_rhs(y, p, s, filters, nf, out):
-    """The plant-form filters' rates. Out of line on purpose: inlined, the filter code
-    slows the filterless (gain 0) right-hand side threefold even when nf == 0."""
+    """The plant-form filters' rates (none when nf == 0)."""
     for k in range(nf):
         filter_rhs(y, p, s, filters[k], N_BASE + FILTER_STRIDE * k, out)
 
@@ -111,7 +113,7 @@ def extend_parameters(p, cfg):
     return pe
 
 
-@njit
+@borrow
 def linear_part(p, cfg, mode, fb, filters, nf, out):
     """The closed loop's linear terms as a matrix (the W-method's "Jacobian").
 
@@ -161,7 +163,7 @@ def linear_part(p, cfg, mode, fb, filters, nf, out):
             out[b + 2, BETA_DOT] = -1.0 / p[J_A]
 
 
-@njit
+@borrow
 def invert_stage_matrix(jac, h, work, out):
     """out = ((I/(gamma*h) - jac)^-1)^T by Gauss-Jordan with partial pivoting; work: (n, n).
 
@@ -203,22 +205,21 @@ def invert_stage_matrix(jac, h, work, out):
 
 
 @inline
-def _stage(minv_t, mi, h, work, k, n, f, c1, c2, c3):
-    """work[k] = minv @ (f + (c1*u1 + c2*u2 + c3*u3)/h), u_i in rows 0-2 of ``work``.
+def _stage(minv_t, mi, inv_h, work, k, n, f, c1, c2, c3):
+    """work[k] = minv @ (f + (c1*u1 + c2*u2 + c3*u3)/h), u_i in rows 0-2 of ``work``; f is overwritten.
 
-    ``minv_t[mi]`` is the stage matrix transposed, so the product runs column by
-    column: each output row is its own accumulator, and the additions of a row do not
-    wait on one another as in a row-by-row dot product. Arrays are indexed in place,
-    never sliced: a slice is a new array object, and its reference counting (atomic
-    operations) was once half of a step's cost.
+    ``minv_t[mi]`` is the stage matrix transposed. Each row of the product is summed in
+    a local, not in ``work``: a sum kept in an array goes through memory at every term
+    (the compiler cannot prove the arrays do not overlap), which put a store-to-load
+    round trip on the step's critical path; the order of the additions is unchanged.
     """
-    inv_h = 1.0 / h
-    for i in range(n):
-        work[k, i] = 0.0
     for j in range(n):
-        x = f[j] + (c1 * work[0, j] + c2 * work[1, j] + c3 * work[2, j]) * inv_h
-        for i in range(n):
-            work[k, i] += minv_t[mi, j, i] * x
+        f[j] += (c1 * work[0, j] + c2 * work[1, j] + c3 * work[2, j]) * inv_h
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += minv_t[mi, j, i] * f[j]
+        work[k, i] = acc
 
 
 @inline
@@ -227,29 +228,38 @@ def ros_step(u, h, minv_t, mi, p, s, cfg, fb, filters, nf, work, ys, f, out):
 
     ``minv_t[mi]``: (I/(gamma h) - A)^-1 transposed (invert_stage_matrix), A the
     linear part. ``p``: extended parameters. ``work``: (4, n) stage increments
-    u1..u4; ``ys``, ``f``: (n,) stage state and right-hand side.
+    u1..u4; ``ys``, ``f``: (n,) stage state and right-hand side (then the stage's
+    right-hand vector, see _stage).
     """
     n = u.shape[0]
-    closed_loop_rhs(u, p, s, cfg, fb, filters, nf, f)
+    inv_h = 1.0 / h
     for j in range(n):
         work[0, j] = 0.0
         work[1, j] = 0.0
         work[2, j] = 0.0
-    _stage(minv_t, mi, h, work, 0, n, f, 0.0, 0.0, 0.0)
+    closed_loop_rhs(u, p, s, cfg, fb, filters, nf, f)
+    _stage(minv_t, mi, inv_h, work, 0, n, f, 0.0, 0.0, 0.0)
     for j in range(n):
         ys[j] = u[j] + ROS_A21 * work[0, j]
     closed_loop_rhs(ys, p, s, cfg, fb, filters, nf, f)
-    _stage(minv_t, mi, h, work, 1, n, f, ROS_C21, 0.0, 0.0)
+    _stage(minv_t, mi, inv_h, work, 1, n, f, ROS_C21, 0.0, 0.0)
     for j in range(n):
         ys[j] = u[j] + ROS_A31 * work[0, j] + ROS_A32 * work[1, j]
     closed_loop_rhs(ys, p, s, cfg, fb, filters, nf, f)
-    _stage(minv_t, mi, h, work, 2, n, f, ROS_C31, ROS_C32, 0.0)
+    _stage(minv_t, mi, inv_h, work, 2, n, f, ROS_C31, ROS_C32, 0.0)
     for j in range(n):
         ys[j] = u[j] + ROS_A41 * work[0, j] + ROS_A42 * work[1, j] + ROS_A43 * work[2, j]
     closed_loop_rhs(ys, p, s, cfg, fb, filters, nf, f)
-    _stage(minv_t, mi, h, work, 3, n, f, ROS_C41, ROS_C42, ROS_C43)
+    _stage(minv_t, mi, inv_h, work, 3, n, f, ROS_C41, ROS_C42, ROS_C43)
     for j in range(n):
         out[j] = ys[j] + work[3, j]  # stiffly accurate: m = (a_4., 1)
+
+
+@inline
+def copy_state(src, dst):
+    """dst[:] = src, element by element (a slice assignment may allocate a temporary)."""
+    for j in range(src.shape[0]):
+        dst[j] = src[j]
 
 
 #: A partial step next to a switch is taken as this many equal sub-steps: the switch
@@ -258,15 +268,15 @@ def ros_step(u, h, minv_t, mi, p, s, cfg, fb, filters, nf, work, ys, f, out):
 SUBSTEPS = 4
 
 
-@njit
-def partial_step(u, h, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out):
-    """A step of length h (not the grid step) taken as SUBSTEPS sub-steps; minv: (1, n, n)."""
+@borrow
+def partial_step(u, h, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out):
+    """A step of length h (not the grid step) taken as SUBSTEPS sub-steps; builds minvs[PARTIAL]."""
     hs = h / SUBSTEPS
-    invert_stage_matrix(jac, hs, mwork, minv[0])
-    ros_step(u, hs, minv, 0, p, s, cfg, fb, filters, nf, work, ys, f, out)
-    for _ in range(SUBSTEPS - 1):
-        buf[:] = out
-        ros_step(buf, hs, minv, 0, p, s, cfg, fb, filters, nf, work, ys, f, out)
+    invert_stage_matrix(jac, hs, mwork, minvs[PARTIAL])
+    copy_state(u, out)
+    for _ in range(SUBSTEPS):
+        copy_state(out, buf)
+        ros_step(buf, hs, minvs, PARTIAL, p, s, cfg, fb, filters, nf, work, ys, f, out)
 
 
 #: After a switch, the rest of the step and the whole next step are taken in this many
@@ -309,8 +319,8 @@ def switched(y, p, s):
     return g <= 0.0 if s != 0.0 else g < 0.0
 
 
-@njit
-def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minv, mwork, work, ys, f, buf, out):
+@borrow
+def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minvs, mwork, work, ys, f, buf, out):
     """Step size in (0, h] at which the step map from u crosses the switching surface.
 
     Illinois regula falsi on g(step(u, t)); leaves the state at the returned step in out,
@@ -328,7 +338,7 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minv, mwork, work
             t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
             if not (lo < t < hi):
                 t = 0.5 * (lo + hi)
-        partial_step(u, t, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
+        partial_step(u, t, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
         g = switching_margin(out, p, s)
         if switched(out, p, s):
             hi = t
@@ -345,7 +355,7 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minv, mwork, work
         if abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300:
             break
     if hi != t:
-        partial_step(u, hi, jac, minv, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
+        partial_step(u, hi, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
     return hi
 
 
@@ -374,9 +384,8 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     acc = np.zeros(ACC_SIZE)
     n_modes = N_MODES if math.isfinite(cfg[CFG_VLIM]) else 2
     jacs = np.zeros((N_MODES, ny, ny))
-    minvs = np.zeros((N_MODES, ny, ny))
+    minvs = np.zeros((N_MODES + 1, ny, ny))  # one stack: choosing between two arrays costs reference counting
     mwork = np.zeros((ny, ny))
-    minv_part = np.zeros((1, ny, ny))
     for mode in range(n_modes):
         linear_part(p, cfg, mode, fb, filters, nf, jacs[mode])
         invert_stage_matrix(jacs[mode], dt, mwork, minvs[mode])
@@ -410,14 +419,12 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             if grade_h > 0.0 or h_left != dt:
                 # a graded sub-step after a switch, or the horizon's last, shorter step
                 h_try = graded_size(grade_h, grade_i, h_left) if grade_h > 0.0 else h_left
-                invert_stage_matrix(jacs[mode], h_try, mwork, minv_part[0])
-                stage_matrices = minv_part
-                mi = 0
+                invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
+                mi = PARTIAL
             else:
                 h_try = dt
-                stage_matrices = minvs
                 mi = mode
-            ros_step(y, h_try, stage_matrices, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
+            ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
             if not switched(y_new, p, s):
                 h = h_try
                 h_left = h_left - h if h < h_left else 0.0
@@ -428,7 +435,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                         grade_h = 0.0
             else:
                 h = locate_switch(y, h_try, switching_margin(y_new, p, s), p, s, cfg, fb, filters, nf,
-                                  jacs[mode], minv_part, mwork, work, ys, f, buf, y_new)
+                                  jacs[mode], minvs, mwork, work, ys, f, buf, y_new)
                 h_left = h_left - h if h < h_left else 0.0
                 event = True
                 grade_h = h_left
@@ -483,7 +490,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     return metrics_finish(acc, y[BETA], r, metrics_row), events
 
 
-@njit
+@borrow
 def _record(rec, row, t, y, v, nf):
     if row >= rec.shape[0]:
         return

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 
-from engine._jit import inline, njit
+from engine._jit import borrow, inline, njit
 from engine._layout import (M_COST, M_ENERGY, M_IAE, M_ISE, M_OVERSHOOT, M_PEAK_I, M_PEAK_TIME, M_PEAK_V,
                             M_RISE, M_SSE, M_STICKS, M_STUCK_TIME, M_TS2, M_TS5, ST_OK, ST_UNSETTLED,
                             ST_UNSETTLED_2PCT)
@@ -27,7 +27,7 @@ A_MAX, A_TMAX, A_T10, A_T90, A_TS2, A_TS5, A_IAE, A_ISE, A_EN, A_COST, A_PV, A_P
 ACC_SIZE = 15
 
 
-@njit
+@borrow
 def metrics_start(acc, beta0, v0, i0):
     for j in range(ACC_SIZE):
         acc[j] = 0.0
@@ -40,7 +40,7 @@ def metrics_start(acc, beta0, v0, i0):
     acc[A_PI] = abs(i0)
 
 
-@njit
+@borrow
 def hermite_crossing(t0, h, b0, b1, w0, w1, level):
     """Instant in [t0, t0+h] where the cubic Hermite interpolant of beta crosses ``level``.
 
@@ -119,7 +119,7 @@ def metrics_stick(acc):
     acc[A_STICK] += 1.0
 
 
-@njit
+@borrow
 def metrics_finish(acc, b_end, r, out):
     """Write the metric row into ``out`` (METRIC_NAMES order); return the status code."""
     out[M_OVERSHOOT] = max(0.0, 100.0 * (acc[A_MAX] - r) / r)
