@@ -260,3 +260,21 @@ def test_paired_benefit_needs_baseline_and_unique_rows():
     runs = make_runs(n=10)
     with pytest.raises(ValueError):
         stats.paired_benefit(pd.concat([runs, runs.iloc[:1]]))
+
+
+def test_shared_resample_bootstrap_agrees_with_scipy():
+    """The fast shared-resample bootstrap of (mean, p95) against scipy.stats.bootstrap.
+
+    The p95's bootstrap distribution is discrete (its values are order statistics), so
+    the samples are large enough that neighbouring order statistics are close."""
+    import scipy.stats as sps
+
+    rng = np.random.default_rng(4)
+    cols = [rng.normal(30.0, 4.0, 3000), rng.lognormal(1.0, 0.5, 3000), rng.uniform(0, 1, 3000)]
+    fast = stats.bootstrap_mean_p95(cols, n_boot=4000, rng=1)
+    for x, (low, high) in zip(cols, fast):
+        ref = sps.bootstrap((x,), lambda v, axis: np.stack([v.mean(axis=axis), np.percentile(v, 95, axis=axis)]),
+                            n_resamples=4000, vectorized=True, method="percentile", rng=2).confidence_interval
+        width = np.asarray(ref.high) - np.asarray(ref.low)
+        np.testing.assert_allclose(low, ref.low, atol=0.1 * width.max())
+        np.testing.assert_allclose(high, ref.high, atol=0.1 * width.max())
