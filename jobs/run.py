@@ -68,51 +68,95 @@ def prepare_directory(out: Path, spec: CampaignSpec, resume: bool) -> None:
     existing = store.read_spec_json(out)
     wanted = spec_json(spec)
     if existing is None:
-        if store.completed_chunks(out):
+        if store.completed_segments(out):
             raise CampaignError("out", f"{out} holds chunk files without a spec.json; choose another directory")
         store.write_spec_json(out, wanted)
         return
     if existing != wanted:
         raise CampaignError("out", f"{out} holds a different campaign (spec.json differs); choose another directory")
-    if not resume and (store.completed_chunks(out) or (out / "runs.parquet").exists()):
+    if not resume and (store.completed_segments(out) or (out / "runs.parquet").exists()):
         raise CampaignError("out", f"{out} already holds this campaign; use --resume to finish it")
+
+
+def checkpoints(spec: CampaignSpec) -> list[int]:
+    """Sample counts at which the campaign may stop: the design size, or with adaptive
+    stopping n_samples, 2*n_samples, ... up to adaptive.max_samples. They depend on the
+    spec alone, so where a campaign stops does not depend on the chunk size."""
+    n = spec.design_size()
+    if spec.adaptive is None:
+        return [n]
+    cap = spec.adaptive.max_samples
+    return sorted({min(k * n, cap) for k in range(1, math.ceil(cap / n) + 1)})
+
+
+def plan_segments(spec: CampaignSpec, chunk: int) -> list[store.Segment]:
+    """Chunks of at most ``chunk`` samples, also cut at every checkpoint."""
+    stops = checkpoints(spec)
+    cuts = sorted(set(range(0, stops[-1], chunk)) | set(stops) | {0})
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+def benefit_halfwidth(out: Path, spec: CampaignSpec, segments: list[store.Segment]) -> float:
+    """Largest confidence half-width, over the non-zero gains, of the mean paired benefit
+    (gain minus 0) of adaptive.metric, from the finished chunks; inf below 2 pairs."""
+    from jobs.stats import t_interval
+
+    adaptive = spec.adaptive
+    cols = ["sample", "gain", adaptive.metric]
+    runs = pd.concat([t.to_pandas() for t in store.iter_parts(out, segments, cols)], ignore_index=True)
+    wide = runs.pivot(index="sample", columns="gain", values=adaptive.metric)
+    worst = 0.0
+    for gain in spec.gains:
+        if gain == 0.0:
+            continue
+        d = (wide[gain] - wide[0.0]).to_numpy()
+        low, high = t_interval(d, adaptive.confidence)
+        worst = max(worst, (high - low) / 2.0 if math.isfinite(low) else math.inf)
+    return worst
 
 
 def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resume: bool = False,
                  progress: Progress | None = None, stop_after_chunks: int | None = None) -> RunResult:
     """Run (or finish) ``spec`` into ``out``. ``stop_after_chunks`` simulates an
-    interruption after that many new chunks (tests); the directory is then resumable."""
+    interruption after that many new chunks (tests); the directory is then resumable.
+
+    With adaptive stopping the campaign ends at the first checkpoint where the mean
+    benefit's half-width is below the target, or at adaptive.max_samples.
+    """
     if chunk < 1:
         raise CampaignError("chunk", f"must be >= 1, got {chunk}")
     out = Path(out)
     prepare_directory(out, spec, resume)
-    n = spec.design_size()
-    n_chunks = math.ceil(n / chunk)
-    meta = store.file_metadata(spec_json(spec), spec.preset)
-    chunk_rows = store.completed_chunks(out)
-    if chunk_rows and max(chunk_rows) >= n_chunks:
+    plan = plan_segments(spec, chunk)
+    done = store.completed_segments(out)
+    if not done <= set(plan):
         raise CampaignError("chunk", "differs from the interrupted run's chunk size; resume with the same --chunk")
+    meta = store.file_metadata(spec_json(spec), spec.preset)
     engine.warmup()
     t0 = time.perf_counter()
-    done_samples = sum(min(chunk, n - c * chunk) for c in chunk_rows)
+    total = checkpoints(spec)[-1]
+    done_samples = sum(b - a for a, b in done)
     ran = 0
-    for c in range(n_chunks):
-        if c in chunk_rows:
-            continue
-        if stop_after_chunks is not None and ran >= stop_after_chunks:
+    stop_at = None
+    for ckpt in checkpoints(spec):
+        for seg in (s for s in plan if s[1] <= ckpt and s not in done):
+            if stop_after_chunks is not None and ran >= stop_after_chunks:
+                return RunResult(out, 0, 0, ran, time.perf_counter() - t0)
+            store.write_part(out, seg, simulate_chunk(spec, *seg), meta)
+            done.add(seg)
+            ran += 1
+            done_samples += seg[1] - seg[0]
+            if progress is not None:
+                progress(done_samples, total, time.perf_counter() - t0)
+        finished = [s for s in plan if s[1] <= ckpt]
+        if spec.adaptive is None or ckpt == total or \
+                benefit_halfwidth(out, spec, finished) < spec.adaptive.target_halfwidth_s:
+            stop_at = ckpt
             break
-        start, stop = c * chunk, min(n, (c + 1) * chunk)
-        store.write_part(out, c, simulate_chunk(spec, start, stop), meta)
-        ran += 1
-        done_samples += stop - start
-        if progress is not None:
-            progress(done_samples, n, time.perf_counter() - t0)
-    complete = store.completed_chunks(out) >= set(range(n_chunks))
-    rows = 0
-    if complete:
-        rows = store.merge_parts(out, range(n_chunks), out / "runs.parquet", meta)
-        write_statistics(spec, out, meta)
-    return RunResult(out, n, rows, ran, time.perf_counter() - t0)
+    segments = [s for s in plan if s[1] <= stop_at]
+    rows = store.merge_parts(out, segments, out / "runs.parquet", meta)
+    write_statistics(spec, out, meta)
+    return RunResult(out, stop_at, rows, ran, time.perf_counter() - t0)
 
 
 def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) -> None:

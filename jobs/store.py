@@ -3,8 +3,9 @@
 Layout of a campaign directory:
 
     spec.json                 the campaign spec, canonical JSON
-    parts/runs-000012.parquet one file per completed chunk (written to a temporary name,
-                              then renamed: a chunk file is either whole or absent)
+    parts/runs-0000002000-0000004000.parquet
+                              one file per completed chunk of samples [start, stop) (written
+                              to a temporary name, then renamed: whole or absent)
     runs.parquet              all chunks, merged in sample order once the run completes
     summary.parquet, sensitivity.parquet
 
@@ -41,16 +42,24 @@ def file_metadata(spec_json: str, preset: str) -> dict[bytes, bytes]:
             b"gimbal_mc.preset": preset.encode()}
 
 
-def part_path(out: Path, chunk: int) -> Path:
-    return out / PARTS / f"runs-{chunk:06d}.parquet"
+Segment = tuple[int, int]
 
 
-def completed_chunks(out: Path) -> set[int]:
-    """Chunks whose part file exists (written atomically, so present means complete)."""
+def part_path(out: Path, segment: Segment) -> Path:
+    start, stop = segment
+    return out / PARTS / f"runs-{start:010d}-{stop:010d}.parquet"
+
+
+def completed_segments(out: Path) -> set[Segment]:
+    """Sample ranges whose part file exists (written atomically, so present means complete)."""
     folder = out / PARTS
     if not folder.is_dir():
         return set()
-    return {int(p.stem.split("-")[1]) for p in folder.glob("runs-*.parquet")}
+    found = set()
+    for p in folder.glob("runs-*.parquet"):
+        _, start, stop = p.stem.split("-")
+        found.add((int(start), int(stop)))
+    return found
 
 
 def write_atomic(table: pa.Table, path: Path, meta: dict[bytes, bytes]) -> None:
@@ -64,17 +73,17 @@ def write_atomic(table: pa.Table, path: Path, meta: dict[bytes, bytes]) -> None:
     os.replace(tmp, path)
 
 
-def write_part(out: Path, chunk: int, frame: pd.DataFrame, meta: dict[bytes, bytes]) -> None:
-    write_atomic(pa.Table.from_pandas(frame, preserve_index=False), part_path(out, chunk), meta)
+def write_part(out: Path, segment: Segment, frame: pd.DataFrame, meta: dict[bytes, bytes]) -> None:
+    write_atomic(pa.Table.from_pandas(frame, preserve_index=False), part_path(out, segment), meta)
 
 
-def iter_parts(out: Path, chunks: Iterable[int]) -> Iterator[pa.Table]:
-    for c in sorted(chunks):
-        yield pq.read_table(part_path(out, c))
+def iter_parts(out: Path, segments: Iterable[Segment], columns: list[str] | None = None) -> Iterator[pa.Table]:
+    for seg in sorted(segments):
+        yield pq.read_table(part_path(out, seg), columns=columns)
 
 
-def merge_parts(out: Path, chunks: Iterable[int], dest: Path, meta: dict[bytes, bytes]) -> int:
-    """Stream the part files, in chunk order, into ``dest`` in fixed-size row groups.
+def merge_parts(out: Path, segments: Iterable[Segment], dest: Path, meta: dict[bytes, bytes]) -> int:
+    """Stream the part files, in sample order, into ``dest`` in fixed-size row groups.
 
     Memory is one row group plus one part; returns the number of rows.
     """
@@ -98,7 +107,7 @@ def merge_parts(out: Path, chunks: Iterable[int], dest: Path, meta: dict[bytes, 
         pending = [rest] if rest.num_rows else []
         pending_rows = rest.num_rows
 
-    for part in iter_parts(out, chunks):
+    for part in iter_parts(out, segments):
         part = part.replace_schema_metadata(None)
         if writer is None:
             schema = part.schema.with_metadata(meta)

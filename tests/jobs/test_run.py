@@ -107,3 +107,22 @@ def test_cli_run_and_summarize(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert {r["gain"] for r in report["paired"]} == {50.0}
     assert main(["summarize", str(tmp_path / "missing")]) == 2
+
+
+def adaptive_spec(target):
+    return spec(n_samples=8, adaptive={"target_halfwidth_s": target, "max_samples": 24,
+                                       "metric": "settling_time_5pct_s"})
+
+
+def test_adaptive_stopping_stops_at_a_checkpoint_whatever_the_chunk(tmp_path):
+    loose = run_campaign(adaptive_spec(1e6), tmp_path / "loose", chunk=5)
+    assert loose.n_samples == 8 and loose.n_rows == 16
+    tight = run_campaign(adaptive_spec(1e-12), tmp_path / "tight", chunk=5)
+    assert tight.n_samples == 24 and tight.n_rows == 48  # never narrow enough: the cap
+    other = run_campaign(adaptive_spec(1e-12), tmp_path / "tight3", chunk=3)
+    assert contents(tmp_path / "tight3") == contents(tmp_path / "tight")
+    # samples are the same as a fixed-size run's first samples
+    fixed = run_campaign(spec(n_samples=24), tmp_path / "fixed", chunk=24)
+    assert pq.read_table(tmp_path / "fixed" / "runs.parquet").to_pandas().equals(
+        pq.read_table(tmp_path / "tight" / "runs.parquet").to_pandas())
+    assert other.n_samples == fixed.n_samples == 24
