@@ -35,7 +35,7 @@ from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CF
 from engine.control import initial_current
 from engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, graded_size, invert_stage_matrix,
-                              linear_part, sign, step_mode)
+                              illinois_converged, illinois_point, illinois_update, linear_part, sign, step_mode)
 from engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from engine.plant import dahl_shape, dahl_shape_slope
 
@@ -351,27 +351,11 @@ def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work
     scale = max(abs(g_lo), abs(g_hi))
     t = hi
     for _ in range(80):
-        if g_hi == g_lo:
-            t = 0.5 * (lo + hi)
-        else:
-            t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
-            if not (lo < t < hi):
-                t = 0.5 * (lo + hi)
+        t = illinois_point(lo, hi, g_lo, g_hi)
         jet_partial_step(u, t, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
         g = _margin(out, p, s)
-        if _switched(out, p, s):
-            hi = t
-            g_hi = g
-            if side == -1:
-                g_lo *= 0.5
-            side = -1
-        else:
-            lo = t
-            g_lo = g
-            if side == 1:
-                g_hi *= 0.5
-            side = 1
-        if abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300:
+        lo, hi, g_lo, g_hi, side = illinois_update(t, g, _switched(out, p, s), lo, hi, g_lo, g_hi, side)
+        if illinois_converged(g, scale, lo, hi, h):
             break
     if hi != t:
         jet_partial_step(u, hi, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)

@@ -319,6 +319,32 @@ def switched(y, p, s):
     return g <= 0.0 if s != 0.0 else g < 0.0
 
 
+@inline
+def illinois_point(lo, hi, g_lo, g_hi):
+    """Next trial step size of the Illinois regula falsi (bisection if the secant leaves the bracket)."""
+    if g_hi == g_lo:
+        return 0.5 * (lo + hi)
+    t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
+    return t if lo < t < hi else 0.5 * (lo + hi)
+
+
+@inline
+def illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side):
+    """Shrink the bracket to t; halve the stale end's value when one end is kept twice."""
+    if crossed:
+        if side == -1:
+            g_lo *= 0.5
+        return lo, t, g_lo, g, -1
+    if side == 1:
+        g_hi *= 0.5
+    return t, hi, g, g_hi, 1
+
+
+@inline
+def illinois_converged(g, scale, lo, hi, h):
+    return abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300
+
+
 @borrow
 def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minvs, mwork, work, ys, f, buf, out):
     """Step size in (0, h] at which the step map from u crosses the switching surface.
@@ -332,27 +358,11 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minvs, mwork, wor
     side = 0
     scale = max(abs(g_lo), abs(g_hi))
     for _ in range(80):
-        if g_hi == g_lo:
-            t = 0.5 * (lo + hi)
-        else:
-            t = (lo * g_hi - hi * g_lo) / (g_hi - g_lo)
-            if not (lo < t < hi):
-                t = 0.5 * (lo + hi)
+        t = illinois_point(lo, hi, g_lo, g_hi)
         partial_step(u, t, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
         g = switching_margin(out, p, s)
-        if switched(out, p, s):
-            hi = t
-            g_hi = g
-            if side == -1:
-                g_lo *= 0.5
-            side = -1
-        else:
-            lo = t
-            g_lo = g
-            if side == 1:
-                g_hi *= 0.5
-            side = 1
-        if abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300:
+        lo, hi, g_lo, g_hi, side = illinois_update(t, g, switched(out, p, s), lo, hi, g_lo, g_hi, side)
+        if illinois_converged(g, scale, lo, hi, h):
             break
     if hi != t:
         partial_step(u, hi, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
