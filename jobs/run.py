@@ -175,5 +175,11 @@ def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) ->
                         ignore_index=True, sort=False)
     store.write_atomic(pa.Table.from_pandas(summary, preserve_index=False), out / "summary.parquet", meta)
     params = [c for c in spec.parameter_columns() if runs[c].nunique() > 1]
-    sens = drivers.spearman_drivers(runs, params)
+    sens = drivers.spearman_drivers(runs, params).assign(method="spearman")
+    if spec.sampler == "saltelli":
+        from jobs.spec import SALTELLI_SECOND_ORDER
+
+        sobol = drivers.sobol_indices(runs, spec.saltelli_problem(), calc_second_order=SALTELLI_SECOND_ORDER,
+                                      seed=spec.seed)
+        sens = pd.concat([sens, sobol.assign(method="sobol")], ignore_index=True, sort=False)
     store.write_atomic(pa.Table.from_pandas(sens, preserve_index=False), out / "sensitivity.parquet", meta)

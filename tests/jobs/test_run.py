@@ -126,3 +126,16 @@ def test_adaptive_stopping_stops_at_a_checkpoint_whatever_the_chunk(tmp_path):
     assert pq.read_table(tmp_path / "fixed" / "runs.parquet").to_pandas().equals(
         pq.read_table(tmp_path / "tight" / "runs.parquet").to_pandas())
     assert other.n_samples == fixed.n_samples == 24
+
+
+def test_saltelli_campaign_writes_sobol_indices(tmp_path):
+    s = spec(n_samples=8, sampler="saltelli")
+    run_campaign(s, tmp_path / "sobol", chunk=13)
+    sens = pq.read_table(tmp_path / "sobol" / "sensitivity.parquet").to_pandas()
+    sobol = sens[sens.method == "sobol"]
+    assert set(sobol.parameter) == {"K_V", "T_C", "T_S"}
+    assert {"S1", "ST", "S1_conf", "ST_conf"} <= set(sobol.columns)
+    # the overshoot hardly depends on static friction once it breaks away
+    row = sobol[(sobol.gain == 0.0) & (sobol.metric == "overshoot_pct")].set_index("parameter")
+    assert row.loc["T_S", "ST"] < row.loc["K_V", "ST"] + row.loc["T_C", "ST"]
+    assert (sens[sens.method == "spearman"].shape[0]) > 0
