@@ -288,7 +288,6 @@ def _shift(y, f, fdot, delta, sign_, m, pi, pj, tmp, out):
 @njit
 def _jump(y, p, pja, inv_tdl, s_old, s_new, s_n, cfg, fb, filters, nf, m, pi, pj, tmp, js):
     """Carry the jets of y across a switch at the located time (in place)."""
-    n = y.shape[0]
     f, scratch, fp, fm, yt, g, gd, delta, t3 = js[0], js[1], js[2], js[3], js[4], js[5, 0], js[5, 1], js[5, 2], js[5, 3]
     jet_rhs(y, p, pja, inv_tdl, s_old, cfg, fb, filters, nf, m, pi, pj, tmp, f)
     fdot = _flow_rate_of_change(y, p, pja, inv_tdl, s_old, cfg, fb, filters, nf, m, pi, pj, tmp, f, scratch, fp, fm)
@@ -415,7 +414,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     if abs(n0) > max(p[T_S], p[T_C]):
         s = sign(n0)
     f = js[0]
-    v = jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+    jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
     _record_jets(rec, 0, 0.0, y, tmp[10], kk)
     events = 0
     t = 0.0
@@ -477,7 +476,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
         if not math.isfinite(y[BETA, 0]):
             return -1
         if (k + 1) % out_every == 0:
-            v = jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+            jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # leaves V_M in tmp[10]
             _record_jets(rec, (k + 1) // out_every, t, y, tmp[10], kk)
     return events
 

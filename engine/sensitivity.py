@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine._jit import inline, njit
+from engine._jit import inline
 from engine._layout import (ALPHA_K_V, ALPHA_T_C, BETA_DOT, INV_J_A, INV_L_M, INV_T_DL, K_BEMF, K_T, K_V, N_D,
                             R_M, SIGMA, T_D)
 from engine._layout import N_CFG
