@@ -477,7 +477,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
             return -1
         if (k + 1) % out_every == 0:
             jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # leaves V_M in tmp[10]
-            _record_jets(rec, (k + 1) // out_every, t, y, tmp[10], kk)
+            _record_jets(rec, (k + 1) // out_every, min((k + 1) * dt, t_end), y, tmp[10], kk)
     return events
 
 

@@ -487,7 +487,8 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             status = ST_DIVERGED
             break
         if recording and (k + 1) % out_every == 0:
-            _record(rec, (k + 1) // out_every, t, y, v_prev, nf)
+            # the grid time itself, not the running sum of (sub-)steps, which drifts by ulps
+            _record(rec, (k + 1) // out_every, min((k + 1) * dt, t_end), y, v_prev, nf)
     if status >= 0:
         for j in range(N_METRICS):
             metrics_row[j] = math.nan

@@ -156,6 +156,8 @@ def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resu
     segments = [s for s in plan if s[1] <= stop_at]
     rows = store.merge_parts(out, segments, out / "runs.parquet", meta)
     write_statistics(spec, out, meta)
+    from jobs.report import build_report  # matplotlib is loaded only here
+    build_report(out)
     return RunResult(out, stop_at, rows, ran, time.perf_counter() - t0)
 
 

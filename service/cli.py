@@ -452,6 +452,17 @@ def cmd_summarize(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from jobs.report import build_report
+
+    out = Path(args.dir)
+    for name in ("runs.parquet", "summary.parquet", "sensitivity.parquet", "spec.json"):
+        if not (out / name).exists():
+            raise InputError("dir", f"{out / name} not found (is the campaign complete?)")
+    print(build_report(out))
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
@@ -498,6 +509,10 @@ def build_parser() -> argparse.ArgumentParser:
     summ.add_argument("dir", help="results directory")
     summ.add_argument("--json", action="store_true", help="print JSON")
     summ.set_defaults(func=cmd_summarize)
+
+    rep = sub.add_parser("report", help="rebuild a completed campaign's report.html and print its path")
+    rep.add_argument("dir", help="results directory")
+    rep.set_defaults(func=cmd_report)
     return parser
 
 

@@ -1,0 +1,548 @@
+"""The campaign report: one self-contained HTML file, ``DIR/report.html``.
+
+Built from the files of a finished campaign directory (spec.json, runs.parquet,
+summary.parquet, sensitivity.parquet) plus ``trajectories.parquet``: the step responses
+of the first 200 samples at every gain (jobs.trajectories), computed and written on the
+first build, read on later ones.
+
+Self-contained: the plots are PNGs (matplotlib, Agg, fixed size and dpi, no "Software"
+metadata) embedded as base64 data URIs, the style sheet is inline, and nothing refers to
+the network. The same directory gives the same bytes on every build.
+
+Missing values: an unsettled response has a NaN settling time. Every table and plot
+counts such runs and says so; histograms leave them out; the empirical CDFs are over all
+runs, so a curve ends at the settled fraction.
+"""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import html
+import io
+import json
+import math
+import os
+import warnings
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import pandas as pd
+
+from jobs import store
+from jobs.spec import CampaignSpec
+
+REPORT = "report.html"
+TRAJECTORIES = "trajectories.parquet"
+TRAJECTORY_SAMPLES = 200
+TRAJECTORY_DT_S = 0.5
+#: designs with fewer cases than this get a table of the cases instead of distributions
+CASE_TABLE_BELOW = 30
+DPI = 100
+#: points of an empirical CDF curve (thinned evenly beyond that)
+ECDF_POINTS = 2000
+HEADLINE = ("settling_time_2pct_s", "settling_time_5pct_s", "overshoot_pct", "quadratic_cost")
+SETTLING = "settling_time_2pct_s"
+LABELS = {
+    "settling_time_2pct_s": "settling time, 2 % band [s]",
+    "settling_time_5pct_s": "settling time, 5 % band [s]",
+    "overshoot_pct": "overshoot [%]",
+    "quadratic_cost": "quadratic cost",
+}
+UNITS = {"settling_time_2pct_s": "s", "settling_time_5pct_s": "s", "overshoot_pct": "%"}
+COUNT_COLUMNS = ("n", "n_nan", "n_pairs", "n_wins", "n_ties", "n_losses", "successes", "n_only_gain_settled",
+                 "n_only_baseline_settled", "n_neither", "n_boot_values", "tolerance_rank")
+BASELINE_COLOR = "#4d4d4d"
+GAIN_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
+
+CSS = """
+body { font-family: sans-serif; margin: 2em auto; max-width: 1100px; color: #222; line-height: 1.4; }
+h1 { border-bottom: 2px solid #444; padding-bottom: 0.2em; }
+h2 { border-bottom: 1px solid #aaa; margin-top: 2em; }
+table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.9em; }
+th, td { border: 1px solid #bbb; padding: 0.2em 0.6em; text-align: right; }
+th { background: #eee; }
+figure { margin: 1em 0; }
+figure img { max-width: 100%; height: auto; }
+figcaption { font-size: 0.9em; color: #444; }
+pre { background: #f6f6f6; border: 1px solid #ddd; padding: 0.8em; overflow-x: auto; font-size: 0.85em; }
+.note { color: #8a4b00; }
+dl.facts { display: grid; grid-template-columns: max-content auto; gap: 0.1em 1em; }
+dl.facts dt { font-weight: bold; }
+dl.facts dd { margin: 0; }
+"""
+
+
+# --------------------------------------------------------------------------- inputs
+
+def load_trajectories(spec: CampaignSpec, out: Path, spec_text: str) -> pd.DataFrame:
+    """DIR/trajectories.parquet if it is there and belongs to this spec; else computed
+    (jobs.trajectories) and written there atomically, with the other files' metadata."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = out / TRAJECTORIES
+    if path.exists():
+        try:
+            table = pq.read_table(path)
+        except (OSError, pa.ArrowException):  # a damaged cache is rebuilt
+            table = None
+        if table is not None and (table.schema.metadata or {}).get(b"gimbal_mc.spec") == spec_text.encode():
+            return table.to_pandas()
+    from jobs.trajectories import trajectory_subset
+
+    traj = trajectory_subset(spec, out, n=TRAJECTORY_SAMPLES, dt_out_s=TRAJECTORY_DT_S)
+    meta = store.file_metadata(spec_text, spec.preset)
+    store.write_atomic(pa.Table.from_pandas(traj, preserve_index=False), path, meta)
+    return traj
+
+
+def _spec_text(out: Path) -> str:
+    path = out / "spec.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found")
+    return path.read_text()
+
+
+# --------------------------------------------------------------------------- helpers
+
+def gain_label(gain: float) -> str:
+    return "W/O (K_s = 0)" if gain == 0 else f"W (K_s = {gain:g})"
+
+
+def gain_color(gains: Sequence[float], gain: float) -> str:
+    if gain == 0:
+        return BASELINE_COLOR
+    others = [g for g in gains if g != 0]
+    return GAIN_COLORS[others.index(gain) % len(GAIN_COLORS)]
+
+
+def _fmt(v: Any) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    return f"{float(v):.4g}"
+
+
+def _esc(text: Any) -> str:
+    return html.escape(str(text), quote=True)
+
+
+def table_html(frame: pd.DataFrame) -> str:
+    """A DataFrame as an HTML table: counts as integers, other numbers to 5 significant
+    digits, missing values as n/a."""
+    frame = frame.copy()
+    for col in frame.columns:
+        if col in COUNT_COLUMNS and pd.api.types.is_numeric_dtype(frame[col]):
+            frame[col] = frame[col].round().astype("Int64")
+    return frame.to_html(index=False, na_rep="n/a", float_format=lambda x: f"{x:.5g}", border=0,
+                         classes="tbl", escape=True)
+
+
+def _style(gain: float) -> str:
+    """The W/O reference is dashed (and drawn on top), so that it stays visible where the curves coincide."""
+    return "--" if gain == 0 else "-"
+
+
+def _headroom(ax, factor: float = 1.3) -> None:
+    """Room above the bars for the legend."""
+    low, high = ax.get_ylim()
+    ax.set_ylim(low, low + (high - low) * factor)
+
+
+def _central(values: np.ndarray, share: float = 0.99) -> tuple[np.ndarray, int]:
+    """The values inside the central ``share`` when the tails reach far beyond it (more than
+    five times its width), else all of them; and how many were left out."""
+    if values.size < 50:
+        return values, 0
+    lo, hi = np.quantile(values, [(1 - share) / 2, (1 + share) / 2])
+    width = hi - lo
+    if width <= 0 or (values.max() - values.min()) <= 5 * width:
+        return values, 0
+    inside = values[(values >= lo) & (values <= hi)]
+    return inside, int(values.size - inside.size)
+
+
+def _finite(values) -> np.ndarray:
+    x = np.asarray(values, dtype=np.float64)
+    return x[np.isfinite(x)]
+
+
+def _bins(values: np.ndarray, n: int | None = None) -> np.ndarray:
+    if values.size == 0:
+        return np.linspace(0.0, 1.0, 11)
+    lo, hi = float(values.min()), float(values.max())
+    if hi - lo <= 1e-12 * max(1.0, abs(lo)):
+        half = max(abs(lo) * 1e-3, 1e-9)
+        lo, hi = lo - half, hi + half
+    if n is None:
+        n = int(np.clip(np.sqrt(values.size) * 1.5, 10, 60))
+    return np.linspace(lo, hi, n + 1)
+
+
+class Figures:
+    """matplotlib figures (no pyplot: nothing global), rendered to reproducible PNG bytes."""
+
+    def __init__(self) -> None:
+        import matplotlib
+        import matplotlib.style
+
+        self.mpl = matplotlib
+        self.rc = {"font.size": 10, "axes.grid": True, "grid.alpha": 0.3, "axes.titlesize": 10,
+                   "legend.fontsize": 8, "figure.dpi": DPI, "savefig.dpi": DPI, "path.simplify": True,
+                   "svg.hashsalt": "gimbal-mc"}
+
+    def new(self, ncols: int = 1, nrows: int = 1, width: float = 10.0, height: float = 3.8):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=(width, height * nrows), dpi=DPI, layout="constrained")
+        FigureCanvasAgg(fig)
+        axes = fig.subplots(nrows, ncols, squeeze=False)
+        return fig, [ax for row in axes for ax in row]
+
+    def png(self, fig) -> bytes:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=DPI, metadata={"Software": None})
+        return buf.getvalue()
+
+    @contextlib.contextmanager
+    def context(self):
+        """matplotlib's default style plus this report's settings, whatever the user's matplotlibrc;
+        every figure is made and drawn inside it."""
+        with self.mpl.style.context("default"), self.mpl.rc_context(self.rc):
+            yield
+
+
+def img_html(png: bytes, alt: str, caption: str) -> str:
+    data = base64.b64encode(png).decode("ascii")
+    return (f'<figure><img alt="{_esc(alt)}" src="data:image/png;base64,{data}">'
+            f"<figcaption>{caption}</figcaption></figure>\n")
+
+
+# --------------------------------------------------------------------------- plots
+
+def distribution_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], metric: str) -> tuple[bytes, str]:
+    """Histogram and empirical CDF of one metric, gain 0 and every other gain overlaid."""
+    fig, (hist, ecdf) = figs.new(ncols=2)
+    label = LABELS.get(metric, metric)
+    values = {g: runs.loc[runs["gain"] == g, metric].to_numpy(dtype=np.float64) for g in gains}
+    edges = _bins(np.concatenate([_finite(v) for v in values.values()]))
+    notes = []
+    for g in gains:
+        v = values[g]
+        ok = _finite(v)
+        missing = v.size - ok.size
+        color = gain_color(gains, g)
+        name = f"{gain_label(g)}: {ok.size} runs" + (f" ({missing} more without a value, not shown)" if missing else "")
+        if ok.size:
+            hist.hist(ok, bins=edges, histtype="stepfilled", alpha=0.25, color=color)
+            hist.hist(ok, bins=edges, histtype="step", linewidth=1.4, color=color, linestyle=_style(g), label=name,
+                      zorder=3 if g == 0 else 2)
+            x = np.sort(ok)
+            y = np.arange(1, x.size + 1) / max(v.size, 1)
+            if x.size > ECDF_POINTS:  # thinned to well below a pixel: the same curve, faster to draw
+                keep = np.unique(np.linspace(0, x.size - 1, ECDF_POINTS).round().astype(np.int64))
+                x, y = x[keep], y[keep]
+            ecdf.step(np.concatenate([[x[0]], x]), np.concatenate([[0.0], y]), where="post", color=color,
+                      linewidth=1.4, linestyle=_style(g), label=gain_label(g), zorder=3 if g == 0 else 2)
+        else:
+            hist.plot([], [], color=color, linestyle=_style(g), label=name)
+            ecdf.plot([], [], color=color, linestyle=_style(g), label=gain_label(g))
+        if missing:
+            notes.append(f"{gain_label(g)}: {missing} of {v.size} runs")
+    if not any(_finite(v).size for v in values.values()):
+        for ax in (hist, ecdf):
+            ax.text(0.5, 0.5, "no run has a value (all unsettled or failed)", transform=ax.transAxes,
+                    ha="center", va="center")
+    _headroom(hist)
+    hist.set_xlabel(label)
+    hist.set_ylabel("runs per bin")
+    hist.set_title(f"{label}: histogram")
+    hist.legend(loc="upper right")
+    ecdf.set_xlabel(label)
+    ecdf.set_ylabel("fraction of runs ≤ x")
+    ecdf.set_ylim(-0.02, 1.02)
+    ecdf.set_title(f"{label}: empirical CDF (over all runs)")
+    ecdf.legend(loc="lower right")
+    caption = f"{_esc(label)}: histogram (left) and empirical CDF (right), per gain."
+    if notes:
+        caption += (' <span class="note">Runs without a value (unsettled or failed) are left out of the '
+                    "histogram, and the CDF ends at the fraction of runs that have one. Without a value: "
+                    f"{_esc('; '.join(notes))}.</span>")
+    return figs.png(fig), caption
+
+
+def paired_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], metric: str) -> tuple[bytes, str]:
+    """Histogram of the paired difference metric(gain) - metric(0) per non-zero gain."""
+    others = [g for g in gains if g != 0]
+    wide = runs.pivot(index="sample", columns="gain", values=metric)
+    fig, axes = figs.new(ncols=len(others), width=min(10.0, 5.0 * len(others)) if len(others) > 1 else 8.0)
+    unit = UNITS.get(metric, "")
+    label = LABELS.get(metric, metric)
+    notes: list[str] = []
+    notes_range: list[str] = []
+    for ax, g in zip(axes, others):
+        d = (wide[g] - wide[0.0]).to_numpy(dtype=np.float64)
+        ok = _finite(d)
+        color = gain_color(gains, g)
+        if ok.size:
+            shown, outside = _central(ok)
+            ax.hist(shown, bins=_bins(shown), color=color, alpha=0.6, edgecolor=color)
+            mean = float(ok.mean())
+            ax.axvline(mean, color="black", linewidth=1.6, label=f"mean {mean:.4g} {unit}".rstrip())
+            if outside:
+                notes_range.append(f"K_s = {g:g}: {outside} of {ok.size} pairs outside the central 99 % are not "
+                                   f"drawn (the differences range from {ok.min():.4g} to {ok.max():.4g} {unit})")
+        else:
+            ax.text(0.5, 0.5, "no pair where both runs have a value", transform=ax.transAxes, ha="center")
+        ax.axvline(0.0, color="black", linestyle="--", linewidth=1.0, label="zero (no difference)")
+        ax.set_xlabel(f"difference in {label}\n(K_s = {g:g} minus K_s = 0; negative = better with feedback)")
+        _headroom(ax)
+        ax.set_ylabel("sample pairs per bin")
+        ax.set_title(f"paired difference, K_s = {g:g} vs 0: {ok.size} of {d.size} pairs")
+        ax.legend(loc="best")
+        if d.size - ok.size:
+            notes.append(f"K_s = {g:g}: {d.size - ok.size} of {d.size} pairs")
+    caption = (f"Paired difference of the {_esc(label)} (same samples at both gains), with the mean (solid) "
+               "and zero (dashed); the mean is over every pair with both values.")
+    if notes_range:
+        caption += f" {_esc('; '.join(notes_range))}."
+    if notes:
+        caption += (' <span class="note">Pairs where either run has no value (unsettled or failed) are left out: '
+                    f"{_esc('; '.join(notes))}.</span>")
+    return figs.png(fig), caption
+
+
+def tornado_figure(figs: Figures, sens: pd.DataFrame, gains: Sequence[float]) -> tuple[bytes, str] | None:
+    """|Spearman rho| of each parameter: settling time at gain 0 and its benefit per non-zero gain."""
+    panels = [(0.0, SETTLING, f"{LABELS[SETTLING]}, W/O (K_s = 0)")]
+    panels += [(g, f"benefit:{SETTLING}", f"benefit (K_s = {g:g} minus 0) in settling time, 2 % band")
+               for g in gains if g != 0]
+    chosen = []
+    for g, m, title in panels:
+        sub = sens[(sens["gain"] == g) & (sens["metric"] == m)]
+        if not sub.empty:
+            chosen.append((sub, title))
+    if not chosen:
+        return None
+    n_params = max(len(sub) for sub, _ in chosen)
+    ncols = min(2, len(chosen))
+    nrows = math.ceil(len(chosen) / ncols)
+    fig, axes = figs.new(ncols=ncols, nrows=nrows, height=max(2.6, 0.45 * n_params + 1.4))
+    for ax, (sub, title) in zip(axes, chosen):
+        rho = sub["spearman_rho"].to_numpy(dtype=np.float64)
+        mag = np.where(np.isfinite(rho), np.abs(rho), 0.0)
+        order = np.lexsort((sub["parameter"].astype(str).to_numpy(), mag))  # smallest at the bottom
+        names = sub["parameter"].astype(str).to_numpy()[order]
+        colors = ["#d62728" if r > 0 else "#1f77b4" if r < 0 else "#999999" for r in rho[order]]
+        ax.barh(np.arange(len(order)), mag[order], color=colors)
+        ax.set_yticks(np.arange(len(order)), names)
+        for y, r, m in zip(range(len(order)), rho[order], mag[order]):
+            text = "n/a" if not np.isfinite(r) else f"{r:+.2f}"
+            if m > 0.85:
+                ax.text(m - 0.02, y, text, va="center", ha="right", fontsize=8, color="white")
+            else:
+                ax.text(m + 0.02, y, text, va="center", ha="left", fontsize=8)
+        ax.set_xlim(0.0, 1.0)
+        ax.set_xlabel("|Spearman rank correlation ρ| (unitless)")
+        ax.set_title(title)
+        ax.grid(axis="y", visible=False)
+    for ax in axes[len(chosen):]:
+        ax.set_visible(False)
+    from matplotlib.patches import Patch
+
+    axes[0].legend(handles=[Patch(color="#d62728", label="ρ > 0 (larger parameter, larger value)"),
+                            Patch(color="#1f77b4", label="ρ < 0")], loc="lower right")
+    caption = ("Tornado chart: the magnitude of the Spearman rank correlation of each dispersed parameter with the "
+               "settling time (2 % band) without feedback and with its paired benefit; the signed value is "
+               "printed at each bar.")
+    return figs.png(fig), caption
+
+
+def envelope_figure(figs: Figures, traj: pd.DataFrame, gains: Sequence[float], step_rad: float) -> tuple[bytes, str]:
+    """p05 / p50 / p95 of beta over the samples at each t, per gain, with the 2 % band."""
+    fig, (full, zoom) = figs.new(ncols=2, height=4.2)
+    band = sorted((step_rad * 0.98, step_rad * 1.02))
+    counts = []
+    for ax in (full, zoom):
+        ax.axhspan(band[0], band[1], color="#2ca02c", alpha=0.15, label=f"±2 % band around {step_rad:g} rad")
+        ax.axhline(step_rad, color="#2ca02c", linewidth=0.8)
+    for g in gains:
+        sub = traj[traj["gain"] == g]
+        if sub.empty:
+            continue
+        wide = sub.pivot_table(index="sample", columns="t_s", values="beta_rad", aggfunc="first", dropna=False)
+        t = wide.columns.to_numpy(dtype=np.float64)
+        y = wide.to_numpy(dtype=np.float64)
+        counts.append(f"{gain_label(g)}: {y.shape[0]} samples")
+        color = gain_color(gains, g)
+        with warnings.catch_warnings():  # a time where every sample is NaN gives NaN, silently
+            warnings.simplefilter("ignore", RuntimeWarning)
+            p05, p50, p95 = np.nanpercentile(y, [5.0, 50.0, 95.0], axis=0)
+        for ax in (full, zoom):
+            if y.shape[0] < CASE_TABLE_BELOW:
+                for row in y:
+                    ax.plot(t, row, color=color, linewidth=0.5, alpha=0.35)
+            ax.fill_between(t, p05, p95, color=color, alpha=0.2, linewidth=0, label=f"{gain_label(g)}: p05-p95")
+            ax.plot(t, p50, color=color, linewidth=1.6, linestyle=_style(g), label=f"{gain_label(g)}: median",
+                    zorder=3 if g == 0 else 2)
+    lo, hi = sorted((step_rad * 0.95, step_rad * 1.05))
+    zoom.set_ylim(lo, hi)
+    full.set_title("step response β(t), percentile envelope over the samples")
+    zoom.set_title("the same, within ±5 % of the commanded step")
+    for ax in (full, zoom):
+        ax.set_xlabel("time t [s]")
+        ax.set_ylabel("gimbal angle β [rad]")
+    full.legend(loc="lower right")
+    caption = ("Percentile envelope (5th to 95th percentile, shaded; median, line, dashed for W/O) of the step "
+               "response over "
+               f"the first samples of the campaign ({_esc('; '.join(counts))}), re-simulated with their "
+               "trajectories; the green band is ±2 % of the commanded step.")
+    return figs.png(fig), caption
+
+
+# --------------------------------------------------------------------------- sections
+
+def _section(ident: str, title: str, body: str) -> str:
+    return f'<section id="{ident}">\n<h2>{_esc(title)}</h2>\n{body}</section>\n'
+
+
+def _runs_section(runs: pd.DataFrame, gains: Sequence[float]) -> str:
+    import engine
+
+    rows = []
+    for g in gains:
+        frame = runs[runs["gain"] == g]
+        row: dict[str, Any] = {"gain": g, "runs": len(frame)}
+        for m in ("settling_time_2pct_s", "settling_time_5pct_s"):
+            if m in frame:
+                row[f"no {m} (unsettled)"] = int((~np.isfinite(frame[m].to_numpy(dtype=np.float64))).sum())
+        status = frame["status"].astype(str).value_counts()
+        for s in engine.STATUS_NAMES:
+            row[f"status {s}"] = int(status.get(s, 0))
+        other = int(status.drop(list(engine.STATUS_NAMES), errors="ignore").sum())
+        if other:
+            row["status other"] = other
+        rows.append(row)
+    body = ("<p>Runs per gain, how many have no settling time (the response did not stay in the band before "
+            "the horizon: NaN, left out of the histograms and of the paired differences), and the engine's "
+            "status counts.</p>\n")
+    return _section("runs", "Runs and unsettled responses", body + table_html(pd.DataFrame(rows)))
+
+
+def _headline_section(summary: pd.DataFrame) -> str:
+    parts = []
+    marginal = summary[(summary["table"] == "marginal") & summary["metric"].isin(HEADLINE)]
+    cols = [c for c in ("gain", "metric", "n", "n_nan", "mean", "p50", "p95", "tolerance_upper", "p_comply")
+            if c in marginal and (c != "p_comply" or marginal[c].notna().any())]
+    parts.append("<h3>Per gain (marginal)</h3>\n<p>n: runs with a value; n_nan: runs without one (unsettled or "
+                 "failed); tolerance_upper: Wilks one-sided 95 %/95 % upper tolerance bound.</p>\n")
+    parts.append(table_html(marginal[cols]))
+    paired = summary[(summary["table"] == "paired") & summary["metric"].isin(HEADLINE)]
+    if not paired.empty:
+        cols = [c for c in ("gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high",
+                            "win_rate", "win_ci_low", "win_ci_high", "n_only_gain_settled",
+                            "n_only_baseline_settled", "n_neither") if c in paired]
+        parts.append("<h3>Paired against gain 0 (negative difference = better with feedback)</h3>\n"
+                     "<p>mean_difference: mean of metric(gain) − metric(0) over the samples where both have a "
+                     "value, with its 95 % t interval; win_rate: share of pairs where the gain is better, with "
+                     "its Wilson 95 % interval.</p>\n")
+        parts.append(table_html(paired[cols]))
+    compliance = summary[summary["table"] == "compliance"]
+    if not compliance.empty:
+        cols = [c for c in ("gain", "requirement", "n", "successes", "probability", "ci_low", "ci_high")
+                if c in compliance]
+        parts.append("<h3>Requirements</h3>\n<p>Probability of meeting each requirement (a run without a value "
+                     "fails it), with the Clopper-Pearson 95 % interval.</p>\n")
+        parts.append(table_html(compliance[cols]))
+    return _section("headline", "Headline statistics", "".join(parts))
+
+
+def _cases_section(runs: pd.DataFrame) -> str:
+    cols = ["case", "gain", "overshoot_pct", "settling_time_2pct_s", "settling_time_5pct_s"]
+    frame = runs.sort_values(["sample", "gain"], kind="stable")[[c for c in cols if c in runs]]
+    body = ("<p>One row per case and gain (a design with few cases: the values themselves instead of their "
+            "distributions). n/a: no value (unsettled).</p>\n")
+    return _section("cases", "Cases", body + table_html(frame))
+
+
+def _facts(spec: CampaignSpec, runs: pd.DataFrame, runs_version: str | None) -> str:
+    items = [("campaign", spec.name), ("design", spec.design),
+             ("sampler", spec.sampler if spec.design == "sampled" else "n/a"),
+             ("samples", str(runs["sample"].nunique())), ("gains K_s", ", ".join(f"{g:g}" for g in spec.gains)),
+             ("preset", spec.preset), ("horizon", f"{spec.t_end_s:g} s"), ("seed", str(spec.seed)),
+             ("requirements", "; ".join(str(r) for r in spec.requirements) or "none"),
+             ("gimbal-mc version", store.package_version())]
+    if runs_version is not None and runs_version != store.package_version():
+        items.append(("runs written by version", runs_version))
+    return "<dl class=\"facts\">\n" + "".join(f"<dt>{_esc(k)}</dt><dd>{_esc(v)}</dd>\n" for k, v in items) + "</dl>\n"
+
+
+# --------------------------------------------------------------------------- the report
+
+def build_report(out_dir: Path | str) -> Path:
+    """Write DIR/report.html from a finished campaign directory; returns its path."""
+    import pyarrow.parquet as pq
+
+    out = Path(out_dir)
+    for name in ("runs.parquet", "summary.parquet", "sensitivity.parquet"):
+        if not (out / name).exists():
+            raise FileNotFoundError(f"{out / name} not found (is the campaign complete?)")
+    spec_text = _spec_text(out)
+    spec = CampaignSpec.from_mapping(json.loads(spec_text))
+    runs = pd.read_parquet(out / "runs.parquet")
+    summary = pd.read_parquet(out / "summary.parquet")
+    sens = pd.read_parquet(out / "sensitivity.parquet")
+    runs_version = (pq.read_schema(out / "runs.parquet").metadata or {}).get(b"gimbal_mc.version")
+    runs_version = runs_version.decode() if runs_version is not None else None
+    traj = load_trajectories(spec, out, spec_text)
+    figs = Figures()
+    with figs.context():
+        sections = _sections(spec, spec_text, runs, summary, sens, traj, figs)
+    doc = ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+           f"<title>{_esc(spec.name)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n"
+           f"<h1>{_esc(spec.name)}</h1>\n{_facts(spec, runs, runs_version)}" + "".join(sections)
+           + f"<footer><p>gimbal-mc {_esc(store.package_version())}</p></footer>\n</body>\n</html>\n")
+    path = out / REPORT
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(doc, encoding="utf-8")
+    os.replace(tmp, path)
+    return path
+
+
+def _sections(spec: CampaignSpec, spec_text: str, runs: pd.DataFrame, summary: pd.DataFrame, sens: pd.DataFrame,
+              traj: pd.DataFrame, figs: Figures) -> list[str]:
+    gains = sorted(float(g) for g in spec.gains)
+    others = [g for g in gains if g != 0]
+    n_samples = int(runs["sample"].nunique())
+    case_table = "case" in runs.columns and spec.design != "sampled" and n_samples < CASE_TABLE_BELOW
+    sections = [_runs_section(runs, gains), _headline_section(summary)]
+    if case_table:
+        sections.append(_cases_section(runs))
+    else:
+        body = "".join(_fig(distribution_figure(figs, runs, gains, m), f"distribution of {m}")
+                       for m in (SETTLING, "overshoot_pct") if m in runs)
+        sections.append(_section("distributions", "Distributions: settling time and overshoot, W versus W/O",
+                                 body))
+        if others:
+            sections.append(_section("paired", "Paired differences of the settling time",
+                                     _fig(paired_figure(figs, runs, gains, SETTLING),
+                                          "paired difference of settling_time_2pct_s")))
+    tornado = tornado_figure(figs, sens, gains)
+    sections.append(_section("drivers", "Drivers: Spearman rank correlation",
+                             _fig(tornado, "tornado chart") if tornado is not None else
+                             '<p class="note">No dispersed parameter: no rank correlations.</p>\n'))
+    step_rad = spec.sim_options().step_rad
+    sections.append(_section("envelope", "Step-response envelope",
+                             _fig(envelope_figure(figs, traj, gains, step_rad), "step response envelope")))
+    pretty = json.dumps(json.loads(spec_text), indent=2, sort_keys=True, ensure_ascii=False)
+    sections.append(_section("spec", "Campaign spec", f"<pre>{_esc(pretty)}</pre>\n"))
+    return sections
+
+
+def _fig(result: tuple[bytes, str], alt: str) -> str:
+    png, caption = result
+    return img_html(png, alt, caption)
