@@ -55,6 +55,25 @@ def _spearman(x: np.ndarray, y: np.ndarray) -> tuple[int, float, float]:
     return n, float(res.statistic), float(res.pvalue)
 
 
+def _centred_ranks(v: np.ndarray) -> np.ndarray:
+    r = sps.rankdata(v)
+    return r - r.mean()
+
+
+def _pearson_of_ranks(rx: np.ndarray, ry: np.ndarray) -> tuple[float, float]:
+    """Spearman's rho as the Pearson correlation of (centred, average) ranks, with
+    scipy.stats.spearmanr's two-sided p-value (Student t, n - 2 degrees of freedom)."""
+    sx, sy = float(np.dot(rx, rx)), float(np.dot(ry, ry))
+    if sx == 0.0 or sy == 0.0:
+        return math.nan, math.nan
+    rho = float(np.clip(np.dot(rx, ry) / math.sqrt(sx * sy), -1.0, 1.0))
+    n = rx.size
+    if abs(rho) == 1.0:
+        return rho, 0.0
+    t = rho * math.sqrt((n - 2) / ((1.0 - rho) * (1.0 + rho)))
+    return rho, float(2.0 * sps.t.sf(abs(t), n - 2))
+
+
 def spearman_drivers(runs: pd.DataFrame, params: Sequence[str], metrics: Sequence[str] | None = None, *,
                      baseline_gain: float | None = 0.0) -> pd.DataFrame:
     """Spearman rank correlation of each parameter with each metric, per gain.
@@ -74,7 +93,19 @@ def spearman_drivers(runs: pd.DataFrame, params: Sequence[str], metrics: Sequenc
     if missing:
         raise ValueError(f"parameters not in runs: {missing}")
     rows = []
+    param_ranks: dict[int, dict[str, np.ndarray]] = {}
     for (gain, name), (x, y) in _per_sample(runs, params, cols, baseline_gain).items():
+        complete = np.isfinite(y).all() and all(np.isfinite(x[p].to_numpy(dtype=float)).all() for p in params)
+        if complete and y.size >= 3 and np.ptp(y) > 0:
+            # every pair uses every sample: rank each column once (a million-sample
+            # campaign ranks 1e6 values per column; per-pair spearmanr re-ranked them 2x per pair)
+            ranks = param_ranks.setdefault(id(x), {p: _centred_ranks(x[p].to_numpy(dtype=float)) for p in params})
+            ry = _centred_ranks(y)
+            for p in params:
+                rho, pval = _pearson_of_ranks(ranks[p], ry)
+                rows.append({"gain": gain, "metric": name, "parameter": p, "n": int(y.size), "spearman_rho": rho,
+                             "p_value": pval})
+            continue
         for p in params:
             n, rho, pval = _spearman(x[p].to_numpy(dtype=float), y)
             rows.append({"gain": gain, "metric": name, "parameter": p, "n": n, "spearman_rho": rho,

@@ -493,7 +493,7 @@ def build_report(out_dir: Path | str) -> Path:
             raise FileNotFoundError(f"{out / name} not found (is the campaign complete?)")
     spec_text = _spec_text(out)
     spec = CampaignSpec.from_mapping(json.loads(spec_text))
-    runs = pd.read_parquet(out / "runs.parquet")
+    runs = store.read_runs(out / "runs.parquet")
     summary = pd.read_parquet(out / "summary.parquet")
     sens = pd.read_parquet(out / "sensitivity.parquet")
     runs_version = (pq.read_schema(out / "runs.parquet").metadata or {}).get(b"gimbal_mc.version")

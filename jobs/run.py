@@ -167,7 +167,7 @@ def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) ->
 
     from jobs import drivers, stats
 
-    runs = pd.read_parquet(out / "runs.parquet")
+    runs = store.read_runs(out / "runs.parquet")
     requirements = [{"metric": r.metric, "op": r.op, "limit": r.limit} for r in spec.requirements]
     marginal = stats.summarize(runs, requirements=requirements, seed=spec.seed)
     paired = stats.paired_benefit(runs, seed=spec.seed)

@@ -22,6 +22,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Iterable, Iterator
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -123,6 +124,27 @@ def merge_parts(out: Path, segments: Iterable[Segment], dest: Path, meta: dict[b
     writer.close()
     os.replace(tmp, dest)
     return total
+
+
+def read_runs(path: Path) -> pd.DataFrame:
+    """runs.parquet as a DataFrame, lean: numeric columns filled row group by row group
+    into preallocated arrays, strings (status, case) read as categories, so a
+    million-sample table costs its numbers and one row group, not two full copies."""
+    pf = pq.ParquetFile(path)
+    n = pf.metadata.num_rows
+    schema = pf.schema_arrow
+    strings = [f.name for f in schema if pa.types.is_string(f.type) or pa.types.is_large_string(f.type)]
+    numeric = [f for f in schema if f.name not in strings]
+    data = {f.name: np.empty(n, dtype=f.type.to_pandas_dtype()) for f in numeric}
+    offset = 0
+    for i in range(pf.num_row_groups):
+        group = pf.read_row_group(i, columns=list(data))
+        for name, arr in data.items():
+            arr[offset:offset + group.num_rows] = group.column(name).to_numpy()
+        offset += group.num_rows
+    for name in strings:
+        data[name] = pq.read_table(path, columns=[name], read_dictionary=[name]).column(name).to_pandas()
+    return pd.DataFrame({name: data[name] for name in schema.names}, copy=False)
 
 
 def read_spec_json(out: Path) -> str | None:

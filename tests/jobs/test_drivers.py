@@ -108,3 +108,16 @@ def test_sobol_nan_and_layout_errors():
     with pytest.raises(ValueError, match="do not fit"):  # 320 rows: neither 7 nor 12 rows per base sample
         drivers.sobol_indices(bare, five, ["iae"])
 
+
+
+def test_fast_rank_path_equals_scipy_spearmanr():
+    import scipy.stats as sps
+
+    from jobs import drivers as d
+
+    rng = np.random.default_rng(9)
+    x = rng.uniform(size=500)
+    y = np.round(3 * x + rng.normal(size=500), 1)  # ties, as in integer metrics
+    rho, p = d._pearson_of_ranks(d._centred_ranks(x), d._centred_ranks(y))
+    ref = sps.spearmanr(x, y)
+    assert rho == pytest.approx(ref.statistic, abs=1e-12) and p == pytest.approx(ref.pvalue, rel=1e-6, abs=1e-300)
