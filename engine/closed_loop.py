@@ -34,8 +34,9 @@ from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CF
                             T_DL, T_S, Z)
 from engine.control import initial_current
 from engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
-                              ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, graded_size, invert_stage_matrix,
-                              illinois_converged, illinois_point, illinois_update, linear_part, sign, step_mode)
+                              ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch,
+                              illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
+                              mode_after_switch, sign, step_mode, step_plan)
 from engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from engine.plant import dahl_shape, dahl_shape_slope
 
@@ -431,44 +432,28 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
             for j in range(ny):
                 vals[j] = y[j, 0]
             mode = step_mode(vals, p, s, cfg, fb)
-            if grade_h > 0.0:
-                h_try = graded_size(grade_h, grade_i, h_left)
-                invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
-                jet_step(y, h_try, minv_part, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
-                         work, y_new)
-            elif h_left == dt:
-                h_try = dt
+            h_try, on_grid = step_plan(grade_h, grade_i, h_left, dt)
+            if on_grid:
                 jet_step(y, dt, minvs[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
                          work, y_new)
             else:
-                h_try = h_left
-                jet_partial_step(y, h_left, jacs[mode], minv_part, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m,
-                                 pi, pj, tmp, work, y_new)
-            if not _switched(y_new, p, s):
+                invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
+                jet_step(y, h_try, minv_part, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
+                         work, y_new)
+            event = _switched(y_new, p, s)
+            if not event:
                 h = h_try
-                h_left = h_left - h if h < h_left else 0.0
-                event = False
-                if grade_h > 0.0:
-                    grade_i += 1
-                    if h_left == 0.0:
-                        grade_h = 0.0
+                h_left, grade_h, grade_i = after_accept(h, h_left, grade_h, grade_i)
             else:
                 h = _locate(y, h_try, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jacs[mode],
                             minv_part, mwork, _margin(y_new, p, s), y_new)
-                h_left = h_left - h if h < h_left else 0.0
-                event = True
-                grade_h = h_left
-                grade_i = 0
-                grade_next = True
+                h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
             t += h
             y[:, :] = y_new
             if event:
                 events += 1
                 n_t = p[K_T] * y[I_M, 0] - y[T_D, 0]
-                if s != 0.0:
-                    s_new = 0.0 if abs(n_t) <= max(p[T_S], p[T_C]) else sign(n_t)
-                else:
-                    s_new = sign(n_t)
+                s_new = mode_after_switch(s, n_t, max(p[T_S], p[T_C]))
                 _jump(y, p, pja, inv_tdl, s, s_new, sign(n_t), cfg, fb, filters, nf, m, pi, pj, tmp, js)
                 s = s_new
                 if events >= max_events:

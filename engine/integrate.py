@@ -297,6 +297,43 @@ def graded_size(grade_h, grade_i, h_left):
 
 
 @inline
+def step_plan(grade_h, grade_i, h_left, dt):
+    """(size of the next (sub-)step, whether it is a full grid step with its stored matrix)."""
+    if grade_h > 0.0:
+        return graded_size(grade_h, grade_i, h_left), False
+    if h_left != dt:
+        return h_left, False  # the horizon's last, shorter step
+    return dt, True
+
+
+@inline
+def after_accept(h, h_left, grade_h, grade_i):
+    """Step bookkeeping after a (sub-)step of size h without a switch: (h_left, grade_h, grade_i)."""
+    h_left = h_left - h if h < h_left else 0.0
+    if grade_h > 0.0:
+        grade_i += 1
+        if h_left == 0.0:
+            grade_h = 0.0
+    return h_left, grade_h, grade_i
+
+
+@inline
+def after_switch(h, h_left):
+    """After a switch h into the step: the rest of the step is graded, and so is the next one.
+    Returns (h_left, grade_h, grade_i, grade_next)."""
+    h_left = h_left - h if h < h_left else 0.0
+    return h_left, h_left, 0, True
+
+
+@inline
+def mode_after_switch(s, net_torque, limit):
+    """The motion mode after a switch from mode s, given the torque static friction must hold."""
+    if s != 0.0 and abs(net_torque) <= limit:
+        return 0.0  # slip -> stick
+    return sign(net_torque)  # reversal, or breakaway from stick
+
+
+@inline
 def step_mode(y, p, s, cfg, fb):
     """Which linear part applies from state y: stuck or slipping, voltage limited or not."""
     sat = abs(command_voltage(y, p, cfg, fb)) > cfg[CFG_VLIM]
@@ -426,31 +463,20 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             grade_next = False
         while h_left > 0.0:
             mode = step_mode(y, p, s, cfg, fb)
-            if grade_h > 0.0 or h_left != dt:
-                # a graded sub-step after a switch, or the horizon's last, shorter step
-                h_try = graded_size(grade_h, grade_i, h_left) if grade_h > 0.0 else h_left
+            h_try, on_grid = step_plan(grade_h, grade_i, h_left, dt)
+            mi = mode
+            if not on_grid:
                 invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
                 mi = PARTIAL
-            else:
-                h_try = dt
-                mi = mode
             ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
-            if not switched(y_new, p, s):
+            event = switched(y_new, p, s)
+            if not event:
                 h = h_try
-                h_left = h_left - h if h < h_left else 0.0
-                event = False
-                if grade_h > 0.0:
-                    grade_i += 1
-                    if h_left == 0.0:
-                        grade_h = 0.0
+                h_left, grade_h, grade_i = after_accept(h, h_left, grade_h, grade_i)
             else:
                 h = locate_switch(y, h_try, switching_margin(y_new, p, s), p, s, cfg, fb, filters, nf,
                                   jacs[mode], minvs, mwork, work, ys, f, buf, y_new)
-                h_left = h_left - h if h < h_left else 0.0
-                event = True
-                grade_h = h_left
-                grade_i = 0
-                grade_next = True
+                h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
             v_new = applied_voltage(y_new, p, cfg, fb)
             metrics_update(acc, t, h, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
                            y_new[I_M], r, q, rw, s == 0.0)
@@ -462,14 +488,10 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 events += 1
                 if s != 0.0:
                     y[BETA_DOT] = 0.0
-                    n_torque = holding_torque(y, p)
-                    if abs(n_torque) <= holding_limit(p):
-                        s = 0.0
-                        metrics_stick(acc)
-                    else:
-                        s = sign(n_torque)
-                else:
-                    s = sign(holding_torque(y, p))
+                s_new = mode_after_switch(s, holding_torque(y, p), holding_limit(p))
+                if s != 0.0 and s_new == 0.0:
+                    metrics_stick(acc)
+                s = s_new
                 v_prev = applied_voltage(y, p, cfg, fb)
                 if events >= max_events:
                     status = ST_EVENT_LIMIT
