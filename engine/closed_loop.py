@@ -34,7 +34,7 @@ from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CF
                             T_DL, T_S, Z)
 from engine.control import initial_current
 from engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
-                              ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch,
+                              ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
                               mode_after_switch, sign, step_mode, step_plan)
 from engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
@@ -423,11 +423,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     grade_i = 0
     grade_next = True  # the start is a switch too: the current rises with L_M/R_M
     for k in range(n_steps):
-        h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
-        if grade_next:
-            grade_h = h_left
-            grade_i = 0
-            grade_next = False
+        h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
         while h_left > 0.0:
             for j in range(ny):
                 vals[j] = y[j, 0]

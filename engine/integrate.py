@@ -297,6 +297,16 @@ def graded_size(grade_h, grade_i, h_left):
 
 
 @inline
+def grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next):
+    """Start of grid step k: its length, and the graded segment a switch asked for.
+    Returns (h_left, grade_h, grade_i, grade_next)."""
+    h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
+    if grade_next:
+        return h_left, h_left, 0, False
+    return h_left, grade_h, grade_i, False
+
+
+@inline
 def step_plan(grade_h, grade_i, h_left, dt):
     """(size of the next (sub-)step, whether it is a full grid step with its stored matrix)."""
     if grade_h > 0.0:
@@ -456,11 +466,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     grade_i = 0
     grade_next = True  # the start is a switch too: the current rises with L_M/R_M
     for k in range(n_steps):
-        h_left = dt if k < n_steps - 1 else t_end - (n_steps - 1) * dt
-        if grade_next:
-            grade_h = h_left
-            grade_i = 0
-            grade_next = False
+        h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
         while h_left > 0.0:
             mode = step_mode(y, p, s, cfg, fb)
             h_try, on_grid = step_plan(grade_h, grade_i, h_left, dt)
