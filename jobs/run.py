@@ -14,7 +14,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator, Protocol
 
 import pandas as pd
 
@@ -25,6 +25,28 @@ from jobs.spec import CampaignSpec
 
 #: progress callback: (samples done, samples total, seconds elapsed)
 Progress = Callable[[int, int, float], None]
+
+
+class Runner(Protocol):
+    """Where chunks are simulated. ``run_segments`` yields (segment, rows) pairs, in any
+    order, for every segment it is given; rows are :func:`simulate_chunk`'s. The caller
+    writes each part file itself, so a runner never touches the results directory, and
+    may close the iterator early (cancel), after which the runner drops the rest."""
+
+    def run_segments(self, spec: CampaignSpec, segments: list[tuple[int, int]]
+                     ) -> Iterator[tuple[tuple[int, int], pd.DataFrame]]: ...
+
+
+class LocalRunner:
+    """In this process, one chunk at a time (the batch kernel itself uses every core)."""
+
+    def run_segments(self, spec, segments):
+        for seg in segments:
+            yield seg, simulate_chunk(spec, *seg)
+
+
+class Cancelled(Exception):
+    """``should_stop`` asked the campaign to stop; finished chunks stay on disk (resumable)."""
 
 
 class CampaignError(ValueError):
@@ -116,9 +138,12 @@ def benefit_halfwidth(out: Path, spec: CampaignSpec, segments: list[store.Segmen
 
 
 def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resume: bool = False,
-                 progress: Progress | None = None, stop_after_chunks: int | None = None) -> RunResult:
+                 progress: Progress | None = None, stop_after_chunks: int | None = None,
+                 runner: Runner | None = None, should_stop: Callable[[], bool] | None = None) -> RunResult:
     """Run (or finish) ``spec`` into ``out``. ``stop_after_chunks`` simulates an
     interruption after that many new chunks (tests); the directory is then resumable.
+    ``runner`` (default :class:`LocalRunner`) simulates the chunks; ``should_stop`` is
+    polled after every chunk and raises :class:`Cancelled` when it returns True.
 
     With adaptive stopping the campaign ends at the first checkpoint where the mean
     benefit's half-width is below the target, or at adaptive.max_samples.
@@ -132,22 +157,36 @@ def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resu
     if not done <= set(plan):
         raise CampaignError("chunk", "differs from the interrupted run's chunk size; resume with the same --chunk")
     meta = store.file_metadata(spec_json(spec), spec.preset)
-    engine.warmup()
+    if runner is None:
+        runner = LocalRunner()
+        engine.warmup()
     t0 = time.perf_counter()
     total = checkpoints(spec)[-1]
     done_samples = sum(b - a for a, b in done)
     ran = 0
     stop_at = None
     for ckpt in checkpoints(spec):
-        for seg in (s for s in plan if s[1] <= ckpt and s not in done):
-            if stop_after_chunks is not None and ran >= stop_after_chunks:
-                return RunResult(out, 0, 0, ran, time.perf_counter() - t0)
-            store.write_part(out, seg, simulate_chunk(spec, *seg), meta)
-            done.add(seg)
-            ran += 1
-            done_samples += seg[1] - seg[0]
-            if progress is not None:
-                progress(done_samples, total, time.perf_counter() - t0)
+        todo = [s for s in plan if s[1] <= ckpt and s not in done]
+        if stop_after_chunks is not None:
+            todo = todo[:max(stop_after_chunks - ran, 0)]
+        results = runner.run_segments(spec, todo) if todo else iter(())
+        try:
+            for seg, rows in results:
+                store.write_part(out, seg, rows, meta)
+                done.add(seg)
+                ran += 1
+                done_samples += seg[1] - seg[0]
+                if progress is not None:
+                    progress(done_samples, total, time.perf_counter() - t0)
+                if should_stop is not None and should_stop():
+                    raise Cancelled(f"stopped after {done_samples} of {total} samples")
+        finally:
+            close = getattr(results, "close", None)
+            if close is not None:
+                close()
+        if stop_after_chunks is not None and ran >= stop_after_chunks and \
+                any(s[1] <= ckpt and s not in done for s in plan):
+            return RunResult(out, 0, 0, ran, time.perf_counter() - t0)
         finished = [s for s in plan if s[1] <= ckpt]
         if spec.adaptive is None or ckpt == total or \
                 benefit_halfwidth(out, spec, finished) < spec.adaptive.target_halfwidth_s:
