@@ -7,6 +7,8 @@ its allowed range to stderr and returns exit code 2; it never prints a traceback
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 from pathlib import Path
 import dataclasses
 import json
@@ -513,7 +515,16 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="rebuild a completed campaign's report.html and print its path")
     rep.add_argument("dir", help="results directory")
     rep.set_defaults(func=cmd_report)
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
     return parser
+
+
+#: modules that add subcommands: each has ``register(subparsers)``; they raise InputError
+#: (exit 2) for bad input like the commands above
+COMMAND_MODULES = [name for name in ("service.cli_paper", "service.cli_validity", "service.cli_jobs")
+                   if importlib.util.find_spec(name) is not None]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
