@@ -1,0 +1,405 @@
+"""The persistent job queue: one SQLite file (WAL) in the data directory.
+
+Every state change is one short ``BEGIN IMMEDIATE`` transaction, so two processes (or
+two connections in one) on the same file serialise their writes and a claim can never
+hand the same job to two workers. A RUNNING job carries its worker's name and a
+heartbeat time; a worker that dies stops heartbeating, and :meth:`JobQueue.recover_stale`
+(one UPDATE) puts its jobs back in the queue, where the next claim resumes them from
+their last completed chunk (``run_campaign(..., resume=True)``). Crash recovery is
+therefore a query on the table, not a hope about what was in memory.
+
+Layout of the data directory::
+
+    queue.sqlite3 (+ -wal, -shm)   the jobs table
+    jobs/<id>/                     one campaign directory per job (jobs.store layout)
+
+Times are stored as UTC seconds since the epoch (REAL) and returned as tz-aware
+datetimes. Job ids are ``secrets.token_urlsafe(16)``: 22 characters of [A-Za-z0-9_-],
+128 random bits, so they cannot be guessed and can never name a path outside ``jobs/``.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import re
+import secrets
+import shutil
+import sqlite3
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator
+
+from jobs.spec import CampaignSpec
+
+DB_NAME = "queue.sqlite3"
+JOBS_DIR = "jobs"
+#: what a job id may contain (secrets.token_urlsafe's alphabet); anything else is refused
+ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+#: how long a connection waits for another writer's lock before giving up (ms)
+BUSY_TIMEOUT_MS = 30_000
+
+
+class JobStatus(str, enum.Enum):
+    """The one status vocabulary (OGC API - Processes statusCode)."""
+
+    ACCEPTED = "accepted"
+    RUNNING = "running"
+    SUCCESSFUL = "successful"
+    FAILED = "failed"
+    DISMISSED = "dismissed"
+
+    @property
+    def finished(self) -> bool:
+        return self in FINISHED
+
+
+FINISHED = frozenset({JobStatus.SUCCESSFUL, JobStatus.FAILED, JobStatus.DISMISSED})
+
+
+class QueueFull(Exception):
+    """Too many jobs are waiting (``max_queued`` ACCEPTED jobs)."""
+
+    def __init__(self, queued: int, max_queued: int):
+        self.queued = queued
+        self.max_queued = max_queued
+        super().__init__(f"the queue holds {queued} waiting jobs (max_queued = {max_queued}); retry later")
+
+
+class InvalidJobId(ValueError):
+    """A job id outside the token alphabet [A-Za-z0-9_-] (1 to 64 characters)."""
+
+
+def _dt(t: float | None) -> datetime | None:
+    return None if t is None else datetime.fromtimestamp(t, tz=timezone.utc)
+
+
+@dataclass(frozen=True)
+class Job:
+    id: str
+    status: JobStatus
+    name: str
+    spec: dict
+    priority: int
+    created: datetime
+    started: datetime | None
+    finished: datetime | None
+    updated: datetime
+    samples_done: int
+    samples_total: int
+    message: str
+    worker: str | None
+    idempotency_key: str | None
+    #: times the job was claimed (1 for a run that was never interrupted)
+    attempts: int = 0
+
+    @property
+    def progress(self) -> int:
+        """Percent of samples_total done, 0..100 (100 once successful)."""
+        if self.status is JobStatus.SUCCESSFUL:
+            return 100
+        if self.samples_total <= 0:
+            return 0
+        return max(0, min(100, (100 * self.samples_done) // self.samples_total))
+
+    @classmethod
+    def _from_row(cls, row: sqlite3.Row) -> "Job":
+        return cls(id=row["id"], status=JobStatus(row["status"]), name=row["name"],
+                   spec=json.loads(row["spec"]), priority=row["priority"], created=_dt(row["created"]),
+                   started=_dt(row["started"]), finished=_dt(row["finished"]), updated=_dt(row["updated"]),
+                   samples_done=row["samples_done"], samples_total=row["samples_total"],
+                   message=row["message"], worker=row["worker"], idempotency_key=row["idempotency_key"],
+                   attempts=row["attempts"])
+
+
+# seq orders the queue (FIFO within a priority) and the listing (newest first): an
+# autoincrement key never reuses a value, unlike the creation time, which may tie.
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    seq             INTEGER PRIMARY KEY AUTOINCREMENT,
+    id              TEXT    NOT NULL UNIQUE,
+    status          TEXT    NOT NULL,
+    name            TEXT    NOT NULL,
+    spec            TEXT    NOT NULL,
+    priority        INTEGER NOT NULL DEFAULT 0,
+    created         REAL    NOT NULL,
+    started         REAL,
+    finished        REAL,
+    updated         REAL    NOT NULL,
+    heartbeat       REAL,
+    samples_done    INTEGER NOT NULL DEFAULT 0,
+    samples_total   INTEGER NOT NULL,
+    message         TEXT    NOT NULL DEFAULT '',
+    worker          TEXT,
+    idempotency_key TEXT    UNIQUE,
+    attempts        INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS jobs_queue ON jobs (status, priority DESC, seq);
+CREATE INDEX IF NOT EXISTS jobs_heartbeat ON jobs (status, heartbeat);
+"""
+
+
+class JobQueue:
+    """Jobs in ``data_dir/queue.sqlite3``; results in ``data_dir/jobs/<id>/``.
+
+    Safe to share between threads: each thread gets its own connection (SQLite
+    connections are not meant to be shared), and any number of JobQueue objects or
+    processes may open the same file.
+    """
+
+    def __init__(self, data_dir: Path | str, *, max_queued: int | None = None):
+        if max_queued is not None and max_queued < 1:
+            raise ValueError(f"max_queued: must be >= 1 or None, got {max_queued}")
+        self.data_dir = Path(data_dir).resolve()
+        self.jobs_root = self.data_dir / JOBS_DIR
+        self.jobs_root.mkdir(parents=True, exist_ok=True)
+        self.path = self.data_dir / DB_NAME
+        self.max_queued = max_queued
+        self._local = threading.local()
+        self._connections: list[sqlite3.Connection] = []
+        self._lock = threading.Lock()
+        with self.transaction() as db:
+            for statement in SCHEMA.split(";"):
+                if statement.strip():
+                    db.execute(statement)
+
+    # ------------------------------------------------------------------ connections
+    def _connection(self) -> sqlite3.Connection:
+        db = getattr(self._local, "db", None)
+        if db is None:
+            # isolation_level=None: no implicit transactions, every one is explicit below
+            db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
+                                 timeout=BUSY_TIMEOUT_MS / 1000)
+            db.row_factory = sqlite3.Row
+            db.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+            db.execute("PRAGMA journal_mode = WAL")
+            # NORMAL in WAL mode: a committed transaction survives a process crash (kill -9);
+            # only a power loss may drop the last few, which recover_stale would redo.
+            db.execute("PRAGMA synchronous = NORMAL")
+            self._local.db = db
+            with self._lock:
+                self._connections.append(db)
+        return db
+
+    @contextmanager
+    def transaction(self) -> Iterator[sqlite3.Connection]:
+        """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on an exception): the write lock
+        is taken up front, so a read-then-write (claim, submit) cannot race another writer."""
+        db = self._connection()
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            yield db
+        except BaseException:
+            db.execute("ROLLBACK")
+            raise
+        db.execute("COMMIT")
+
+    @contextmanager
+    def _snapshot(self) -> Iterator[sqlite3.Connection]:
+        """A read transaction (``BEGIN DEFERRED``): a consistent view that never waits for a writer."""
+        db = self._connection()
+        db.execute("BEGIN")
+        try:
+            yield db
+        finally:
+            db.execute("COMMIT")
+
+    def close(self) -> None:
+        """Close every connection this object opened (in any thread)."""
+        with self._lock:
+            for db in self._connections:
+                try:
+                    db.close()
+                except sqlite3.ProgrammingError:
+                    pass
+            self._connections.clear()
+        self._local = threading.local()
+
+    # ------------------------------------------------------------------ submit, read
+    def submit(self, spec: CampaignSpec, *, priority: int = 0,
+               idempotency_key: str | None = None) -> tuple[Job, bool]:
+        """Queue a validated ``spec``; returns (job, created). The same ``idempotency_key``
+        returns the job it first created (created=False), whatever the spec. Raises
+        :class:`QueueFull` when ``max_queued`` jobs are already waiting."""
+        if not isinstance(spec, CampaignSpec):
+            raise TypeError("submit takes a validated CampaignSpec (validate at the boundary)")
+        from jobs.run import checkpoints  # jobs.run loads the engine; only needed here
+
+        body = json.dumps(spec.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        total = checkpoints(spec)[-1]
+        with self.transaction() as db:
+            if idempotency_key is not None:
+                row = db.execute("SELECT * FROM jobs WHERE idempotency_key = ?", (idempotency_key,)).fetchone()
+                if row is not None:
+                    return Job._from_row(row), False
+            if self.max_queued is not None:
+                queued = db.execute("SELECT count(*) FROM jobs WHERE status = ?",
+                                    (JobStatus.ACCEPTED.value,)).fetchone()[0]
+                if queued >= self.max_queued:
+                    raise QueueFull(queued, self.max_queued)
+            now = time.time()
+            job_id = secrets.token_urlsafe(16)
+            row = db.execute(
+                "INSERT INTO jobs (id, status, name, spec, priority, created, updated, samples_total,"
+                " idempotency_key) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING *",
+                (job_id, JobStatus.ACCEPTED.value, spec.name, body, int(priority), now, now, total,
+                 idempotency_key)).fetchone()
+        return Job._from_row(row), True
+
+    def get(self, job_id: str) -> Job | None:
+        if not valid_id(job_id):
+            return None
+        with self._snapshot() as db:
+            row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else Job._from_row(row)
+
+    def list(self, *, status: JobStatus | None = None, limit: int = 50, offset: int = 0) -> list[Job]:
+        """Newest first; ``status`` filters."""
+        where, args = _status_filter(status)
+        with self._snapshot() as db:
+            rows = db.execute(f"SELECT * FROM jobs {where} ORDER BY seq DESC LIMIT ? OFFSET ?",
+                              (*args, int(limit), int(offset))).fetchall()
+        return [Job._from_row(r) for r in rows]
+
+    def count(self, status: JobStatus | None = None) -> int:
+        where, args = _status_filter(status)
+        with self._snapshot() as db:
+            return db.execute(f"SELECT count(*) FROM jobs {where}", args).fetchone()[0]
+
+    def counts(self) -> dict[JobStatus, int]:
+        """Jobs per status; every status is a key (0 when none)."""
+        with self._snapshot() as db:
+            rows = db.execute("SELECT status, count(*) FROM jobs GROUP BY status").fetchall()
+        found = {JobStatus(s): n for s, n in rows}
+        return {s: found.get(s, 0) for s in JobStatus}
+
+    # ------------------------------------------------------------------ worker side
+    def claim(self, worker: str, *, max_running: int | None = None) -> Job | None:
+        """Take the next ACCEPTED job (highest priority, then oldest) and mark it RUNNING
+        for ``worker``; None when the queue is empty or ``max_running`` jobs already run."""
+        with self.transaction() as db:
+            if max_running is not None:
+                running = db.execute("SELECT count(*) FROM jobs WHERE status = ?",
+                                     (JobStatus.RUNNING.value,)).fetchone()[0]
+                if running >= max_running:
+                    return None
+            now = time.time()
+            row = db.execute(
+                "UPDATE jobs SET status = ?, worker = ?, heartbeat = ?, updated = ?,"
+                " started = coalesce(started, ?), attempts = attempts + 1"
+                " WHERE seq = (SELECT seq FROM jobs WHERE status = ? ORDER BY priority DESC, seq LIMIT 1)"
+                " RETURNING *",
+                (JobStatus.RUNNING.value, worker, now, now, now, JobStatus.ACCEPTED.value)).fetchone()
+        return None if row is None else Job._from_row(row)
+
+    def heartbeat(self, job_id: str, worker: str, samples_done: int) -> bool:
+        """Record that ``worker`` is alive on ``job_id`` with ``samples_done`` samples on
+        disk. False when the job is no longer RUNNING for this worker (dismissed, or
+        requeued after a stale heartbeat): the worker must stop."""
+        now = time.time()
+        with self.transaction() as db:
+            cur = db.execute("UPDATE jobs SET heartbeat = ?, updated = ?, samples_done = ?"
+                             " WHERE id = ? AND status = ? AND worker = ?",
+                             (now, now, int(samples_done), job_id, JobStatus.RUNNING.value, worker))
+        return cur.rowcount == 1
+
+    def finish(self, job_id: str, worker: str, status: JobStatus, message: str = "", *,
+               samples_done: int | None = None) -> bool:
+        """End ``worker``'s RUNNING job with a final ``status``. ``samples_done`` (optional)
+        is the campaign's final size, which becomes samples_total too on success (adaptive
+        stopping may end below the planned maximum). False when the job was no longer
+        this worker's (dismissed meanwhile: it stays dismissed)."""
+        status = JobStatus(status)
+        if not status.finished:
+            raise ValueError(f"status: must be one of {sorted(s.value for s in FINISHED)}, got {status.value}")
+        now = time.time()
+        sets = "status = ?, finished = ?, updated = ?, message = ?, heartbeat = NULL"
+        args: list[Any] = [status.value, now, now, message]
+        if samples_done is not None:
+            sets += ", samples_done = ?"
+            args.append(int(samples_done))
+            if status is JobStatus.SUCCESSFUL:
+                sets += ", samples_total = ?"
+                args.append(int(samples_done))
+        with self.transaction() as db:
+            cur = db.execute(f"UPDATE jobs SET {sets} WHERE id = ? AND status = ? AND worker = ?",
+                             (*args, job_id, JobStatus.RUNNING.value, worker))
+        return cur.rowcount == 1
+
+    def release(self, job_id: str, worker: str, message: str = "requeued: the worker stopped") -> bool:
+        """Give ``worker``'s RUNNING job back to the queue (a clean shutdown): the next
+        claim resumes it from its last chunk without waiting for the heartbeat to go stale."""
+        now = time.time()
+        with self.transaction() as db:
+            cur = db.execute("UPDATE jobs SET status = ?, worker = NULL, heartbeat = NULL, updated = ?,"
+                             " message = ? WHERE id = ? AND status = ? AND worker = ?",
+                             (JobStatus.ACCEPTED.value, now, message, job_id, JobStatus.RUNNING.value, worker))
+        return cur.rowcount == 1
+
+    def cancel(self, job_id: str) -> Job | None:
+        """ACCEPTED or RUNNING -> DISMISSED (a running job stops after its chunk in flight;
+        its finished chunks stay in job_dir). A finished job is returned unchanged; None
+        if there is no such job."""
+        if not valid_id(job_id):
+            return None
+        now = time.time()
+        with self.transaction() as db:
+            db.execute("UPDATE jobs SET status = ?, finished = ?, updated = ?, heartbeat = NULL,"
+                       " message = 'dismissed on request' WHERE id = ? AND status IN (?, ?)",
+                       (JobStatus.DISMISSED.value, now, now, job_id,
+                        JobStatus.ACCEPTED.value, JobStatus.RUNNING.value))
+            row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else Job._from_row(row)
+
+    def recover_stale(self, stale_after_s: float) -> list[str]:
+        """RUNNING jobs whose heartbeat is older than ``stale_after_s`` go back to ACCEPTED
+        (their worker died); returns their ids. The next claim resumes them from the last
+        completed chunk. One UPDATE, so two recovering workers cannot both requeue a job."""
+        now = time.time()
+        with self.transaction() as db:
+            rows = db.execute(
+                "UPDATE jobs SET status = ?, updated = ?, heartbeat = NULL,"
+                " message = 'requeued: the heartbeat of worker ' || coalesce(worker, '?') || ' went stale',"
+                " worker = NULL WHERE status = ? AND coalesce(heartbeat, 0) < ? RETURNING id",
+                (JobStatus.ACCEPTED.value, now, JobStatus.RUNNING.value, now - float(stale_after_s))).fetchall()
+        return [r[0] for r in rows]
+
+    # ------------------------------------------------------------------ files
+    def job_dir(self, job_id: str) -> Path:
+        """``data_dir/jobs/<id>``. Raises :class:`InvalidJobId` for an id outside the token
+        alphabet, so no id (``..``, ``a/b``, ``%2e``) can name a path elsewhere."""
+        if not valid_id(job_id):
+            raise InvalidJobId(f"job id: must be 1 to 64 characters of [A-Za-z0-9_-], got {job_id!r}")
+        path = self.jobs_root / job_id
+        # belt and braces: the alphabet already excludes separators and dots
+        if path.resolve().parent != self.jobs_root:
+            raise InvalidJobId(f"job id: {job_id!r} names a path outside the data directory")
+        return path
+
+    def purge_finished(self, older_than_s: float) -> list[str]:
+        """Result retention: delete finished jobs (successful, failed, dismissed) that
+        finished more than ``older_than_s`` ago, with their result directories; returns
+        their ids. The rows go first, so a crash in between leaves only orphan files."""
+        cutoff = time.time() - float(older_than_s)
+        done = tuple(s.value for s in FINISHED)
+        with self.transaction() as db:
+            rows = db.execute("DELETE FROM jobs WHERE status IN (?, ?, ?) AND finished < ? RETURNING id",
+                              (*done, cutoff)).fetchall()
+        ids = [r[0] for r in rows]
+        for job_id in ids:
+            shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+        return ids
+
+
+def valid_id(job_id: Any) -> bool:
+    return isinstance(job_id, str) and ID_PATTERN.fullmatch(job_id) is not None
+
+
+def _status_filter(status: JobStatus | str | None) -> tuple[str, tuple]:
+    if status is None:
+        return "", ()
+    return "WHERE status = ?", (JobStatus(status).value,)
