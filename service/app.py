@@ -1,0 +1,188 @@
+"""The job service: a FastAPI app over one JobQueue and the Worker that runs its jobs.
+
+Run it with ``gimbal-mc serve`` or ``uvicorn --factory service.app:create_app`` (which
+reads every setting from ``GIMBAL_MC_*`` variables).
+
+What keeps the API responsive while a campaign runs in the same process: the worker
+runs campaigns in its own thread, and the Numba kernels release the GIL (``nogil``),
+so the event loop only competes for the GIL between kernel calls; every route that
+touches SQLite or a file is a plain ``def`` (Starlette runs it in its thread pool), and
+the reads are single-row WAL snapshots that never wait for the worker's writes.
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import threading
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from starlette.datastructures import Headers
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from jobs.queue import JobQueue
+from jobs.spec import CampaignSpec
+from service.routes import Problem, install_problem_handlers, problem_response
+from service.settings import Settings
+
+log = logging.getLogger("gimbal_mc.service")
+
+#: paths that answer without the bearer token (a load balancer's liveness probe)
+OPEN_PATHS = frozenset({"/health"})
+
+
+class BodyTooLarge(Problem):
+    def __init__(self, limit: int):
+        super().__init__(413, f"the request body exceeds max_body_bytes = {limit} bytes", title="Body too large")
+
+
+class BearerAuth:
+    """Every request but OPEN_PATHS needs ``Authorization: Bearer <token>`` (ASGI
+    middleware, so it also covers /docs, /openapi.json and the HTML pages)."""
+
+    def __init__(self, app: ASGIApp, token: str):
+        self.app = app
+        self.token = token.encode()
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
+            return await self.app(scope, receive, send)
+        scheme, _, credentials = Headers(scope=scope).get("authorization", "").partition(" ")
+        if scheme.lower() == "bearer" and hmac.compare_digest(credentials.strip().encode(), self.token):
+            return await self.app(scope, receive, send)
+        detail = "this server needs 'Authorization: Bearer <token>'" if not scheme else "wrong bearer token"
+        response = problem_response(401, detail, title="Unauthorized",
+                                    headers={"WWW-Authenticate": 'Bearer realm="gimbal-mc"'})
+        await response(scope, receive, send)
+
+
+class BodyLimit:
+    """413 for a body over ``limit`` bytes: at once from Content-Length, or while
+    streaming a chunked body (the route reading it gets :class:`BodyTooLarge`)."""
+
+    def __init__(self, app: ASGIApp, limit: int):
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        length = Headers(scope=scope).get("content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            return await BodyTooLarge(self.limit).response()(scope, receive, send)
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise BodyTooLarge(self.limit)
+            return message
+
+        await self.app(scope, limited, send)
+
+
+class Purger:
+    """Result retention: every ``interval_s``, delete finished jobs older than the retention."""
+
+    def __init__(self, queue: JobQueue, retention_s: float, interval_s: float):
+        self.queue, self.retention_s, self.interval_s = queue, retention_s, interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="gimbal-mc-purge", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def _loop(self) -> None:
+        while True:
+            try:
+                purged = self.queue.purge_finished(self.retention_s)
+                if purged:
+                    log.info("purged %d finished jobs older than %.0f s", len(purged), self.retention_s)
+            except Exception:  # a locked or broken database must not kill the thread: retry next time
+                log.exception("result purge failed")
+            if self._stop.wait(self.interval_s):
+                return
+
+
+def make_worker(queue: JobQueue, settings: Settings):
+    from jobs.dask_runner import make_runner
+    from jobs.worker import Worker
+
+    return Worker(queue, runner=make_runner(settings.scheduler), max_running=settings.max_running_jobs,
+                  heartbeat_s=settings.heartbeat_s, stale_after_s=settings.stale_after_s,
+                  chunk=settings.chunk_samples)
+
+
+def _openapi(app: FastAPI):
+    """The generated schema plus the campaign spec's models, which the execution route
+    reads from the raw body (to accept the OGC ``inputs`` wrapper) and so does not declare."""
+    if app.openapi_schema is None:
+        schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        spec = CampaignSpec.model_json_schema(ref_template="#/components/schemas/{model}")
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        components.update(spec.pop("$defs", {}))
+        components["CampaignSpec"] = spec
+        app.openapi_schema = schema
+    return app.openapi_schema
+
+
+def create_app(settings: Settings | None = None, *, start_worker: bool = True) -> FastAPI:
+    """The service over ``settings.data_dir``. With ``start_worker`` the app's lifespan
+    starts a Worker (and stops it on shutdown: a job in flight goes back to the queue).
+    ``app.state`` holds ``settings``, ``queue`` and ``worker`` (None until started)."""
+    from importlib import metadata
+
+    from service.routes import jobs as jobs_routes
+    from service.routes import processes
+
+    settings = settings or Settings()
+    queue = JobQueue(settings.data_dir, max_queued=settings.max_queued_jobs)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        purger = Purger(queue, settings.result_retention_days * 86400.0, settings.purge_interval_s)
+        purger.start()
+        if start_worker:
+            app.state.worker = make_worker(queue, settings)
+            app.state.worker.start()
+        try:
+            yield
+        finally:
+            if app.state.worker is not None:
+                app.state.worker.stop()
+            purger.stop()
+            queue.close()
+
+    try:
+        version = metadata.version("gimbal-mc")
+    except metadata.PackageNotFoundError:
+        version = "0+unknown"
+    app = FastAPI(title="gimbal-mc", version=version, lifespan=lifespan,
+                  description="Dispersion campaigns of the beta gimbal over OGC API - Processes")
+    app.state.settings = settings
+    app.state.queue = queue
+    app.state.worker = None
+    install_problem_handlers(app)
+    app.include_router(processes.router)
+    app.include_router(jobs_routes.router)
+    try:
+        from service.routes import pages
+    except ModuleNotFoundError as exc:
+        if exc.name != "service.routes.pages":
+            raise
+    else:
+        app.include_router(pages.router)
+    app.openapi = lambda: _openapi(app)
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    if settings.token:
+        app.add_middleware(BearerAuth, token=settings.token)
+    return app

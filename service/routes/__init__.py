@@ -1,0 +1,90 @@
+"""Routes of the job service, and the one error format they share: RFC 9457 problem
+details (``application/problem+json``: type, title, status, detail, and ``errors``, one
+entry per offending field, named by its dotted path in the request)."""
+
+from __future__ import annotations
+
+from http import HTTPStatus
+from typing import Any, Iterable
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+PROBLEM_TYPE = "application/problem+json"
+#: OGC API - Processes exception types, where one fits; otherwise ``about:blank`` (RFC 9457)
+OGC_EXCEPTION = "http://www.opengis.net/def/exceptions/ogcapi-processes-1/1.0/"
+
+
+class Problem(Exception):
+    """Raise from a route to answer with a problem detail."""
+
+    def __init__(self, status: int, detail: str, *, title: str | None = None, type_: str = "about:blank",
+                 errors: list[dict[str, Any]] | None = None, headers: dict[str, str] | None = None,
+                 **extra: Any):
+        super().__init__(detail)
+        self.status = int(status)
+        self.detail = detail
+        self.title = title or HTTPStatus(self.status).phrase
+        self.type = type_
+        self.errors = errors
+        self.headers = headers
+        self.extra = extra
+
+    def response(self) -> JSONResponse:
+        return problem_response(self.status, self.detail, title=self.title, type_=self.type, errors=self.errors,
+                                headers=self.headers, **self.extra)
+
+
+def problem_response(status: int, detail: str, *, title: str | None = None, type_: str = "about:blank",
+                     errors: list[dict[str, Any]] | None = None, headers: dict[str, str] | None = None,
+                     **extra: Any) -> JSONResponse:
+    body: dict[str, Any] = {"type": type_, "title": title or HTTPStatus(status).phrase, "status": status,
+                            "detail": detail}
+    if errors is not None:
+        body["errors"] = errors
+    body.update(extra)
+    return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM_TYPE)
+
+
+def field_errors(errors: Iterable[dict[str, Any]], drop_prefix: tuple[str, ...] = ()) -> list[dict[str, Any]]:
+    """pydantic errors as ``{"field": "dispersions.K_V.pct", "message": ..., "type": ...}``.
+
+    The message is pydantic's, which names the allowed range (``Input should be greater
+    than 0``) or, for the spec's cross checks, the allowed values."""
+    out = []
+    for err in errors:
+        loc = [str(x) for x in err.get("loc", ())]
+        if drop_prefix and tuple(loc[:len(drop_prefix)]) == drop_prefix:
+            loc = loc[len(drop_prefix):]
+        entry = {"field": ".".join(loc) or "(body)", "message": err.get("msg", ""), "type": err.get("type", "")}
+        ctx = err.get("ctx")
+        if ctx:
+            entry["allowed"] = {k: v for k, v in ctx.items() if isinstance(v, (int, float, str, bool))}
+        out.append(entry)
+    return out
+
+
+def summarize_errors(errors: list[dict[str, Any]]) -> str:
+    return "; ".join(f"{e['field']}: {e['message']}" for e in errors)
+
+
+def install_problem_handlers(app: FastAPI) -> None:
+    """Every error the app answers (routing 404/405, validation 422, raised Problems) as a problem detail."""
+
+    @app.exception_handler(Problem)
+    async def _problem(_request: Request, exc: Problem) -> JSONResponse:
+        return exc.response()
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        if exc.status_code == 404 and detail == "Not Found":
+            detail = f"no resource at {request.url.path}"
+        return problem_response(exc.status_code, detail, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = field_errors(exc.errors())
+        return problem_response(422, summarize_errors(errors), title="Invalid request", errors=errors)

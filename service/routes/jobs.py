@@ -1,0 +1,229 @@
+"""OGC API - Processes jobs: list, status, dismiss, results (Parquet files, the summary as
+JSON, the HTML report), plus /health and /metrics.
+
+Result files are looked up in a fixed table of names inside ``JobQueue.job_dir(id)``,
+after the id has been checked against the id alphabet: no part of a request path is
+ever joined to a file system path, so a download cannot leave the data directory.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import stat as stat_mod
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import FileResponse, PlainTextResponse, Response
+
+from jobs.queue import Job, JobStatus
+from service.routes import OGC_EXCEPTION, Problem
+from service.routes.processes import PARQUET, PROCESS_ID, _link
+
+router = APIRouter()
+
+#: ids the queue hands out are token_urlsafe: this alphabet, and never long
+JOB_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+#: the downloadable files of a finished job: URL name -> (file in the job dir, media type)
+RESULT_FILES = {
+    "runs.parquet": ("runs.parquet", PARQUET),
+    "summary.parquet": ("summary.parquet", PARQUET),
+    "sensitivity.parquet": ("sensitivity.parquet", PARQUET),
+}
+#: chunk files of an unfinished job (jobs.store.part_path's names)
+PART_NAME = re.compile(r"^runs-\d{10}-\d{10}\.parquet$")
+FINISHED = (JobStatus.SUCCESSFUL, JobStatus.FAILED, JobStatus.DISMISSED)
+
+
+def _iso(value) -> str | None:
+    return None if value is None else value.isoformat().replace("+00:00", "Z")
+
+
+def job_links(job: Job) -> list[dict[str, str]]:
+    base = f"/jobs/{job.id}"
+    links = [_link(base, "self", title="status"), _link(base, "monitor", title="status")]
+    if job.status is JobStatus.SUCCESSFUL:
+        links += [_link(f"{base}/results", "http://www.opengis.net/def/rel/ogc/1.0/results", title="results"),
+                  _link(f"{base}/results/runs.parquet", "enclosure", PARQUET, "runs.parquet"),
+                  _link(f"{base}/results/summary.parquet", "enclosure", PARQUET, "summary.parquet"),
+                  _link(f"{base}/results/sensitivity.parquet", "enclosure", PARQUET, "sensitivity.parquet"),
+                  _link(f"{base}/results/summary", "describedby", title="summary (JSON)"),
+                  _link(f"{base}/report", "alternate", "text/html", "report")]
+    return links
+
+
+def job_status(job: Job) -> dict[str, Any]:
+    """OGC statusInfo of ``job``, with the campaign's sample counts."""
+    return {"jobID": job.id, "processID": PROCESS_ID, "type": "process", "name": job.name,
+            "status": job.status.value, "message": job.message, "progress": job.progress,
+            "samples_done": job.samples_done, "samples_total": job.samples_total, "priority": job.priority,
+            "created": _iso(job.created), "started": _iso(job.started), "finished": _iso(job.finished),
+            "updated": _iso(job.updated), "links": job_links(job)}
+
+
+def _get_job(request: Request, job_id: str) -> Job:
+    job = request.app.state.queue.get(job_id) if JOB_ID.match(job_id) else None
+    if job is None:
+        raise Problem(404, f"no job {job_id!r}", title="No such job", type_=OGC_EXCEPTION + "no-such-job")
+    return job
+
+
+# --------------------------------------------------------------------------- jobs
+
+@router.get("/jobs", summary="Jobs, newest first (paged; filter by status)")
+def list_jobs(request: Request, status: JobStatus | None = Query(None, description="only jobs with this status"),
+              limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0)):
+    queue = request.app.state.queue
+    jobs = queue.list(status=status, limit=limit, offset=offset)
+    matched = queue.count(status)
+
+    def page(off: int) -> str:
+        query = f"limit={limit}&offset={off}" + (f"&status={status.value}" if status else "")
+        return f"/jobs?{query}"
+
+    links = [_link(page(offset), "self")]
+    if offset + limit < matched:
+        links.append(_link(page(offset + limit), "next"))
+    if offset > 0:
+        links.append(_link(page(max(offset - limit, 0)), "prev"))
+    return {"jobs": [job_status(j) for j in jobs], "numberMatched": matched, "numberReturned": len(jobs),
+            "links": links}
+
+
+@router.get("/jobs/{job_id}", summary="A job's status and progress")
+def get_job(request: Request, job_id: str):
+    return job_status(_get_job(request, job_id))
+
+
+@router.delete("/jobs/{job_id}", summary="Dismiss a queued or running job (finished chunks are kept)")
+def dismiss_job(request: Request, job_id: str):
+    _get_job(request, job_id)
+    job = request.app.state.queue.cancel(job_id)
+    if job is None:
+        raise Problem(404, f"no job {job_id!r}", title="No such job", type_=OGC_EXCEPTION + "no-such-job")
+    return job_status(job)
+
+
+# --------------------------------------------------------------------------- results
+
+def _job_dir(request: Request, job: Job) -> Path:
+    return request.app.state.queue.job_dir(job.id)
+
+
+def _part_links(request: Request, job: Job) -> list[dict[str, str]]:
+    parts = _job_dir(request, job) / "parts"
+    names = sorted(p.name for p in parts.glob("runs-*.parquet")) if parts.is_dir() else []
+    return [_link(f"/jobs/{job.id}/results/parts/{n}", "item", PARQUET, n) for n in names if PART_NAME.match(n)]
+
+
+def _require_results(request: Request, job: Job) -> None:
+    if job.status is JobStatus.SUCCESSFUL:
+        return
+    if job.status in (JobStatus.ACCEPTED, JobStatus.RUNNING):
+        raise Problem(404, f"job {job.id} is {job.status.value} ({job.samples_done} of {job.samples_total} "
+                      f"samples); results exist once it is successful", title="Results not ready",
+                      type_=OGC_EXCEPTION + "result-not-ready")
+    raise Problem(409, f"job {job.id} is {job.status.value}: {job.message or 'no message'}; it has no merged "
+                  f"results, its finished chunks are listed under 'parts'", title="No results",
+                  parts=_part_links(request, job))
+
+
+@router.get("/jobs/{job_id}/results", summary="Links to a successful job's result files")
+def results(request: Request, job_id: str):
+    job = _get_job(request, job_id)
+    _require_results(request, job)
+    base = f"/jobs/{job.id}/results"
+    out = {key: {"href": f"{base}/{name}", "type": media} for key, (name, media) in
+           (("runs", RESULT_FILES["runs.parquet"]), ("summary", RESULT_FILES["summary.parquet"]),
+            ("sensitivity", RESULT_FILES["sensitivity.parquet"]))}
+    out["summary_json"] = {"href": f"{base}/summary", "type": "application/json"}
+    out["report"] = {"href": f"/jobs/{job.id}/report", "type": "text/html"}
+    return out
+
+
+@router.get("/jobs/{job_id}/results/summary", summary="summary.parquet as JSON records (NaN as null)")
+def summary_json(request: Request, job_id: str):
+    import pandas as pd
+
+    from service.cli import _jsonable
+
+    job = _get_job(request, job_id)
+    _require_results(request, job)
+    path = _job_dir(request, job) / "summary.parquet"
+    if not path.is_file():
+        raise Problem(404, f"job {job.id} has no summary.parquet", title="No such result")
+    return {"jobID": job.id, "records": _jsonable(pd.read_parquet(path).to_dict("records"))}
+
+
+def _file(request: Request, path: Path, media_type: str, filename: str | None = None) -> Response:
+    """``path`` with ETag/Last-Modified; If-None-Match -> 304; Range and If-Range -> 206/416
+    (Starlette's FileResponse). The files are written once, atomically, so the stat
+    taken here describes the bytes that are sent."""
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        st = None
+    if st is None or not stat_mod.S_ISREG(st.st_mode):
+        raise Problem(404, f"{path.name} does not exist for this job", title="No such result")
+    response = FileResponse(path, media_type=media_type, stat_result=st, filename=filename)
+    etag = response.headers["etag"]
+    wanted = request.headers.get("if-none-match")
+    if wanted is not None:
+        tags = {t.strip().removeprefix("W/") for t in wanted.split(",")}
+        if etag in tags or "*" in tags:
+            return Response(status_code=304, headers={"ETag": etag,
+                                                      "Last-Modified": response.headers["last-modified"]})
+    return response
+
+
+@router.get("/jobs/{job_id}/results/parts/{name}", summary="One finished chunk of an unfinished job")
+def part_file(request: Request, job_id: str, name: str):
+    job = _get_job(request, job_id)
+    if not PART_NAME.match(name):
+        raise Problem(404, f"no result {name!r}", title="No such result")
+    return _file(request, _job_dir(request, job) / "parts" / name, PARQUET, filename=name)
+
+
+@router.get("/jobs/{job_id}/results/{name}", summary="A result file (runs, summary or sensitivity Parquet)")
+def result_file(request: Request, job_id: str, name: str):
+    job = _get_job(request, job_id)
+    if name not in RESULT_FILES:
+        raise Problem(404, f"no result {name!r} (allowed: {', '.join(RESULT_FILES)}, summary)",
+                      title="No such result")
+    _require_results(request, job)
+    fname, media = RESULT_FILES[name]
+    return _file(request, _job_dir(request, job) / fname, media, filename=f"{job.id}-{fname}")
+
+
+@router.get("/jobs/{job_id}/report", summary="The campaign's HTML report")
+def report(request: Request, job_id: str):
+    job = _get_job(request, job_id)
+    _require_results(request, job)
+    return _file(request, _job_dir(request, job) / "report.html", "text/html; charset=utf-8")
+
+
+# --------------------------------------------------------------------------- operations
+
+@router.get("/health", summary="Liveness (no token needed)")
+def health(request: Request):
+    worker = request.app.state.worker
+    counts = request.app.state.queue.counts()
+    return {"status": "ok", "worker": None if worker is None else "running",
+            "jobs": {s.value: counts.get(s, 0) for s in JobStatus}}
+
+
+@router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
+def metrics(request: Request):
+    counts = request.app.state.queue.counts()
+    worker = request.app.state.worker
+    rate = worker.samples_per_second() if worker is not None else 0.0
+    lines = ["# HELP gimbal_mc_jobs Jobs in the queue database by status.", "# TYPE gimbal_mc_jobs gauge"]
+    lines += [f'gimbal_mc_jobs{{status="{s.value}"}} {counts.get(s, 0)}' for s in JobStatus]
+    lines += ["# HELP gimbal_mc_queue_depth Jobs accepted and waiting for a worker.",
+              "# TYPE gimbal_mc_queue_depth gauge", f"gimbal_mc_queue_depth {counts.get(JobStatus.ACCEPTED, 0)}",
+              "# HELP gimbal_mc_running_jobs Jobs running now.", "# TYPE gimbal_mc_running_jobs gauge",
+              f"gimbal_mc_running_jobs {counts.get(JobStatus.RUNNING, 0)}",
+              "# HELP gimbal_mc_samples_per_second Samples simulated per second by this server's worker, recently.",
+              "# TYPE gimbal_mc_samples_per_second gauge", f"gimbal_mc_samples_per_second {float(rate):.6g}"]
+    return PlainTextResponse("\n".join(lines) + "\n", media_type="text/plain; version=0.0.4; charset=utf-8")
