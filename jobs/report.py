@@ -316,6 +316,41 @@ def paired_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], met
     return figs.png(fig), caption
 
 
+def level_figure(figs: Figures, summary: pd.DataFrame, gains: Sequence[float], metric: str) -> tuple[bytes, str]:
+    """A level sweep: the mean of ``metric`` per gain against the dispersion level (left) and
+    the paired mean difference gain minus 0 with its 95 % interval (right)."""
+    fig, (left, right) = figs.new(ncols=2)
+    label = LABELS.get(metric, metric)
+    unit = UNITS.get(metric, "")
+    marginal = summary[(summary["table"] == "marginal") & (summary["metric"] == metric)]
+    paired = summary[(summary["table"] == "paired") & (summary["metric"] == metric)]
+    for g in gains:
+        rows = marginal[marginal["gain"] == g].sort_values("level_pct")
+        color = gain_color(gains, g)
+        left.plot(rows["level_pct"], rows["mean"], marker="o", color=color, linestyle=_style(g),
+                  label=gain_label(g))
+        left.fill_between(rows["level_pct"], rows["mean_ci_low"], rows["mean_ci_high"], color=color, alpha=0.15)
+        if g == 0:
+            continue
+        rows = paired[paired["gain"] == g].sort_values("level_pct")
+        right.plot(rows["level_pct"], rows["mean_difference"], marker="o", color=color, label=gain_label(g))
+        right.fill_between(rows["level_pct"], rows["mean_ci_low"], rows["mean_ci_high"], color=color, alpha=0.2)
+    right.axhline(0.0, color="black", linestyle="--", linewidth=1.0)
+    left.set_xlabel("dispersion level [± % of nominal]")
+    right.set_xlabel("dispersion level [± % of nominal]")
+    left.set_ylabel(f"mean {label}")
+    right.set_ylabel(f"mean paired difference [{unit}]" if unit else "mean paired difference")
+    left.set_title(f"mean per gain (band: 95 % bootstrap CI)")
+    right.set_title("paired: gain minus K_s = 0 (band: 95 % t CI)")
+    left.legend(loc="best")
+    if len(gains) > 1:
+        right.legend(loc="best")
+    caption = (f"Benefit of sensitivity feedback against the dispersion level, {_esc(label)}: every level runs "
+               "the same draws (common random numbers across levels and gains), so the curves are paired; "
+               "means are over the runs with a value.")
+    return figs.png(fig), caption
+
+
 def tornado_figure(figs: Figures, sens: pd.DataFrame, gains: Sequence[float]) -> tuple[bytes, str] | None:
     """|Spearman rho| of each parameter: settling time at gain 0 and its benefit per non-zero gain."""
     panels = [(0.0, SETTLING, f"{LABELS[SETTLING]}, W/O (K_s = 0)")]
@@ -436,14 +471,14 @@ def _runs_section(runs: pd.DataFrame, gains: Sequence[float]) -> str:
 def _headline_section(summary: pd.DataFrame) -> str:
     parts = []
     marginal = summary[(summary["table"] == "marginal") & summary["metric"].isin(HEADLINE)]
-    cols = [c for c in ("gain", "metric", "n", "n_nan", "mean", "p50", "p95", "tolerance_upper", "p_comply")
+    cols = [c for c in ("level_pct", "gain", "metric", "n", "n_nan", "mean", "p50", "p95", "tolerance_upper", "p_comply")
             if c in marginal and (c != "p_comply" or marginal[c].notna().any())]
     parts.append("<h3>Per gain (marginal)</h3>\n<p>n: runs with a value; n_nan: runs without one (unsettled or "
                  "failed); tolerance_upper: Wilks one-sided 95 %/95 % upper tolerance bound.</p>\n")
     parts.append(table_html(marginal[cols]))
     paired = summary[(summary["table"] == "paired") & summary["metric"].isin(HEADLINE)]
     if not paired.empty:
-        cols = [c for c in ("gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high",
+        cols = [c for c in ("level_pct", "gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high",
                             "win_rate", "win_ci_low", "win_ci_high", "n_only_gain_settled",
                             "n_only_baseline_settled", "n_neither") if c in paired]
         parts.append("<h3>Paired against gain 0 (negative difference = better with feedback)</h3>\n"
@@ -453,7 +488,7 @@ def _headline_section(summary: pd.DataFrame) -> str:
         parts.append(table_html(paired[cols]))
     compliance = summary[summary["table"] == "compliance"]
     if not compliance.empty:
-        cols = [c for c in ("gain", "requirement", "n", "successes", "probability", "ci_low", "ci_high")
+        cols = [c for c in ("level_pct", "gain", "requirement", "n", "successes", "probability", "ci_low", "ci_high")
                 if c in compliance]
         parts.append("<h3>Requirements</h3>\n<p>Probability of meeting each requirement (a run without a value "
                      "fails it), with the Clopper-Pearson 95 % interval.</p>\n")
@@ -520,13 +555,22 @@ def _sections(spec: CampaignSpec, spec_text: str, runs: pd.DataFrame, summary: p
     n_samples = int(runs["sample"].nunique())
     case_table = "case" in runs.columns and spec.design != "sampled" and n_samples < CASE_TABLE_BELOW
     sections = [_runs_section(runs, gains), _headline_section(summary)]
+    levels = spec.sweep_levels()
+    if levels is not None:
+        body = "".join(_fig(level_figure(figs, summary, gains, m), f"{m} against the dispersion level")
+                       for m in (SETTLING, "overshoot_pct") if m in runs)
+        sections.append(_section("levels", "Benefit against the dispersion level", body))
+        # the distributions and the paired histogram below are of the widest level
+        runs = runs[runs["level_pct"].to_numpy() == max(levels)]
     if case_table:
         sections.append(_cases_section(runs))
     else:
         body = "".join(_fig(distribution_figure(figs, runs, gains, m), f"distribution of {m}")
                        for m in (SETTLING, "overshoot_pct") if m in runs)
-        sections.append(_section("distributions", "Distributions: settling time and overshoot, W versus W/O",
-                                 body))
+        title = "Distributions: settling time and overshoot, W versus W/O"
+        if levels is not None:
+            title += f" (the widest level, ±{max(levels):g} %)"
+        sections.append(_section("distributions", title, body))
         if others:
             sections.append(_section("paired", "Paired differences of the settling time",
                                      _fig(paired_figure(figs, runs, gains, SETTLING),

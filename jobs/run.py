@@ -208,13 +208,22 @@ def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) ->
 
     runs = store.read_runs(out / "runs.parquet")
     requirements = [{"metric": r.metric, "op": r.op, "limit": r.limit} for r in spec.requirements]
-    marginal = stats.summarize(runs, requirements=requirements, seed=spec.seed)
-    paired = stats.paired_benefit(runs, seed=spec.seed)
-    compliance = stats.compliance(runs, requirements) if requirements else None
-    summary = pd.concat([marginal.assign(table="marginal"), paired.assign(table="paired")]
-                        + ([compliance.assign(table="compliance")] if compliance is not None else []),
-                        ignore_index=True, sort=False)
+    levels = spec.sweep_levels()
+    tables = []
+    for level in (levels if levels is not None else [None]):
+        at = runs if level is None else runs[runs["level_pct"].to_numpy() == level].reset_index(drop=True)
+        # the same resampling seed at every level: the levels' intervals differ by the data only
+        parts = [stats.summarize(at, requirements=requirements, seed=spec.seed).assign(table="marginal"),
+                 stats.paired_benefit(at, seed=spec.seed).assign(table="paired")]
+        if requirements:
+            parts.append(stats.compliance(at, requirements).assign(table="compliance"))
+        if level is not None:
+            parts = [t.assign(level_pct=level) for t in parts]
+        tables.extend(parts)
+    summary = pd.concat(tables, ignore_index=True, sort=False)
     store.write_atomic(pa.Table.from_pandas(summary, preserve_index=False), out / "summary.parquet", meta)
+    if levels is not None:  # the drivers of the widest level: pooling levels would mix in the level itself
+        runs = runs[runs["level_pct"].to_numpy() == max(levels)].reset_index(drop=True)
     params = [c for c in spec.parameter_columns() if runs[c].nunique() > 1]
     sens = drivers.spearman_drivers(runs, params).assign(method="spearman")
     if spec.sampler == "saltelli":
@@ -223,4 +232,6 @@ def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) ->
         sobol = drivers.sobol_indices(runs, spec.saltelli_problem(), calc_second_order=SALTELLI_SECOND_ORDER,
                                       seed=spec.seed)
         sens = pd.concat([sens, sobol.assign(method="sobol")], ignore_index=True, sort=False)
+    if levels is not None:
+        sens = sens.assign(level_pct=max(levels))
     store.write_atomic(pa.Table.from_pandas(sens, preserve_index=False), out / "sensitivity.parquet", meta)

@@ -240,6 +240,8 @@ def draw(spec: CampaignSpec, start: int = 0, stop: int | None = None) -> pd.Data
     limit = spec.max_size()
     if not 0 <= start <= stop <= limit:
         raise ValueError(f"draw: need 0 <= start <= stop <= {limit}, got start={start}, stop={stop}")
+    if spec.levels_pct is not None:
+        return _draw_sweep(spec, start, stop)
     n = stop - start
     columns: dict[str, object] = {"sample": np.arange(start, stop, dtype=np.int64)}
     values: dict[str, np.ndarray] = {}
@@ -267,6 +269,34 @@ def draw(spec: CampaignSpec, start: int = 0, stop: int | None = None) -> pd.Data
     for p in spec.parameter_columns():
         columns[p] = values[p]
     return pd.DataFrame(columns, index=pd.RangeIndex(start, stop))
+
+
+def _draw_sweep(spec: CampaignSpec, start: int, stop: int) -> pd.DataFrame:
+    """Rows [start, stop) of a level sweep: row i is draw i % n_samples of level i // n_samples,
+    with a ``level_pct`` column after ``sample``."""
+    n = spec.n_samples
+    nominal = spec.nominal()
+    fixed = spec.fixed_params()
+    frames = []
+    for k, level in enumerate(spec.levels_pct):
+        lo, hi = max(start, k * n), min(stop, (k + 1) * n)
+        if lo >= hi:
+            continue
+        if level == 0:
+            frame = pd.DataFrame({p: np.full(hi - lo, fixed.get(p, nominal[p]), dtype=np.float64)
+                                  for p in spec.parameter_columns()})
+        else:
+            frame = draw(spec.at_level(level), lo - k * n, hi - k * n).drop(columns="sample")
+        frame.insert(0, "level_pct", np.full(hi - lo, level, dtype=np.float64))
+        frame.insert(0, "sample", np.arange(lo, hi, dtype=np.int64))
+        frames.append(frame.reset_index(drop=True))
+    if not frames:
+        cols = {"sample": np.empty(0, np.int64), "level_pct": np.empty(0)} | {p: np.empty(0) for p in
+                                                                            spec.parameter_columns()}
+        return pd.DataFrame(cols, index=pd.RangeIndex(start, stop))
+    out = pd.concat(frames, ignore_index=True)
+    out.index = pd.RangeIndex(start, stop)
+    return out
 
 
 def chunks(spec: CampaignSpec, chunk_size: int, start: int = 0, stop: int | None = None) -> Iterator[pd.DataFrame]:

@@ -42,6 +42,14 @@ Choices this module fixes (see also :mod:`jobs.sampling`):
 - ``K_s`` cannot be dispersed or fixed: the gains set it per run.
 - ``requirements``: ``"<metric> <op> <limit>"`` with op one of ``<=, <, >=, >``; a NaN
   metric (e.g. an unsettled response's settling time) fails every requirement.
+- ``levels_pct``: a sweep of the dispersion level. The campaign runs ``n_samples`` at
+  each level; at level ``L`` every continuous dispersion's width is ``L`` % (``uniform``
+  ``pct``, ``normal``/``lognormal``/``truncnormal`` ``sigma_pct``; truncnormal's bounds
+  scale with its sigma), level 0 being the nominal parameters. Row ``i`` is level
+  ``i // n_samples``, draw ``j = i % n_samples`` of it, and draw ``j`` uses the same
+  uniforms at every level (common random numbers across levels, as across gains), so
+  the benefit-against-level curve is paired too. Only for random dispersions, without
+  adaptive stopping or the saltelli sampler; every level must be physical.
 - ``adaptive``: sampling continues past ``n_samples`` (up to ``max_samples``) until the
   ``confidence`` half-width of the mean benefit of ``metric`` (W/O minus W) is below
   ``target_halfwidth_s``. Only for the ``random`` and ``sobol`` samplers, whose sample
@@ -361,6 +369,7 @@ class CampaignSpec(BaseModel):
     sampler: Literal["random", "lhs", "sobol", "saltelli"] = "random"
     gains: list[Finite] = Field(default_factory=lambda: [0.0, 50.0], min_length=1)
     requirements: list[RequirementField] = Field(default_factory=list)
+    levels_pct: list[NonNegativePct] | None = Field(default=None, min_length=1, max_length=100)
     adaptive: Adaptive | None = None
 
     # ------------------------------------------------------------------ field checks
@@ -385,6 +394,13 @@ class CampaignSpec(BaseModel):
             raise _custom("duplicate_gains", "gains {gains} must be distinct", gains=v)
         return [float(g) + 0.0 for g in v]  # + 0.0 turns -0.0 into 0.0
 
+    @field_validator("levels_pct")
+    @classmethod
+    def _levels(cls, v: list[float] | None) -> list[float] | None:
+        if v is not None and len(set(v)) != len(v):
+            raise _custom("duplicate_levels", "levels_pct {levels} must be distinct", levels=v)
+        return None if v is None else [float(x) + 0.0 for x in v]
+
     # ------------------------------------------------------------------ cross checks
 
     @model_validator(mode="after")
@@ -400,6 +416,8 @@ class CampaignSpec(BaseModel):
             self._check_dispersion(name, d, nominal, err)
         if not errors:
             self._check_design(err)
+        if not errors and self.levels_pct is not None:
+            self._check_sweep(err)
         if errors:
             raise ValidationError.from_exception_data(type(self).__name__, errors)
         return self
@@ -537,6 +555,59 @@ class CampaignSpec(BaseModel):
                 err(("adaptive", "max_samples"), "adaptive_cap", "adaptive.max_samples ({cap}) must be >= n_samples "
                     "({n})", self.adaptive.max_samples, cap=self.adaptive.max_samples, n=self.n_samples)
 
+    def _check_sweep(self, err: Callable[..., None]) -> None:
+        if self.design != "sampled":
+            err(("levels_pct",), "sweep_design", "levels_pct: a level sweep scales random dispersions; this "
+                "campaign has {design}", self.levels_pct,
+                design="none" if self.design == "nominal" else f"a {self.design} design")
+            return
+        if self.adaptive is not None:
+            err(("levels_pct",), "sweep_adaptive", "levels_pct: a level sweep runs n_samples at every level; "
+                "remove adaptive (adaptive stopping) or levels_pct", self.levels_pct)
+            return
+        if self.sampler == "saltelli":
+            err(("levels_pct",), "sweep_saltelli", "levels_pct: the saltelli sampler (Sobol indices) is for one "
+                "dispersion level; use random, lhs or sobol", self.levels_pct)
+            return
+        if self.design_size() > MAX_SAMPLES:
+            err(("levels_pct",), "too_many_samples", "levels_pct: {levels} levels x n_samples = {size} rows, more "
+                "than {cap}", self.levels_pct, levels=len(self.levels_pct), size=self.design_size(), cap=MAX_SAMPLES)
+            return
+        for level in self.levels_pct:
+            if level == 0:
+                continue
+            try:
+                self.at_level(level)
+            except ValidationError as exc:
+                first = exc.errors()[0]
+                err(("levels_pct",), "sweep_level", "levels_pct: at the {level}% level, {message}", level,
+                    level=_fmt(level), message=first["msg"])
+                return
+
+    # ------------------------------------------------------------------ sweeps
+
+    def at_level(self, level_pct: float) -> "CampaignSpec":
+        """The one-level campaign of a sweep: every continuous dispersion ``level_pct`` wide
+        (see the module docstring). Not defined for level 0 (the nominal parameters)."""
+        if not level_pct > 0:
+            raise ValueError(f"at_level: the level must be > 0, got {level_pct}")
+        data = self.model_dump(mode="json")
+        data["levels_pct"] = None
+        for name, d in data["dispersions"].items():
+            kind = d["kind"]
+            if kind == "uniform":
+                d["pct"] = level_pct
+            elif kind in ("normal", "lognormal"):
+                d["sigma_pct"] = level_pct
+            elif kind == "truncnormal":
+                scale = level_pct / d["sigma_pct"]
+                d.update(sigma_pct=level_pct, low_pct=d["low_pct"] * scale, high_pct=d["high_pct"] * scale)
+        return type(self).model_validate(data)
+
+    def sweep_levels(self) -> list[float] | None:
+        """The swept dispersion levels in %, or None for a one-level campaign."""
+        return None if self.levels_pct is None else list(self.levels_pct)
+
     # ------------------------------------------------------------------ constructors
 
     @classmethod
@@ -602,7 +673,7 @@ class CampaignSpec(BaseModel):
         if self.sampler == "saltelli":
             d = len(self.dispersed_params())
             return self.n_samples * (2 * d + 2 if SALTELLI_SECOND_ORDER else d + 2)
-        return self.n_samples
+        return self.n_samples * (len(self.levels_pct) if self.levels_pct is not None else 1)
 
     def max_size(self) -> int:
         """The most rows that may be drawn: adaptive.max_samples with adaptive stopping, else design_size()."""

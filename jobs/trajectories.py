@@ -28,10 +28,19 @@ def output_step(spec: CampaignSpec, dt_out_s: float) -> float:
     return max(1, round(dt_out_s / dt)) * dt
 
 
+def subset_start(spec: CampaignSpec) -> int:
+    """First sample of the subset: 0, or for a level sweep the first sample of its widest level."""
+    levels = spec.sweep_levels()
+    return 0 if levels is None else levels.index(max(levels)) * spec.n_samples
+
+
 def subset_size(spec: CampaignSpec, out_dir: Path | str | None, n: int) -> int:
     """min(n, samples in the campaign): the design size, or the rows of runs.parquet where
-    it exists (an adaptive campaign may have stopped past n_samples)."""
+    it exists (an adaptive campaign may have stopped past n_samples); for a level sweep,
+    min(n, n_samples)."""
     size = spec.design_size()
+    if spec.sweep_levels() is not None:
+        return max(0, min(int(n), spec.n_samples))
     if out_dir is not None:
         path = Path(out_dir) / "runs.parquet"
         if path.exists():
@@ -44,7 +53,8 @@ def subset_size(spec: CampaignSpec, out_dir: Path | str | None, n: int) -> int:
 
 def trajectory_subset(spec: CampaignSpec, out_dir: Path | str | None = None, n: int = 200,
                       dt_out_s: float = 0.5) -> pd.DataFrame:
-    """Trajectories of the first min(n, campaign size) samples at every gain of ``spec``.
+    """Trajectories of the first min(n, campaign size) samples at every gain of ``spec``
+    (of a level sweep: of its widest level).
 
     Returns a long table: ``gain`` (float64), ``sample`` (int64, the campaign's sample
     number), ``t_s`` (float64, on a grid of ``dt_out_s`` rounded to a multiple of dt_s) and
@@ -54,7 +64,8 @@ def trajectory_subset(spec: CampaignSpec, out_dir: Path | str | None = None, n: 
     if k == 0:
         return pd.DataFrame({"gain": pd.Series(dtype="float64"), "sample": pd.Series(dtype="int64"),
                              "t_s": pd.Series(dtype="float64"), "beta_rad": pd.Series(dtype="float32")})
-    drawn = draw(spec, 0, k)
+    first = subset_start(spec)
+    drawn = draw(spec, first, first + k)
     params = drawn[spec.parameter_columns()].reset_index(drop=True)
     sample_ids = drawn["sample"].to_numpy(dtype=np.int64)
     step = output_step(spec, dt_out_s)

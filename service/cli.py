@@ -437,17 +437,19 @@ def cmd_summarize(args: argparse.Namespace) -> int:
         print(json.dumps({"marginal": _jsonable(marginal.to_dict("records")),
                           "paired": _jsonable(paired.to_dict("records"))}, indent=2))
         return 0
+    level = ["level_pct"] if "level_pct" in summary.columns else []  # a level sweep
     table = Table(title=f"campaign {Path(args.dir).name}: per gain")
-    for col in ("gain", "metric", "n", "mean", "p50", "p95", "max", "tolerance_upper"):
+    cols = level + ["gain", "metric", "n", "mean", "p50", "p95", "max", "tolerance_upper"]
+    for col in cols:
         table.add_column(col, justify="right")
     for _, row in marginal.iterrows():
-        table.add_row(*(_fmt(row[c]) for c in ("gain", "metric", "n", "mean", "p50", "p95", "max", "tolerance_upper")))
+        table.add_row(*(_fmt(row[c]) for c in cols))
     benefit = Table(title="paired against gain 0 (negative = better)")
-    for col in ("gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high", "win_rate"):
+    cols = level + ["gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high", "win_rate"]
+    for col in cols:
         benefit.add_column(col, justify="right")
     for _, row in paired.iterrows():
-        benefit.add_row(*(_fmt(row[c]) for c in ("gain", "metric", "n_pairs", "mean_difference", "mean_ci_low",
-                                                 "mean_ci_high", "win_rate")))
+        benefit.add_row(*(_fmt(row[c]) for c in cols))
     console = Console()
     console.print(table)
     console.print(benefit)

@@ -139,3 +139,54 @@ def test_saltelli_campaign_writes_sobol_indices(tmp_path):
     row = sobol[(sobol.gain == 0.0) & (sobol.metric == "overshoot_pct")].set_index("parameter")
     assert row.loc["T_S", "ST"] < row.loc["K_V", "ST"] + row.loc["T_C", "ST"]
     assert (sens[sens.method == "spearman"].shape[0]) > 0
+
+
+def test_level_sweep_runs_every_level_on_the_same_draws(tmp_path):
+    import numpy as np
+    import pandas as pd
+
+    sweep = spec(n_samples=12, levels_pct=[0, 10, 25], requirements=["overshoot_pct <= 12"])
+    out = tmp_path / "sweep"
+    run_campaign(sweep, out, chunk=5)  # chunks straddle the levels
+    runs = pd.read_parquet(out / "runs.parquet")
+    assert len(runs) == 3 * 12 * 2
+    assert runs.groupby("level_pct")["sample"].nunique().to_dict() == {0.0: 12, 10.0: 12, 25.0: 12}
+    nominal = sweep.nominal()
+    base = runs[runs["gain"] == 0].set_index("sample")
+    # level 0 is the nominal plant: every sample gives the nominal run's metrics
+    at0 = base[base["level_pct"] == 0]
+    assert (at0["K_V"] == nominal["K_V"]).all() and at0["overshoot_pct"].nunique() == 1
+    # draw j of level 10 is draw j of level 25 scaled by 10/25 (common random numbers across levels)
+    for p in ("K_V", "T_C", "T_S"):
+        rel10 = base.loc[12:23, p].to_numpy() / nominal[p] - 1
+        rel25 = base.loc[24:35, p].to_numpy() / nominal[p] - 1
+        np.testing.assert_allclose(rel10, rel25 * 10 / 25, rtol=1e-12, atol=1e-15)
+        assert np.abs(rel25).max() <= 0.25 and np.abs(rel25).max() > 0.1
+    summary = pd.read_parquet(out / "summary.parquet")
+    paired = summary[(summary["table"] == "paired") & (summary["metric"] == "overshoot_pct")]
+    assert sorted(paired["level_pct"]) == [0.0, 10.0, 25.0]
+    # each level's paired statistics are those of that level's runs alone
+    at25 = runs[runs["level_pct"] == 25].pivot(index="sample", columns="gain", values="overshoot_pct")
+    expected = (at25[50.0] - at25[0.0]).mean()
+    got = paired.loc[paired["level_pct"] == 25, "mean_difference"].item()
+    assert got == pytest.approx(expected, rel=1e-12)
+    compliance = summary[summary["table"] == "compliance"]
+    assert set(compliance["level_pct"]) == {0.0, 10.0, 25.0}
+    html = (out / "report.html").read_text()
+    assert 'id="levels"' in html and "Benefit against the dispersion level" in html
+    # one chunk size or another: the same bytes
+    run_campaign(sweep, tmp_path / "one_chunk", chunk=36)
+    assert contents(tmp_path / "one_chunk") == contents(out)
+
+
+def test_level_sweep_errors_name_the_field():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match=r"levels_pct: at the 125% level, dispersions.K_V: .*outside the physical range"):
+        spec(levels_pct=[0, 125])
+    with pytest.raises(ValidationError, match="levels_pct.*distinct"):
+        spec(levels_pct=[5, 5])
+    with pytest.raises(ValidationError, match="levels_pct.*adaptive"):
+        spec(levels_pct=[5, 10], adaptive={"target_halfwidth_s": 0.1, "max_samples": 100})
+    with pytest.raises(ValidationError, match="levels_pct"):
+        spec(levels_pct=[-5])
