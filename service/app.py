@@ -30,7 +30,10 @@ from service.settings import Settings
 log = logging.getLogger("gimbal_mc.service")
 
 #: paths that answer without the bearer token (a load balancer's liveness probe)
-OPEN_PATHS = frozenset({"/health"})
+OPEN_PATHS = frozenset({"/health", "/ui"})
+#: the web pages: static HTML and script, no job data (the script sends the token the
+#: user types in with every API call; a browser cannot add it to a page request)
+OPEN_PREFIXES = ("/ui/",)
 
 
 class BodyTooLarge(Problem):
@@ -47,7 +50,7 @@ class BearerAuth:
         self.token = token.encode()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
+        if scope["type"] != "http" or scope["path"] in OPEN_PATHS or scope["path"].startswith(OPEN_PREFIXES):
             return await self.app(scope, receive, send)
         scheme, _, credentials = Headers(scope=scope).get("authorization", "").partition(" ")
         if scheme.lower() == "bearer" and hmac.compare_digest(credentials.strip().encode(), self.token):
