@@ -1,0 +1,112 @@
+"""DaskRunner against a real distributed.LocalCluster with two worker processes:
+identical Parquet bytes to the in-process runner, kernels loaded on every worker before
+the fan-out, a bounded number of chunks in flight, and closing the iterator cancels."""
+
+import time
+
+import pytest
+
+from jobs.dask_runner import DaskRunner, SchedulerError, make_runner
+from jobs.queue import JobQueue, JobStatus
+from jobs.run import LocalRunner, run_campaign
+from jobs.spec import CampaignSpec
+from jobs.worker import Worker
+
+distributed = pytest.importorskip("distributed")
+
+SPEC = {
+    "name": "dask", "seed": 21, "n_samples": 36, "t_end_s": 30.0, "gains": [0.0, 50.0],
+    "dispersions": {"K_V": {"kind": "uniform", "pct": 25}, "T_C": {"kind": "uniform", "pct": 25},
+                    "J_A": {"kind": "uniform", "pct": 10}},
+    "requirements": ["settling_time_5pct_s <= 40"],
+}
+FILES = ("runs.parquet", "summary.parquet", "sensitivity.parquet")
+
+
+def spec(**changes):
+    return CampaignSpec.from_mapping({**SPEC, **changes})
+
+
+def contents(out):
+    return {name: (out / name).read_bytes() for name in FILES}
+
+
+@pytest.fixture(scope="module")
+def client():
+    cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                       dashboard_address=None, env={"NUMBA_NUM_THREADS": "1"})
+    client = distributed.Client(cluster)
+    yield client
+    client.close()
+    cluster.close()
+
+
+def _kernel_signatures():
+    import engine.integrate
+
+    return len(engine.integrate.run_batch.signatures)
+
+
+def _scheduler_tasks(dask_scheduler):
+    return len(dask_scheduler.tasks)
+
+
+def test_dask_results_are_bitwise_identical_to_the_local_runner(client, tmp_path):
+    local = tmp_path / "local"
+    run_campaign(spec(), local, chunk=36, runner=LocalRunner())
+    runner = DaskRunner(client)
+    # fresh worker processes (this is the cluster's first use): nothing compiled or loaded yet
+    assert set(client.run(_kernel_signatures).values()) == {0}
+    assert runner.warmup() == 2
+    assert all(n > 0 for n in client.run(_kernel_signatures).values())
+    with distributed.get_task_stream(client) as stream:
+        result = run_campaign(spec(), tmp_path / "dask", chunk=4, runner=runner)
+    assert result.n_rows == 72 and result.chunks_run == 9
+    assert contents(tmp_path / "dask") == contents(local)
+    # both worker processes simulated chunks
+    chunk_workers = {t["worker"] for t in stream.data if str(t["key"]).startswith("simulate_chunk")}
+    assert len(chunk_workers) == 2
+
+
+def test_chunks_in_flight_are_bounded_and_closing_cancels_them(client):
+    runner = DaskRunner(client, in_flight_per_thread=2)
+    assert runner.in_flight_limit() == 4  # 2 workers x 1 thread x 2
+    segments = [(a, a + 2) for a in range(0, 36, 2)]
+    results = runner.run_segments(spec(), segments)
+    seg, rows = next(results)
+    assert seg in segments and len(rows) == 4
+    # the scheduler never holds more than the limit (+ the scattered spec)
+    assert client.run_on_scheduler(_scheduler_tasks) <= 4 + 1
+    results.close()
+    deadline = time.monotonic() + 20
+    while client.run_on_scheduler(_scheduler_tasks) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert client.run_on_scheduler(_scheduler_tasks) == 0  # nothing left running or held
+
+
+def test_a_queued_job_through_dask_equals_a_direct_run(client, tmp_path):
+    reference = tmp_path / "reference"
+    run_campaign(spec(seed=22), reference, chunk=36)
+    queue = JobQueue(tmp_path / "data")
+    worker = Worker(queue, runner=DaskRunner(client), chunk=6, heartbeat_s=0.2, stale_after_s=5, poll_s=0.05)
+    job = queue.submit(spec(seed=22))[0]
+    worker.start()
+    try:
+        deadline = time.monotonic() + 60
+        while not queue.get(job.id).status.finished and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        worker.stop()
+    done = queue.get(job.id)
+    assert done.status is JobStatus.SUCCESSFUL, done.message
+    assert contents(queue.job_dir(job.id)) == contents(reference)
+    queue.close()
+
+
+def test_make_runner():
+    assert isinstance(make_runner(None), LocalRunner)
+    assert isinstance(make_runner(""), LocalRunner)
+    t0 = time.monotonic()
+    with pytest.raises(SchedulerError, match="scheduler: cannot connect"):
+        DaskRunner("tcp://127.0.0.1:9", connect_timeout_s=1.0)
+    assert time.monotonic() - t0 < 15
