@@ -550,4 +550,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # run as ``python -m service.cli``: use the importable module's main, so that the
+    # InputError the command modules raise (service.cli.InputError) is the one caught
+    from service.cli import main as _main
+
+    raise SystemExit(_main())
