@@ -194,13 +194,22 @@ class Figures:
                    "legend.fontsize": 8, "figure.dpi": DPI, "savefig.dpi": DPI, "path.simplify": True,
                    "svg.hashsalt": "gimbal-mc"}
 
-    def new(self, ncols: int = 1, nrows: int = 1, width: float = 10.0, height: float = 3.8):
+    def new(self, ncols: int = 1, nrows: int = 1, width: float = 10.0, height: float = 3.8,
+            left_in: float = 0.85, bottom_in: float = 0.85):
+        """A figure of ``nrows`` x ``ncols`` axes with fixed margins in inches (``left_in`` for
+        the y labels, ``bottom_in`` for two-line x labels). Fixed margins, not matplotlib's
+        constrained layout: that measured every text box and was half the report's drawing time."""
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
-        fig = Figure(figsize=(width, height * nrows), dpi=DPI, layout="constrained")
+        total_h = height * nrows
+        fig = Figure(figsize=(width, total_h), dpi=DPI)
         FigureCanvasAgg(fig)
-        axes = fig.subplots(nrows, ncols, squeeze=False)
+        axes = fig.subplots(nrows, ncols, squeeze=False,
+                            gridspec_kw={"left": left_in / width, "right": 1 - 0.2 / width,
+                                         "bottom": bottom_in / total_h, "top": 1 - 0.35 / total_h,
+                                         "wspace": (left_in + 0.1) * ncols / (width - left_in - 0.2),
+                                         "hspace": (bottom_in + 0.4) * nrows / (total_h - bottom_in - 0.35)})
         return fig, [ax for row in axes for ax in row]
 
     def png(self, fig) -> bytes:
@@ -366,7 +375,7 @@ def tornado_figure(figs: Figures, sens: pd.DataFrame, gains: Sequence[float]) ->
     n_params = max(len(sub) for sub, _ in chosen)
     ncols = min(2, len(chosen))
     nrows = math.ceil(len(chosen) / ncols)
-    fig, axes = figs.new(ncols=ncols, nrows=nrows, height=max(2.6, 0.45 * n_params + 1.4))
+    fig, axes = figs.new(ncols=ncols, nrows=nrows, height=max(2.6, 0.45 * n_params + 1.4), left_in=1.6, bottom_in=0.6)
     for ax, (sub, title) in zip(axes, chosen):
         rho = sub["spearman_rho"].to_numpy(dtype=np.float64)
         mag = np.where(np.isfinite(rho), np.abs(rho), 0.0)

@@ -193,7 +193,8 @@ def bootstrap_ci(values, statistic: Callable = _mean, *, confidence: float = 0.9
 
 
 def bootstrap_mean_p95(columns: Sequence[np.ndarray], *, confidence: float = 0.95, n_boot: int = 2000,
-                       rng: np.random.Generator | int = 0, batch: int = 100) -> list[tuple[np.ndarray, np.ndarray]]:
+                       rng: np.random.Generator | int = 0, batch: int = 100,
+                       with_p95: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
     """Percentile-bootstrap CIs of the mean and the p95 of several columns at once.
 
     ``columns``: finite value arrays. Columns of equal length share their resamples
@@ -201,7 +202,8 @@ def bootstrap_mean_p95(columns: Sequence[np.ndarray], *, confidence: float = 0.9
     resampling plan per distinct length plus one matrix product per batch, instead of
     one scipy bootstrap (sort-bound) per column: 20x faster on a 10,000-sample campaign.
     The p95 of a resample uses numpy's default linear interpolation, as np.percentile.
-    Returns, per column, (low, high) arrays of shape (2,) = (mean, p95); NaN below 2 values.
+    Returns, per column, (low, high) arrays of shape (2,) = (mean, p95); NaN below 2 values
+    (and for the p95 when ``with_p95`` is False: the mean only, for paired differences).
     """
     rng = np.random.default_rng(rng)
     out: list = [None] * len(columns)
@@ -230,6 +232,9 @@ def bootstrap_mean_p95(columns: Sequence[np.ndarray], *, confidence: float = 0.9
             counts = np.bincount((draws + offsets).ravel(), minlength=b * n).reshape(b, n).astype(float)
             for k in range(len(idx)):  # column by column: a column's bits do not depend on the others
                 means[start:start + b, k] = counts @ xs[:, k] / n
+            if not with_p95:
+                p95[start:start + b] = np.nan
+                continue
             cum = np.cumsum(counts, axis=1)
             j0 = np.minimum((cum <= k0).sum(axis=1), n - 1)
             j1 = np.minimum((cum <= k1).sum(axis=1), n - 1)
@@ -419,14 +424,16 @@ def paired_wide(runs: pd.DataFrame, metrics: Sequence[str]) -> pd.DataFrame:
 
 
 def pair_statistics(gain_values, base_values, *, confidence: float = 0.95, n_boot: int = 2000, rng=0,
-                    tie_tol: float = 0.0, max_boot_values: int = MAX_BOOT_VALUES) -> dict:
+                    tie_tol: float = 0.0, max_boot_values: int = MAX_BOOT_VALUES,
+                    boot: tuple[float, float] | None = None) -> dict:
     """Paired comparison of one metric: difference d = gain - baseline per sample (metric unit).
 
     Keys: n_pairs (both finite), mean_difference, mean_ci_low/high (t), mean_boot_low/high
     (percentile bootstrap), median_difference, median_ci_low/high/level (sign test),
     n_wins (d < -tie_tol), n_ties (|d| <= tie_tol), n_losses, win_rate, win_ci_low/high
     (Wilson), tie_rate, n_only_gain_settled (baseline missing, gain finite),
-    n_only_baseline_settled (the reverse), n_neither.
+    n_only_baseline_settled (the reverse), n_neither. ``boot``: the bootstrap interval of
+    the mean, when computed already (:func:`paired_benefit` does all metrics of a gain at once).
     """
     g = np.asarray(gain_values, dtype=float)
     b = np.asarray(base_values, dtype=float)
@@ -435,8 +442,11 @@ def pair_statistics(gain_values, base_values, *, confidence: float = 0.95, n_boo
     n = int(d.size)
     wins, ties = int(np.sum(d < -tie_tol)), int(np.sum(np.abs(d) <= tie_tol))
     t_low, t_high = t_interval(d, confidence)
-    b_low, b_high, _ = bootstrap_ci(d, _mean, confidence=confidence, n_boot=n_boot, rng=rng,
-                                    max_values=max_boot_values)
+    if boot is None:
+        b_low, b_high, _ = bootstrap_ci(d, _mean, confidence=confidence, n_boot=n_boot, rng=rng,
+                                        max_values=max_boot_values)
+    else:
+        b_low, b_high = boot
     m_low, m_high, m_level = sign_test_median_ci(d, confidence)
     w_low, w_high = wilson_interval(wins, n, confidence)
     return {"n_pairs": n, "mean_difference": float(d.mean()) if n else math.nan,
@@ -473,10 +483,19 @@ def paired_benefit(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None, 
         raise ValueError(f"baseline gain {base:g} not in runs (gains {all_gains})")
     rows = []
     for gain in (g for g in all_gains if g != base):
+        # one shared resampling plan for the differences of every metric of this gain
+        diffs = []
         for m in cols:
+            d = finite(wide[(m, gain)].to_numpy(dtype=float) - wide[(m, base)].to_numpy(dtype=float))
+            if d.size > max_boot_values:
+                d = group_rng(seed, gain, m, "paired").choice(d, size=max_boot_values, replace=False)
+            diffs.append(d)
+        boots = bootstrap_mean_p95(diffs, confidence=confidence, n_boot=n_boot,
+                                   rng=group_rng(seed, gain, "paired"), with_p95=False)
+        for m, (low, high) in zip(cols, boots):
             row = {"gain": gain, "metric": m}
             row.update(pair_statistics(wide[(m, gain)], wide[(m, base)], confidence=confidence, n_boot=n_boot,
-                                       rng=group_rng(seed, gain, m, "paired"), tie_tol=tie_tol,
-                                       max_boot_values=max_boot_values))
+                                       tie_tol=tie_tol, max_boot_values=max_boot_values,
+                                       boot=(float(low[0]), float(high[0]))))
             rows.append(row)
     return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
