@@ -117,10 +117,14 @@ class Purger:
 
 
 def make_worker(queue: JobQueue, settings: Settings):
-    from jobs.dask_runner import make_runner
     from jobs.worker import Worker
 
-    return Worker(queue, runner=make_runner(settings.scheduler), max_running=settings.max_running_jobs,
+    runner = None  # the worker's in-process default; distributed is imported only for a cluster
+    if settings.scheduler:
+        from jobs.dask_runner import make_runner
+
+        runner = make_runner(settings.scheduler)
+    return Worker(queue, runner=runner, max_running=settings.max_running_jobs,
                   heartbeat_s=settings.heartbeat_s, stale_after_s=settings.stale_after_s,
                   chunk=settings.chunk_samples)
 

@@ -50,7 +50,9 @@ class Settings(BaseSettings):
     result_retention_days: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 30.0
     heartbeat_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 2.0
     stale_after_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 30.0
-    chunk_samples: Annotated[int, Field(ge=1)] = 2000
+    chunk_samples: Annotated[int, Field(ge=1)] | None = Field(
+        None, description="samples per chunk (progress, cancel and crash-loss granularity); None: about 1/20 "
+                          "of the job, 10..2000")
     purge_interval_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 3600.0
     queue_retry_after_s: Annotated[int, Field(ge=1)] = 30
 

@@ -177,7 +177,7 @@ def _file(request: Request, path: Path, media_type: str, filename: str | None = 
     return response
 
 
-@router.get("/jobs/{job_id}/results/parts/{name}", summary="One finished chunk of an unfinished job")
+@router.api_route("/jobs/{job_id}/results/parts/{name}", methods=["GET", "HEAD"], summary="One finished chunk of an unfinished job")
 def part_file(request: Request, job_id: str, name: str):
     job = _get_job(request, job_id)
     if not PART_NAME.match(name):
@@ -185,7 +185,7 @@ def part_file(request: Request, job_id: str, name: str):
     return _file(request, _job_dir(request, job) / "parts" / name, PARQUET, filename=name)
 
 
-@router.get("/jobs/{job_id}/results/{name}", summary="A result file (runs, summary or sensitivity Parquet)")
+@router.api_route("/jobs/{job_id}/results/{name}", methods=["GET", "HEAD"], summary="A result file (runs, summary or sensitivity Parquet)")
 def result_file(request: Request, job_id: str, name: str):
     job = _get_job(request, job_id)
     if name not in RESULT_FILES:
@@ -196,7 +196,7 @@ def result_file(request: Request, job_id: str, name: str):
     return _file(request, _job_dir(request, job) / fname, media, filename=f"{job.id}-{fname}")
 
 
-@router.get("/jobs/{job_id}/report", summary="The campaign's HTML report")
+@router.api_route("/jobs/{job_id}/report", methods=["GET", "HEAD"], summary="The campaign's HTML report")
 def report(request: Request, job_id: str):
     job = _get_job(request, job_id)
     _require_results(request, job)

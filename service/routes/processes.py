@@ -189,8 +189,11 @@ async def execute(request: Request,
         job, created = await run_in_threadpool(queue.submit, spec, priority=priority,
                                                idempotency_key=idempotency_key)
     except QueueFull as exc:
-        raise Problem(429, f"too many queued jobs ({exc or 'queue full'}); retry later", title="Queue full",
+        raise Problem(429, str(exc), title="Queue full",
                       headers={"Retry-After": str(settings.queue_retry_after_s)}) from None
+    worker = request.app.state.worker
+    if created and worker is not None:
+        worker.wake()
     if not created and job.spec != spec.model_dump(mode="json"):
         raise Problem(422, "Idempotency-Key: this key was used for a different campaign spec",
                       title="Idempotency-Key reused", errors=[{

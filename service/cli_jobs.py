@@ -1,0 +1,314 @@
+"""``gimbal-mc serve`` (the job service) and its client commands ``submit``, ``status``,
+``jobs``, ``cancel`` and ``fetch``.
+
+The client finds the server in ``--server``, else ``GIMBAL_MC_SERVER``, else
+http://127.0.0.1:8000, and sends ``GIMBAL_MC_TOKEN`` as the bearer token. A spec is
+validated here first (the same ``CampaignSpec`` as the server's), so a bad file fails
+without a round trip. A server error becomes one line: exit 2 for a 422 (bad input), 1
+otherwise; a server that cannot be reached says so, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from service.cli import EXIT_USAGE, InputError, _fmt, _load_spec
+
+DEFAULT_SERVER = "http://127.0.0.1:8000"
+#: what ``fetch`` downloads: URL path under /jobs/<id>/ -> file name in --out
+FETCH_FILES = {"results/runs.parquet": "runs.parquet", "results/summary.parquet": "summary.parquet",
+               "results/sensitivity.parquet": "sensitivity.parquet", "report": "report.html"}
+FINISHED = ("successful", "failed", "dismissed")
+
+
+class ServerError(Exception):
+    """The server answered with an error, or could not be reached."""
+
+    def __init__(self, message: str, code: int = 1):
+        self.code = code
+        super().__init__(message)
+
+
+def _client_command(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    @functools.wraps(fn)
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return fn(args)
+        except ServerError as exc:
+            print(f"gimbal-mc: error: {exc}", file=sys.stderr)
+            return exc.code
+    return run
+
+
+class Client:
+    """The REST API over httpx, with the bearer token and one-line errors."""
+
+    def __init__(self, server: str | None = None, token: str | None = None, timeout: float = 30.0):
+        import httpx
+
+        self.server = (server or os.environ.get("GIMBAL_MC_SERVER") or DEFAULT_SERVER).rstrip("/")
+        token = token if token is not None else os.environ.get("GIMBAL_MC_TOKEN")
+        headers = {"Accept": "application/json"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        self.http = httpx.Client(base_url=self.server, headers=headers, timeout=timeout)
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.http.close()
+
+    def _check(self, response) -> None:
+        if response.status_code < 400:
+            return
+        try:
+            problem = response.json()
+            detail = problem.get("detail") or problem.get("title") or response.reason_phrase
+        except ValueError:
+            detail = response.text.strip()[:200] or response.reason_phrase
+        code = EXIT_USAGE if response.status_code == 422 else 1
+        raise ServerError(f"{response.status_code} {response.reason_phrase}: {detail}", code)
+
+    def request(self, method: str, path: str, **kw) -> Any:
+        import httpx
+
+        try:
+            response = self.http.request(method, path, **kw)
+        except httpx.ConnectError:
+            raise ServerError(f"cannot connect to {self.server}: connection refused "
+                              f"(is 'gimbal-mc serve' running there? set --server or GIMBAL_MC_SERVER)") from None
+        except httpx.TimeoutException:
+            raise ServerError(f"{self.server} did not answer {method} {path} in time") from None
+        except httpx.HTTPError as exc:
+            raise ServerError(f"{method} {self.server}{path}: {exc}") from None
+        self._check(response)
+        return response
+
+    def json(self, method: str, path: str, **kw) -> Any:
+        return self.request(method, path, **kw).json()
+
+    def download(self, path: str, dest: Path) -> int:
+        """Stream ``path`` into ``dest`` (through a temporary name: whole or absent); bytes written."""
+        import httpx
+
+        tmp = dest.with_name(dest.name + ".part")
+        try:
+            with self.http.stream("GET", path) as response:
+                if response.status_code >= 400:
+                    response.read()
+                    self._check(response)
+                with open(tmp, "wb") as fh:
+                    for block in response.iter_bytes(1 << 16):
+                        fh.write(block)
+        except httpx.ConnectError:
+            tmp.unlink(missing_ok=True)
+            raise ServerError(f"cannot connect to {self.server}: connection refused") from None
+        except httpx.HTTPError as exc:
+            tmp.unlink(missing_ok=True)
+            raise ServerError(f"GET {self.server}{path}: {exc}") from None
+        os.replace(tmp, dest)
+        return dest.stat().st_size
+
+
+# --------------------------------------------------------------------------- serve
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from service.settings import InsecureBind, Settings
+
+    overrides = {k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir,
+                                   "max_running_jobs": args.workers, "scheduler": args.scheduler}.items()
+                 if v is not None}
+    try:
+        settings = Settings(**overrides)
+        settings.check_exposure()
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        field = ".".join(str(x) for x in err["loc"])
+        raise InputError(field, err["msg"]) from None
+    except InsecureBind as exc:
+        raise InputError("host", str(exc).removeprefix("host: ")) from None
+
+    import uvicorn
+
+    from service.app import create_app
+
+    app = create_app(settings)
+    print(f"gimbal-mc serve: http://{settings.host}:{settings.port} data {settings.data_dir.resolve()} "
+          f"runner {settings.scheduler or 'in-process'}, {settings.max_running_jobs} concurrent job(s)"
+          f"{', bearer token required' if settings.token else ''}", file=sys.stderr, flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, workers=None,
+                timeout_graceful_shutdown=15)
+    return 0
+
+
+# --------------------------------------------------------------------------- client commands
+
+def _print_status(job: dict[str, Any]) -> None:
+    print(f"{job['jobID']}  {job['status']:<10}  {job['progress']:>3}%  {job['samples_done']}/{job['samples_total']} "
+          f"samples  {job['name']}" + (f"  ({job['message']})" if job.get("message") else ""))
+
+
+def _wait(client: Client, job: dict[str, Any], poll_s: float, quiet: bool) -> dict[str, Any]:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+               TextColumn("{task.fields[status]}"), TimeElapsedColumn())
+    with Progress(*columns, disable=quiet, transient=False) as bar:
+        task = bar.add_task(job["name"], total=max(job["samples_total"], 1), status=job["status"])
+        while job["status"] not in FINISHED:
+            time.sleep(poll_s)
+            job = client.json("GET", f"/jobs/{job['jobID']}")
+            bar.update(task, completed=job["samples_done"], total=max(job["samples_total"], 1),
+                       status=job["status"])
+    return job
+
+
+@_client_command
+def cmd_submit(args: argparse.Namespace) -> int:
+    spec = _load_spec(args.spec)
+    headers = {"Idempotency-Key": args.idempotency_key} if args.idempotency_key else {}
+    with Client(args.server) as client:
+        job = client.json("POST", "/processes/dispersion-campaign/execution", json=spec.model_dump(mode="json"),
+                          headers=headers, params={"priority": args.priority})
+        if args.json and not args.wait:
+            print(json.dumps(job, indent=2))
+            return 0
+        if not args.wait:
+            _print_status(job)
+            return 0
+        print(f"job {job['jobID']} {job['status']} at {client.server}/jobs/{job['jobID']}", file=sys.stderr)
+        job = _wait(client, job, args.poll, args.quiet)
+    if args.json:
+        print(json.dumps(job, indent=2))
+    else:
+        _print_status(job)
+    return 0 if job["status"] == "successful" else 1
+
+
+@_client_command
+def cmd_status(args: argparse.Namespace) -> int:
+    with Client(args.server) as client:
+        job = client.json("GET", f"/jobs/{args.id}")
+        if args.wait:
+            job = _wait(client, job, args.poll, args.quiet)
+    if args.json:
+        print(json.dumps(job, indent=2))
+    else:
+        for key in ("jobID", "name", "status", "progress", "samples_done", "samples_total", "message", "created",
+                    "started", "finished", "updated"):
+            print(f"{key:<14} {_fmt(job.get(key))}")
+    return 0
+
+
+@_client_command
+def cmd_jobs(args: argparse.Namespace) -> int:
+    params: dict[str, Any] = {"limit": args.limit, "offset": args.offset}
+    if args.status:
+        params["status"] = args.status
+    with Client(args.server) as client:
+        page = client.json("GET", "/jobs", params=params)
+    if args.json:
+        print(json.dumps(page, indent=2))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{page['numberMatched']} jobs (showing {page['numberReturned']} from {args.offset})")
+    table.add_column("id", no_wrap=True, min_width=22)
+    for col in ("name", "status", "progress", "samples", "created"):
+        table.add_column(col, justify="right" if col in ("progress", "samples") else "left")
+    for job in page["jobs"]:
+        table.add_row(job["jobID"], job["name"], job["status"], f"{job['progress']}%",
+                      f"{job['samples_done']}/{job['samples_total']}", job["created"])
+    Console().print(table)
+    return 0
+
+
+@_client_command
+def cmd_cancel(args: argparse.Namespace) -> int:
+    with Client(args.server) as client:
+        job = client.json("DELETE", f"/jobs/{args.id}")
+    _print_status(job)
+    return 0
+
+
+@_client_command
+def cmd_fetch(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with Client(args.server) as client:
+        job = client.json("GET", f"/jobs/{args.id}")
+        if job["status"] != "successful":
+            raise ServerError(f"job {args.id} is {job['status']} ({job['samples_done']}/{job['samples_total']} "
+                              f"samples): only a successful job has results to fetch")
+        for path, name in FETCH_FILES.items():
+            size = client.download(f"/jobs/{args.id}/{path}", out / name)
+            print(f"{out / name}  {size} bytes")
+    return 0
+
+
+# --------------------------------------------------------------------------- parsers
+
+def register(sub: argparse._SubParsersAction) -> None:
+    serve = sub.add_parser("serve", help="run the REST job service (uvicorn, one process)",
+                           description="Settings not given here come from GIMBAL_MC_* environment variables "
+                                       "(see service/settings.py); GIMBAL_MC_TOKEN sets the bearer token.")
+    serve.add_argument("--host", default=None, help="bind address (default 127.0.0.1; others need a token)")
+    serve.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    serve.add_argument("--data-dir", default=None, metavar="DIR", help="queue and results (default ./gimbal-mc-data)")
+    serve.add_argument("--workers", type=int, default=None, metavar="N", help="jobs running at once (default 1)")
+    serve.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                       help="Dask scheduler (tcp://HOST:8786): chunks run on that cluster")
+    serve.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+    serve.set_defaults(func=cmd_serve)
+
+    def client_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--server", default=None, metavar="URL",
+                       help=f"service URL (default: $GIMBAL_MC_SERVER or {DEFAULT_SERVER})")
+        p.add_argument("--json", action="store_true", help="print the server's JSON")
+
+    submit = sub.add_parser("submit", help="queue a campaign spec on a server")
+    submit.add_argument("spec", help="campaign spec file (TOML, YAML or JSON)")
+    client_args(submit)
+    submit.add_argument("--wait", action="store_true", help="show a progress bar until the job finishes")
+    submit.add_argument("--priority", type=int, default=0, help="higher runs first (-100..100, default 0)")
+    submit.add_argument("--idempotency-key", default=None, metavar="KEY", help="the same key returns the same job")
+    submit.add_argument("--poll", type=float, default=0.5, metavar="S", help="seconds between polls with --wait")
+    submit.add_argument("--quiet", action="store_true", help="no progress bar with --wait")
+    submit.set_defaults(func=cmd_submit)
+
+    status = sub.add_parser("status", help="a job's status and progress")
+    status.add_argument("id", help="job id")
+    client_args(status)
+    status.add_argument("--wait", action="store_true", help="show a progress bar until the job finishes")
+    status.add_argument("--poll", type=float, default=0.5, metavar="S", help="seconds between polls with --wait")
+    status.add_argument("--quiet", action="store_true", help="no progress bar with --wait")
+    status.set_defaults(func=cmd_status)
+
+    jobs = sub.add_parser("jobs", help="list a server's jobs, newest first")
+    client_args(jobs)
+    jobs.add_argument("--status", choices=("accepted", "running", "successful", "failed", "dismissed"))
+    jobs.add_argument("--limit", type=int, default=50)
+    jobs.add_argument("--offset", type=int, default=0)
+    jobs.set_defaults(func=cmd_jobs)
+
+    cancel = sub.add_parser("cancel", help="dismiss a queued or running job (finished chunks are kept)")
+    cancel.add_argument("id", help="job id")
+    client_args(cancel)
+    cancel.set_defaults(func=cmd_cancel)
+
+    fetch = sub.add_parser("fetch", help="download a successful job's Parquet files and report")
+    fetch.add_argument("id", help="job id")
+    fetch.add_argument("--out", required=True, metavar="DIR", help="directory for the files")
+    client_args(fetch)
+    fetch.set_defaults(func=cmd_fetch)
