@@ -52,7 +52,7 @@ Choices this module fixes (see also :mod:`jobs.sampling`):
   adaptive stopping or the saltelli sampler; every level must be physical.
 - ``adaptive``: sampling continues past ``n_samples`` (up to ``max_samples``) until the
   ``confidence`` half-width of the mean benefit of ``metric`` (W/O minus W) is below
-  ``target_halfwidth_s``. Only for the ``random`` and ``sobol`` samplers, whose sample
+  ``target_halfwidth_s`` for every non-zero gain. Only for the ``random`` and ``sobol`` samplers, whose sample
   ``i`` does not depend on the design size.
 """
 
