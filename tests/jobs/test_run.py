@@ -190,3 +190,30 @@ def test_level_sweep_errors_name_the_field():
         spec(levels_pct=[5, 10], adaptive={"target_halfwidth_s": 0.1, "max_samples": 100})
     with pytest.raises(ValidationError, match="levels_pct"):
         spec(levels_pct=[-5])
+
+
+def test_adaptive_stopping_with_several_gains_waits_for_the_widest_interval(tmp_path):
+    import numpy as np
+    import pandas as pd
+
+    from jobs.stats import t_interval
+
+    def halfwidths(runs, n):
+        wide = runs[runs["sample"] < n].pivot(index="sample", columns="gain", values="settling_time_5pct_s")
+        return {g: float(np.subtract(*t_interval((wide[g] - wide[0.0]).to_numpy())[::-1]) / 2) for g in (25.0, 50.0)}
+
+    # the half-widths at each checkpoint, from a fixed-size run of the cap
+    full = spec(n_samples=24, gains=[0.0, 25.0, 50.0])
+    run_campaign(full, tmp_path / "full", chunk=24)
+    runs = pd.read_parquet(tmp_path / "full" / "runs.parquet")
+    at8, at16 = halfwidths(runs, 8), halfwidths(runs, 16)
+    # a target between the two gains' half-widths at 8 samples: one gain alone would stop there
+    low, high = sorted(at8.values())
+    assert low < high
+    target = (low + high) / 2
+    expected = 8 if max(at8.values()) < target else 16 if max(at16.values()) < target else 24
+    assert expected > 8
+    result = run_campaign(spec(n_samples=8, gains=[0.0, 25.0, 50.0],
+                               adaptive={"target_halfwidth_s": target, "max_samples": 24,
+                                         "metric": "settling_time_5pct_s"}), tmp_path / "adaptive", chunk=8)
+    assert result.n_samples == expected
