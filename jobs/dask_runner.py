@@ -112,11 +112,9 @@ class DaskRunner:
         todo = iter(segments)
         run_id = secrets.token_hex(4)
         pending = {}
-        # the spec goes to the cluster once, not once per chunk
-        [spec_future] = self.client.scatter([spec], broadcast=False, hash=False)
 
         def submit(seg):
-            fut = self.client.submit(_simulate, spec_future, seg[0], seg[1], self.numba_threads,
+            fut = self.client.submit(_simulate, spec, seg[0], seg[1], self.numba_threads,
                                      key=f"simulate_chunk-{run_id}-{seg[0]}-{seg[1]}", pure=False)
             pending[fut.key] = (fut, seg)
             return fut
@@ -135,7 +133,6 @@ class DaskRunner:
             if pending:
                 self.client.cancel([f for f, _ in pending.values()], force=True)
                 pending.clear()
-            spec_future.release()
 
 
 def make_runner(scheduler: str | None) -> Runner:

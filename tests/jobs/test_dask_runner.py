@@ -3,6 +3,7 @@ identical Parquet bytes to the in-process runner, kernels loaded on every worker
 the fan-out, a bounded number of chunks in flight, and closing the iterator cancels."""
 
 import time
+from collections import Counter
 
 import pytest
 
@@ -63,9 +64,9 @@ def test_dask_results_are_bitwise_identical_to_the_local_runner(client, tmp_path
         result = run_campaign(spec(), tmp_path / "dask", chunk=4, runner=runner)
     assert result.n_rows == 72 and result.chunks_run == 9
     assert contents(tmp_path / "dask") == contents(local)
-    # both worker processes simulated chunks
-    chunk_workers = {t["worker"] for t in stream.data if str(t["key"]).startswith("simulate_chunk")}
-    assert len(chunk_workers) == 2
+    # both worker processes simulated a share of the chunks (nothing pins them to one)
+    per_worker = Counter(t["worker"] for t in stream.data if str(t["key"]).startswith("simulate_chunk"))
+    assert len(per_worker) == 2 and min(per_worker.values()) >= 2, per_worker
 
 
 def test_chunks_in_flight_are_bounded_and_closing_cancels_them(client):
@@ -75,8 +76,8 @@ def test_chunks_in_flight_are_bounded_and_closing_cancels_them(client):
     results = runner.run_segments(spec(), segments)
     seg, rows = next(results)
     assert seg in segments and len(rows) == 4
-    # the scheduler never holds more than the limit (+ the scattered spec)
-    assert client.run_on_scheduler(_scheduler_tasks) <= 4 + 1
+    # the scheduler never holds more than the limit
+    assert client.run_on_scheduler(_scheduler_tasks) <= 4
     results.close()
     deadline = time.monotonic() + 20
     while client.run_on_scheduler(_scheduler_tasks) and time.monotonic() < deadline:

@@ -1,0 +1,91 @@
+"""Campaign throughput through DaskRunner with 1 and with 2 local worker processes.
+
+    python benchmarks/dask_scaling.py [--samples 1200] [--chunk 40] [--repeat 2]
+
+Each worker process has one thread and NUMBA_NUM_THREADS=1, so the cluster's size is
+its core count. The figure is samples per second of the chunk phase (first chunk
+submitted to last chunk written, from run_campaign's progress callback); the merge and
+statistics at the end run in the client whatever the cluster and are shown apart. The
+kernels are loaded on the workers before timing (DaskRunner.warmup). The best of
+``--repeat`` runs counts, as the least disturbed by other load on the machine; the
+2-worker run must give the same runs.parquet bytes as the 1-worker run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from jobs.dask_runner import DaskRunner  # noqa: E402
+from jobs.run import run_campaign  # noqa: E402
+from jobs.spec import CampaignSpec  # noqa: E402
+
+
+def campaign(n_samples: int) -> CampaignSpec:
+    return CampaignSpec.from_mapping({
+        "name": "dask-scaling", "seed": 7, "n_samples": n_samples, "gains": [0.0, 50.0],
+        "dispersions": {"K_V": {"kind": "uniform", "pct": 20}, "T_C": {"kind": "uniform", "pct": 20},
+                        "T_S": {"kind": "uniform", "pct": 20}, "J_A": {"kind": "uniform", "pct": 10}},
+    })
+
+
+def measure(n_workers: int, spec: CampaignSpec, chunk: int, repeat: int, work: Path) -> dict:
+    import distributed
+
+    cluster = distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                                       dashboard_address=None, env={"NUMBA_NUM_THREADS": "1"})
+    client = distributed.Client(cluster)
+    try:
+        runner = DaskRunner(client)
+        runner.warmup()
+        best = None
+        for i in range(repeat):
+            out = work / f"w{n_workers}-{i}"
+            marks = []
+            t0 = time.perf_counter()
+            result = run_campaign(spec, out, chunk=chunk, runner=runner,
+                                  progress=lambda done, total, s: marks.append(s))
+            total_s = time.perf_counter() - t0
+            chunks_s = marks[-1]
+            run = {"chunks_s": chunks_s, "total_s": total_s, "samples": result.n_samples,
+                   "rate": result.n_samples / chunks_s, "out": out}
+            if best is None or run["rate"] > best["rate"]:
+                best = run
+        return best
+    finally:
+        client.close()
+        cluster.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=int, default=1200)
+    ap.add_argument("--chunk", type=int, default=40)
+    ap.add_argument("--repeat", type=int, default=2)
+    args = ap.parse_args(argv)
+    spec = campaign(args.samples)
+    print(f"campaign: {args.samples} samples x {len(spec.gains)} gains, chunk {args.chunk}, "
+          f"best of {args.repeat}; cpu count {os.cpu_count()}; load average at start "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    with tempfile.TemporaryDirectory(prefix="dask-scaling-") as tmp:
+        results = {}
+        for n in (1, 2):
+            r = results[n] = measure(n, spec, args.chunk, args.repeat, Path(tmp))
+            print(f"{n} worker process{'es' if n > 1 else '  '} (1 thread each): {r['rate']:8.1f} samples/s "
+                  f"(chunks {r['chunks_s']:.2f} s; end to end with statistics and report {r['total_s']:.2f} s)")
+        same = (results[1]["out"] / "runs.parquet").read_bytes() == (results[2]["out"] / "runs.parquet").read_bytes()
+        ratio = results[2]["rate"] / results[1]["rate"]
+        print(f"ratio 2 workers / 1 worker: {ratio:.2f}x (target >= 1.7x); runs.parquet identical: {same}")
+        print(f"load average at end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
