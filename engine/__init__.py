@@ -9,9 +9,10 @@ from engine.metrics import METRIC_NAMES, STATUS_NAMES
 from engine.params import (FRICTION_NAMES, PARAMETER_NAMES, PRESETS, SENSITIVITY_PARAMS, ParameterError,
                            Parameters, SimOptions, load_preset, make_options, preset_document)
 from engine.simulate import simulate, simulate_with_trajectories, trajectory, warmup
+from engine.predict import PREDICTED_METRICS, predict, prediction_basis
 
 __all__ = [
     "simulate", "simulate_with_trajectories", "trajectory", "warmup", "Parameters", "SimOptions", "ParameterError", "load_preset", "make_options",
     "preset_document", "PRESETS", "PARAMETER_NAMES", "FRICTION_NAMES", "SENSITIVITY_PARAMS", "METRIC_NAMES",
-    "STATUS_NAMES",
+    "STATUS_NAMES", "predict", "prediction_basis", "PREDICTED_METRICS",
 ]

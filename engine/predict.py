@@ -1,0 +1,460 @@
+"""Sensitivity-based prediction: the response at dispersed parameters without simulating.
+
+One nominal run in jets (engine.closed_loop) gives, on a fixed output grid, beta and
+its exact closed-loop derivatives with respect to a subset of alpha = (K_V, T_C, T_DL).
+A dispersed sample alpha0 + d is then predicted by the Taylor polynomial
+
+    beta(t; alpha0 + d) ~ beta(t) + S(t) d                  (order 1)
+                          + 1/2 d' H(t) d                   (order 2)
+
+and the step metrics are computed from the predicted trajectory with the definitions of
+engine.metrics (docs/MODEL.md): overshoot from the maximum, rise time from the 10% and
+90% crossings, settling times from the last exit from the band, each crossing located
+by the same cubic Hermite interpolation (predicted beta and beta_dot at the two grid
+ends) as the online metrics. The batch kernel loops over samples in a ``prange`` and
+over the grid inside, keeping one sample's running values in registers: memory is
+O(n_samples) for the output, never O(n_samples x grid).
+
+The polynomial is a weighted sum of basis columns: for a sample, w = [1, d_1..d_m]
+(order 1) then, for order 2, one weight per upper-triangle pair (i <= j) of the
+Hessian, 1/2 d_i^2 on the diagonal and d_i d_j off it (d' H d counts each off-diagonal
+entry twice). At d = 0 every weight but the first is zero, so the prediction is the
+nominal trajectory bit for bit.
+
+Where the response switches (stick, breakaway) the jets are carried across the switch
+to second order, but a dispersed sample that sticks where the nominal does not (or the
+reverse) follows another branch of a non-smooth map: no Taylor polynomial converges
+there, and the prediction error does not shrink with the order (jobs.validity shows by
+how much).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from engine._jit import njit, pjit, prange
+from engine.metrics import BANDS
+from engine.params import SENSITIVITY_PARAMS, ParameterError, Parameters, make_options
+
+#: Metrics predicted from a trajectory (the subset of METRIC_NAMES that depends on beta alone).
+PREDICTED_METRICS = ("overshoot_pct", "peak_time_s", "rise_time_s", "settling_time_2pct_s",
+                     "settling_time_5pct_s", "steady_state_error_rad")
+#: Default output grid: every GRID_STEPS-th integrator step (0.25 s at dt_s = 0.05 s).
+#: With Hermite interpolation inside each interval the grid changes predicted metrics by
+#: less than 1e-4 percentage points of overshoot and 1e-3 s of settling time
+#: (tests/engine/test_predict.py), far below the prediction errors measured.
+GRID_STEPS = 5
+
+P_OVERSHOOT, P_PEAK_TIME, P_RISE, P_TS2, P_TS5, P_SSE = range(6)
+N_PREDICTED = 6
+
+
+def pair_list(m: int) -> list[tuple[int, int]]:
+    """Upper-triangle pairs (i <= j) of an m x m Hessian, in the jets' order."""
+    return [(i, j) for i in range(m) for j in range(i, m)]
+
+
+@dataclass(frozen=True)
+class PredictionBasis:
+    """The nominal run and its closed-loop sensitivities on a fixed grid.
+
+    ``beta`` and ``beta_dot``: (n_grid, K) float64, time-major; column 0 the nominal
+    value (rad, rad/s), columns 1..m the first derivatives d/d params[i] (per unit of
+    the parameter), then (order 2) the m(m+1)/2 second derivatives of
+    :func:`pair_list`. ``t_s``: (n_grid,) grid times, s.
+    """
+
+    params: tuple[str, ...]
+    order: int
+    nominal: Parameters
+    step_rad: float
+    t_s: np.ndarray
+    beta: np.ndarray
+    beta_dot: np.ndarray
+    nominal_stick_count: int
+    nominal_metrics: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """False when the nominal run failed (non-finite values): every prediction is NaN."""
+        return bool(np.isfinite(self.beta).all() and np.isfinite(self.beta_dot).all())
+
+    def n_columns(self, order: int) -> int:
+        m = len(self.params)
+        return 1 + m + (m * (m + 1) // 2 if order == 2 else 0)
+
+    def nominal_values(self) -> np.ndarray:
+        return np.array([getattr(self.nominal, a) for a in self.params])
+
+
+def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, preset: str | Parameters = "paper",
+                     gain: float | None = None, t_end_s: float = 150.0, dt_out_s: float | None = None,
+                     sensitivity_params: Sequence[str] = SENSITIVITY_PARAMS, order: int = 2,
+                     **options: Any) -> PredictionBasis:
+    """Run the nominal case once in jets and keep what a prediction needs.
+
+    Arguments as :func:`engine.trajectory`; ``dt_out_s`` defaults to GRID_STEPS x dt_s.
+    """
+    from engine.simulate import resolve_parameters, simulate, trajectory
+
+    names = tuple(sensitivity_params)
+    if not names or len(set(names)) != len(names) or any(a not in SENSITIVITY_PARAMS for a in names):
+        raise ParameterError("sensitivity_params", f"got {list(names)!r}",
+                             "a non-empty subset of " + ", ".join(SENSITIVITY_PARAMS) + " without repeats")
+    names = tuple(a for a in SENSITIVITY_PARAMS if a in names)
+    opts = make_options(t_end_s=t_end_s, **options)
+    if dt_out_s is None:
+        dt_out_s = GRID_STEPS * opts.dt_s
+    p = resolve_parameters(params, preset, gain)
+    df = trajectory(p, t_end_s=t_end_s, dt_out_s=dt_out_s, sensitivity="closed_loop", sensitivity_params=names,
+                    order=order, **options)
+    m = len(names)
+    cols = {}
+    for state, value in (("beta", "beta_rad"), ("beta_dot", "beta_dot_rad_s")):
+        c = [value] + [f"d{state}_d{a}" for a in names]
+        if order == 2:
+            c += [f"d2{state}_d{names[i]}_d{names[j]}" for i, j in pair_list(m)]
+        cols[state] = np.ascontiguousarray(df[c].to_numpy(dtype=np.float64))
+    nominal = simulate({k: [v] for k, v in p.as_dict().items()}, preset=p, t_end_s=t_end_s, **options)
+    row = nominal.iloc[0]
+    return PredictionBasis(
+        params=names, order=order, nominal=p, step_rad=opts.step_rad, t_s=df["t_s"].to_numpy(dtype=np.float64),
+        beta=cols["beta"], beta_dot=cols["beta_dot"], nominal_stick_count=int(row["stick_count"]),
+        nominal_metrics={k: float(row[k]) for k in PREDICTED_METRICS})
+
+
+def delta_table(basis: PredictionBasis, deltas: Any, relative: bool = False) -> np.ndarray:
+    """(n, m) absolute deltas in basis.params order from a DataFrame or mapping of arrays.
+
+    A parameter the basis differentiates but ``deltas`` omits has delta 0. With
+    ``relative=True`` the values are fractions of the nominal value (0.1 = +10%).
+    """
+    if hasattr(deltas, "columns"):
+        columns = {str(c): deltas[c].to_numpy() for c in deltas.columns}
+    else:
+        columns = {str(k): np.atleast_1d(np.asarray(v)) for k, v in dict(deltas).items()}
+    for name in columns:
+        if name not in basis.params:
+            raise ParameterError(name, "no sensitivity for this parameter in the basis",
+                                 "one of " + ", ".join(basis.params))
+    lengths = {len(v) for v in columns.values()}
+    if len(lengths) > 1:
+        raise ParameterError("deltas", f"columns have different lengths {sorted(lengths)}")
+    n = lengths.pop() if lengths else 1
+    out = np.zeros((n, len(basis.params)))
+    for i, name in enumerate(basis.params):
+        if name not in columns:
+            continue
+        try:
+            col = np.asarray(columns[name], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ParameterError(name, "delta column is not numeric", "finite numbers") from None
+        bad = ~np.isfinite(col)
+        if bad.any():
+            raise ParameterError(name, f"row {int(np.argmax(bad))}: delta is not finite", "finite numbers")
+        out[:, i] = col * getattr(basis.nominal, name) if relative else col
+    return out
+
+
+def _check_order(basis: PredictionBasis, order: int) -> None:
+    if order not in (1, 2) or order > basis.order:
+        raise ParameterError("order", f"got {order!r}", "1" if basis.order == 1 else "1 or 2")
+
+
+def predict(deltas: Any, *, basis: PredictionBasis | None = None, order: int = 2, relative: bool = False,
+            **basis_args: Any) -> pd.DataFrame:
+    """Predicted step metrics at nominal + deltas, one row per sample in input order.
+
+    ``deltas``: DataFrame or mapping of arrays keyed by parameter symbol (a subset of the
+    basis' params), in the parameters' own units (in-lbf-s/rad for K_V, in-lbf for T_C
+    and T_DL), or fractions of nominal with ``relative=True``. ``basis``: from
+    :func:`prediction_basis`; when None it is built from ``basis_args`` (its
+    arguments). Columns: PREDICTED_METRICS (NaN settling time where the predicted
+    trajectory ends outside the band, as the simulation's).
+    """
+    if basis is None:
+        basis_args.setdefault("order", order)
+        basis = prediction_basis(**basis_args)
+    elif basis_args:
+        raise ParameterError(next(iter(basis_args)), "given together with basis", "basis or its arguments")
+    _check_order(basis, order)
+    d = delta_table(basis, deltas, relative)
+    out = np.full((d.shape[0], N_PREDICTED), np.nan)
+    if basis.ok and d.shape[0]:
+        predict_metrics(basis.beta, basis.beta_dot, basis.t_s, d, order, basis.step_rad, out)
+    df = pd.DataFrame(out, columns=list(PREDICTED_METRICS))
+    if hasattr(deltas, "index"):
+        df.index = deltas.index
+    return df
+
+
+def predict_trajectories(deltas: Any, *, basis: PredictionBasis, order: int = 2,
+                         relative: bool = False) -> np.ndarray:
+    """Predicted beta (rad) on basis.t_s: (n_samples, n_grid). For a few thousand
+    samples (validation); :func:`predict` never materialises this array."""
+    _check_order(basis, order)
+    d = delta_table(basis, deltas, relative)
+    w = weights(d, order)
+    k = w.shape[1]
+    out = np.empty((d.shape[0], basis.t_s.shape[0]))
+    _trajectories(basis.beta, w, k, out)
+    return out
+
+
+def weights(d: np.ndarray, order: int) -> np.ndarray:
+    """(n, K) basis weights of absolute deltas d (n, m): see the module docstring."""
+    n, m = d.shape
+    cols = [np.ones(n)] + [d[:, i] for i in range(m)]
+    if order == 2:
+        cols += [0.5 * d[:, i] * d[:, i] if i == j else d[:, i] * d[:, j] for i, j in pair_list(m)]
+    return np.column_stack(cols)
+
+
+# ------------------------------------------------------------------ kernels
+
+@njit
+def _sample_weights(d, s, order, w):
+    m = d.shape[1]
+    w[0] = 1.0
+    for i in range(m):
+        w[1 + i] = d[s, i]
+    if order == 2:
+        q = 1 + m
+        for i in range(m):
+            for j in range(i, m):
+                w[q] = 0.5 * d[s, i] * d[s, i] if i == j else d[s, i] * d[s, j]
+                q += 1
+
+
+@njit
+def _value(basis, row, w, k):
+    # fixed summation order, so a sample's value does not depend on the batch
+    acc = basis[row, 0] * w[0]
+    for q in range(1, k):
+        acc += basis[row, q] * w[q]
+    return acc
+
+
+@njit
+def _trajectories_serial(basis, w, k, out):
+    for s in range(w.shape[0]):
+        for row in range(basis.shape[0]):
+            acc = basis[row, 0] * w[s, 0]
+            for q in range(1, k):
+                acc += basis[row, q] * w[s, q]
+            out[s, row] = acc
+
+
+def _trajectories(basis, w, k, out):
+    _trajectories_serial(basis, np.ascontiguousarray(w), k, out)
+
+
+@njit
+def _hermite_peak(t0, h, b0, b1, w0, w1, sgn):
+    """(time, value) of the largest sgn*p on [t0, t0+h], p the cubic Hermite interpolant."""
+    best_th = 0.0
+    best = sgn * b0
+    if sgn * b1 > best:
+        best_th = 1.0
+        best = sgn * b1
+    # dp/dtheta = A th^2 + B th + C
+    a = 6.0 * b0 + 3.0 * h * w0 - 6.0 * b1 + 3.0 * h * w1
+    b = -6.0 * b0 - 4.0 * h * w0 + 6.0 * b1 - 2.0 * h * w1
+    c = h * w0
+    r1 = -1.0
+    r2 = -1.0
+    if abs(a) < 1e-300:
+        if b != 0.0:
+            r1 = -c / b
+    else:
+        disc = b * b - 4.0 * a * c
+        if disc >= 0.0:
+            sq = math.sqrt(disc)
+            # the numerically stable pair of quadratic roots
+            qq = -0.5 * (b + (sq if b >= 0.0 else -sq))
+            if qq != 0.0:
+                r1 = qq / a
+                r2 = c / qq
+    for th in (r1, r2):
+        if 0.0 < th < 1.0:
+            t2 = th * th
+            t3 = t2 * th
+            val = ((2 * t3 - 3 * t2 + 1) * b0 + (t3 - 2 * t2 + th) * h * w0
+                   + (-2 * t3 + 3 * t2) * b1 + (t3 - t2) * h * w1)
+            if sgn * val > best:
+                best = sgn * val
+                best_th = th
+    return t0 + best_th * h, sgn * best
+
+
+LANES = 128  # samples advanced together: the inner loops over lanes vectorise (no reduction)
+BLOCK = 8 * LANES  # samples per parallel task
+
+
+@njit
+def _lane_values(basis, wl, k, row, nl, vals):
+    """vals[l] = _value(basis, row, wl[:, l], k) for the nl lanes (same summation order)."""
+    c = basis[row, 0]
+    for lane in range(nl):
+        vals[lane] = c * wl[0, lane]
+    for q in range(1, k):
+        c = basis[row, q]
+        for lane in range(nl):
+            vals[lane] += c * wl[q, lane]
+
+
+@njit
+def hermite_root(t0, h, b0, b1, w0, w1, level):
+    """The instant in [t0, t0+h] where the cubic Hermite interpolant crosses ``level``.
+
+    The same crossing as engine.metrics.hermite_crossing (b0 and b1 bracket the
+    level), found by Newton steps kept inside the bracket (bisection when a step
+    leaves it): 3 to 5 evaluations instead of 50, which matters a million times over.
+    """
+    lo, hi = 0.0, 1.0
+    f_lo = b0 - level
+    th = (level - b0) / (b1 - b0) if b1 != b0 else 0.5
+    for _ in range(60):
+        t2 = th * th
+        t3 = t2 * th
+        val = ((2 * t3 - 3 * t2 + 1) * b0 + (t3 - 2 * t2 + th) * h * w0
+               + (-2 * t3 + 3 * t2) * b1 + (t3 - t2) * h * w1) - level
+        if (val > 0.0) == (f_lo > 0.0):
+            lo = th
+        else:
+            hi = th
+        slope = ((6 * t2 - 6 * th) * b0 + (3 * t2 - 4 * th + 1) * h * w0
+                 + (-6 * t2 + 6 * th) * b1 + (3 * t2 - 2 * th) * h * w1)
+        nxt = th - val / slope if slope != 0.0 else 0.5 * (lo + hi)
+        if not lo < nxt < hi:
+            nxt = 0.5 * (lo + hi)
+        if abs(nxt - th) <= 1e-14 or hi - lo <= 1e-14:
+            th = nxt
+            break
+        th = nxt
+    return t0 + th * h
+
+
+@njit
+def _crossing(basis, dbasis, t, w, k, row, level):
+    """Hermite crossing of ``level`` in the grid interval [row - 1, row]."""
+    return hermite_root(t[row - 1], t[row] - t[row - 1], _value(basis, row - 1, w, k), _value(basis, row, w, k),
+                        _value(dbasis, row - 1, w, k), _value(dbasis, row, w, k), level)
+
+
+@njit
+def _metrics_lanes(basis, dbasis, t, wl, k, nl, r, lane_state, vals, prev, w, out, s0):
+    """Metrics of nl predicted trajectories (weights wl[:, lane]) into out[s0 + lane].
+
+    One pass over the grid keeps, per lane, the grid maximum and its row, the first
+    rows past 10% and 90% of r and the last rows outside each band; crossings and the
+    peak are then refined between grid points with the lane's own weights.
+    """
+    n = basis.shape[0]
+    ar = abs(r)
+    sgn = 1.0 if r > 0.0 else -1.0
+    band2 = BANDS[0] * ar
+    band5 = BANDS[1] * ar
+    lev10 = 0.1 * ar
+    lev90 = 0.9 * ar
+    smax, imax, i10, i90, last2, last5 = (lane_state[0], lane_state[1], lane_state[2], lane_state[3],
+                                          lane_state[4], lane_state[5])
+    _lane_values(basis, wl, k, 0, nl, prev)
+    for lane in range(nl):
+        v = prev[lane]
+        smax[lane] = sgn * v
+        imax[lane] = 0.0
+        i10[lane] = -1.0
+        i90[lane] = -1.0
+        last2[lane] = 0.0 if abs(r - v) > band2 else -1.0
+        last5[lane] = 0.0 if abs(r - v) > band5 else -1.0
+    rising = True  # until every lane has passed 90% of r: afterwards no rise crossing is looked for
+    for row in range(1, n):
+        _lane_values(basis, wl, k, row, nl, vals)
+        fr = float(row)
+        if rising:
+            pending = 0
+            for lane in range(nl):
+                sv = sgn * vals[lane]
+                sp = sgn * prev[lane]
+                c10 = (i10[lane] < 0.0) & (sp < lev10) & (lev10 <= sv)
+                i10[lane] = fr if c10 else i10[lane]
+                c90 = (i90[lane] < 0.0) & (sp < lev90) & (lev90 <= sv)
+                i90[lane] = fr if c90 else i90[lane]
+                pending += i90[lane] < 0.0
+            rising = pending > 0
+        for lane in range(nl):
+            v = vals[lane]
+            sv = sgn * v
+            up = sv > smax[lane]
+            smax[lane] = sv if up else smax[lane]
+            imax[lane] = fr if up else imax[lane]
+            e = abs(r - v)
+            last2[lane] = fr if e > band2 else last2[lane]
+            last5[lane] = fr if e > band5 else last5[lane]
+            prev[lane] = v
+    for lane in range(nl):
+        for q in range(k):
+            w[q] = wl[q, lane]
+        o = out[s0 + lane]
+        bmax = sgn * smax[lane]
+        im = int(imax[lane])
+        t_pk = t[im]
+        # the peak between grid points: the Hermite interpolant on both neighbouring intervals
+        for lo in (im - 1, im):
+            if lo >= 0 and lo + 1 < n:
+                tp, vp = _hermite_peak(t[lo], t[lo + 1] - t[lo], _value(basis, lo, w, k), _value(basis, lo + 1, w, k),
+                                       _value(dbasis, lo, w, k), _value(dbasis, lo + 1, w, k), sgn)
+                if (vp - bmax) * r > 0.0:
+                    bmax = vp
+                    t_pk = tp
+        o[P_OVERSHOOT] = max(0.0, 100.0 * (bmax - r) / r)
+        o[P_PEAK_TIME] = t_pk
+        j10 = int(i10[lane])
+        j90 = int(i90[lane])
+        t10 = _crossing(basis, dbasis, t, w, k, j10, 0.1 * r) if j10 > 0 else math.nan
+        t90 = _crossing(basis, dbasis, t, w, k, j90, 0.9 * r) if j90 > 0 else math.nan
+        o[P_RISE] = t90 - t10
+        o[P_SSE] = r - prev[lane]
+        for slot, last, band in ((P_TS2, last2[lane], BANDS[0]), (P_TS5, last5[lane], BANDS[1])):
+            j = int(last)
+            if j == n - 1:
+                o[slot] = math.nan
+            elif j < 0:
+                o[slot] = t[0]
+            else:
+                level = r * (1.0 + band) if _value(basis, j, w, k) / r > 1.0 else r * (1.0 - band)
+                o[slot] = _crossing(basis, dbasis, t, w, k, j + 1, level)
+
+
+@pjit
+def _predict_kernel(basis, dbasis, t, d, order, r, out):
+    n = d.shape[0]
+    m = d.shape[1]
+    k = 1 + m + (m * (m + 1) // 2 if order == 2 else 0)
+    n_blocks = (n + BLOCK - 1) // BLOCK
+    for blk in prange(n_blocks):
+        w = np.empty(k)
+        wl = np.empty((k, LANES))
+        lane_state = np.empty((6, LANES))
+        vals = np.empty(LANES)
+        prev = np.empty(LANES)
+        for s0 in range(blk * BLOCK, min(n, (blk + 1) * BLOCK), LANES):
+            nl = min(LANES, n - s0)
+            for lane in range(nl):
+                _sample_weights(d, s0 + lane, order, w)
+                for q in range(k):
+                    wl[q, lane] = w[q]
+            _metrics_lanes(basis, dbasis, t, wl, k, nl, r, lane_state, vals, prev, w, out, s0)
+
+
+def predict_metrics(beta: np.ndarray, beta_dot: np.ndarray, t_s: np.ndarray, d: np.ndarray, order: int,
+                    step_rad: float, out: np.ndarray) -> None:
+    """Kernel entry: basis arrays (n_grid, K), deltas d (n, m), out (n, N_PREDICTED)."""
+    _predict_kernel(np.ascontiguousarray(beta), np.ascontiguousarray(beta_dot), np.ascontiguousarray(t_s),
+                    np.ascontiguousarray(d, dtype=np.float64), int(order), float(step_rad), out)
