@@ -353,12 +353,18 @@ def test_bearer_token(server_factory):
         assert c.post(EXECUTE, json={**SPEC, "n_samples": 0}).status_code == 422
 
 
-@pytest.mark.parametrize("host", ["0.0.0.0", "::", "192.0.2.10", "gimbal.example.org"])
-def test_serve_refuses_a_public_address_without_a_token(host, tmp_path):
+def test_serve_refuses_a_public_address_without_a_token(tmp_path, monkeypatch, capsys):
     env = {k: v for k, v in os.environ.items() if not k.startswith("GIMBAL_MC_")}
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--host", host, "--port", "0",
+    proc = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--host", "0.0.0.0", "--port", "0",
                            "--data-dir", str(tmp_path / "d")], cwd=ROOT, capture_output=True, text=True,
                           env={**env, "PYTHONPATH": str(ROOT)}, timeout=60)
     assert proc.returncode == 2
     assert "without a bearer token" in proc.stderr and "GIMBAL_MC_TOKEN" in proc.stderr
     assert "Traceback" not in proc.stderr and not Path(tmp_path / "d").exists()
+    from service.cli import main
+
+    monkeypatch.delenv("GIMBAL_MC_TOKEN", raising=False)
+    for host in ("::", "192.0.2.10", "gimbal.example.org"):
+        assert main(["serve", "--host", host, "--data-dir", str(tmp_path / "d")]) == 2
+        assert "without a bearer token" in capsys.readouterr().err
+    assert not Path(tmp_path / "d").exists()
