@@ -300,7 +300,18 @@ function jobsPage() {
         return;
       }
       const jobs = Array.isArray(r.body) ? r.body : (r.body.jobs || []);
-      tbody.replaceChildren(...jobs.map(row));
+      // rows whose job has not changed are kept as they are (no flicker, a click or a
+      // text selection in them survives the poll)
+      const kept = new Map();
+      for (const tr of tbody.children) kept.set(tr.dataset.jobId, tr);
+      tbody.replaceChildren(...jobs.map((job) => {
+        const old = kept.get(String(jobId(job)));
+        const key = JSON.stringify([job.status, job.progress, job.samples_done, job.updated, job.name]);
+        if (old && old.dataset.key === key) return old;
+        const tr = row(job);
+        tr.dataset.key = key;
+        return tr;
+      }));
       noJobs.hidden = jobs.length > 0;
       listState.textContent = "updated " + new Date().toLocaleTimeString();
       document.getElementById("prev-page").disabled = offset === 0;
@@ -405,13 +416,12 @@ function jobPage() {
     restart();
   });
 
-  for (const a of document.querySelectorAll("#downloads a[download]")) {
-    a.addEventListener("click", (ev) => {
-      if (!token()) return;  // the plain link works without a token
-      ev.preventDefault();
-      download(a.getAttribute("href").slice(BASE.length), a.getAttribute("download"), errorBox);
-    });
-  }
+  document.addEventListener("click", (ev) => {
+    const a = ev.target.closest("a.api-download");
+    if (!a || !token()) return;  // the plain link works without a token
+    ev.preventDefault();
+    download(a.getAttribute("href").slice(BASE.length), a.getAttribute("download"), errorBox);
+  });
 
   function showJob(job) {
     nameEl.textContent = job.name || id;
@@ -445,6 +455,20 @@ function jobPage() {
     }
   }
 
+  // A failed or dismissed job has no merged results; the 409 from /results lists the
+  // chunk files it finished, which stay downloadable.
+  async function showParts() {
+    const r = await api(path + "/results");
+    const parts = r.body && Array.isArray(r.body.parts) ? r.body.parts : [];
+    const list = document.getElementById("parts-list");
+    list.replaceChildren(...parts.map((link) => {
+      const name = link.title || link.href.split("/").pop();
+      return el("li", {}, el("a", {class: "api-download part", href: BASE + link.href, download: id + "-" + name}, name));
+    }));
+    if (!parts.length) list.replaceChildren(el("li", {class: "muted"}, "none: no chunk had finished"));
+    document.getElementById("parts").hidden = false;
+  }
+
   let stop = null;
   async function refresh() {
     const r = await api(path);
@@ -455,9 +479,9 @@ function jobPage() {
     }
     hideProblem(errorBox);
     showJob(r.body);
-    if (r.body.status === "successful" && !resultsShown) {
+    if (FINAL.has(r.body.status) && !resultsShown) {
       resultsShown = true;
-      await showResults();
+      await (r.body.status === "successful" ? showResults() : showParts());
     }
     return !FINAL.has(r.body.status);
   }

@@ -163,10 +163,26 @@ def test_cancel_from_the_list(live_server, page):
     page.click("#submit-button")
     job_id = page.locator("#submitted-link").inner_text()
     row = page.locator(f'#jobs-table tr[data-job-id="{job_id}"]')
+    # live progress: the list shows the first chunks done while the job runs
+    expect(row).to_have_attribute("data-status", "running", timeout=JOB_TIMEOUT_MS)
+    expect(row.locator(".samples")).not_to_have_text(re.compile(r"^0 /"), timeout=JOB_TIMEOUT_MS)
+    done = int(row.locator(".samples").inner_text().split("/")[0])
+    assert 0 < done < spec["n_samples"]
+    expect(row.locator("progress")).not_to_have_attribute("value", "0")
     row.locator("button.cancel").click()
     expect(row).to_have_attribute("data-status", "dismissed")
     expect(row.locator("button.cancel")).to_have_count(0)  # nothing left to cancel
     assert httpx.get(f"{live_server.url}/jobs/{job_id}").json()["status"] == "dismissed"
+
+    # its page offers the chunks it had finished
+    row.locator(".job-link").click()
+    expect(page.locator("#job-status")).to_have_attribute("data-status", "dismissed")
+    parts = page.locator("#parts-list a.part")
+    expect(parts.first).to_be_visible()
+    with page.expect_download() as info:
+        parts.first.click()
+    chunk = pq.read_table(info.value.path())
+    assert chunk.num_rows > 0 and chunk.num_rows % len(spec["gains"]) == 0
 
 
 def test_with_a_bearer_token(server_factory, page):
