@@ -141,7 +141,10 @@ def test_summarize_columns_and_values():
     again = stats.summarize(runs, n_boot=300)
     pd.testing.assert_frame_equal(out, again)  # seeded
     one = stats.summarize(runs, metrics=["settling_time_2pct_s"], n_boot=300)
-    assert one.mean_ci_low.tolist() == out[out.metric == "settling_time_2pct_s"].mean_ci_low.tolist()
+    # the same resamples whichever metrics are summarized together (one matrix product per
+    # group of columns: equal to rounding, not bitwise)
+    np.testing.assert_allclose(one.mean_ci_low, out[out.metric == "settling_time_2pct_s"].mean_ci_low, rtol=1e-13)
+    np.testing.assert_array_equal(one.p95_ci_low, out[out.metric == "settling_time_2pct_s"].p95_ci_low)
 
 
 def test_summarize_counts_nan_and_small_groups():
