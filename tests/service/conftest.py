@@ -131,6 +131,6 @@ def server_factory(tmp_path: Path) -> Iterator:
 @pytest.fixture(scope="module")
 def live_server(tmp_path_factory) -> Iterator[LiveServer]:
     server = LiveServer(tmp_path_factory.mktemp("live_server"), max_samples_per_job=50_000,
-                        max_body_bytes=65_536, heartbeat_s=0.5, stale_after_s=5).start()
+                        max_body_bytes=65_536, heartbeat_s=0.5, stale_after_s=5, chunk_samples=200).start()
     yield server
     server.kill()
