@@ -451,6 +451,8 @@ function jobPage() {
     const rep = await api(path + "/report", {headers: {Accept: "text/html"}});
     if (rep.ok && typeof rep.body === "string") {
       document.getElementById("report-frame").srcdoc = rep.body;
+      // with a token the plain link would be refused: open the copy fetched here instead
+      if (token()) document.getElementById("report-link").href = URL.createObjectURL(new Blob([rep.body], {type: "text/html"}));
       document.getElementById("report").hidden = false;
     }
   }

@@ -120,8 +120,22 @@ def test_submit_example_watch_it_finish_and_open_its_results(live_server, page, 
     assert runs.num_rows == N_SAMPLES * len(spec["gains"])  # one row per (sample, gain)
 
 
+def test_examples_offered_are_the_shipped_specs():
+    from jobs.spec import CampaignSpec, load_spec
+    from service.routes.pages import example_specs
+
+    offered = {e["file"]: e for e in example_specs()}
+    shipped = sorted(p.name for p in (Path(__file__).resolve().parents[2] / "examples").glob("*.toml"))
+    assert sorted(offered) == shipped
+    for name, example in offered.items():
+        # the JSON in the dropdown is the same campaign as the TOML file
+        assert CampaignSpec.from_mapping(example["spec"]) == load_spec(Path(__file__).resolve().parents[2]
+                                                                       / "examples" / name)
+
+
 def test_invalid_spec_names_the_field_next_to_the_form(live_server, page):
-    page.goto(live_server.url + "/ui/")
+    page.goto(live_server.url + "/")  # a browser's Accept header gets the page, not JSON
+    expect(page).to_have_title("gimbal-mc: jobs")
     expect(page.locator("#list-state")).to_contain_text("updated")
     errors = page.locator("#form-errors")
     jobs_before = httpx.get(f"{live_server.url}/jobs").json()["numberMatched"]
@@ -210,6 +224,10 @@ def test_with_a_bearer_token(server_factory, page):
     expect(page.locator("#job-status")).to_have_attribute("data-status", "successful", timeout=JOB_TIMEOUT_MS)
     expect(page.locator('table.summary[data-table="marginal"] tbody tr').first).to_be_visible()
     expect(page.frame_locator("#report-frame").locator("img").first).to_be_visible()
+    with page.context.expect_page() as opened:
+        page.click("#report-link")  # the report on its own, in a new tab
+    expect(opened.value.locator("img").first).to_be_visible()
+    opened.value.close()
     with page.expect_download() as info:
         page.click("#download-summary")
     data = Path(info.value.path()).read_bytes()
