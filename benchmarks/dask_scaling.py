@@ -1,19 +1,21 @@
 """Campaign throughput through DaskRunner with 1 and with 2 local worker processes.
 
-    python benchmarks/dask_scaling.py [--samples 1200] [--chunk 40] [--repeat 2]
+    python benchmarks/dask_scaling.py [--samples 1200] [--chunk 40] [--repeat 3]
 
 Each worker process has one thread and NUMBA_NUM_THREADS=1, so the cluster's size is
 its core count. The figure is samples per second of the chunk phase (first chunk
 submitted to last chunk written, from run_campaign's progress callback); the merge and
 statistics at the end run in the client whatever the cluster and are shown apart. The
-kernels are loaded on the workers before timing (DaskRunner.warmup). The best of
-``--repeat`` runs counts, as the least disturbed by other load on the machine; the
+kernels are loaded on the workers before timing (DaskRunner.warmup). Both clusters
+are up at once and the runs alternate between them; the best of ``--repeat`` runs
+each counts, as the least disturbed by other load on the machine; the
 2-worker run must give the same runs.parquet bytes as the 1-worker run.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 import tempfile
@@ -36,48 +38,60 @@ def campaign(n_samples: int) -> CampaignSpec:
     })
 
 
-def measure(n_workers: int, spec: CampaignSpec, chunk: int, repeat: int, work: Path) -> dict:
-    import distributed
+def _numba_threads() -> int:
+    import numba
 
-    cluster = distributed.LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                                       dashboard_address=None, env={"NUMBA_NUM_THREADS": "1"})
-    client = distributed.Client(cluster)
-    try:
-        runner = DaskRunner(client)
-        runner.warmup()
-        best = None
-        for i in range(repeat):
-            out = work / f"w{n_workers}-{i}"
-            marks = []
-            t0 = time.perf_counter()
-            result = run_campaign(spec, out, chunk=chunk, runner=runner,
-                                  progress=lambda done, total, s: marks.append(s))
-            total_s = time.perf_counter() - t0
-            chunks_s = marks[-1]
-            run = {"chunks_s": chunks_s, "total_s": total_s, "samples": result.n_samples,
-                   "rate": result.n_samples / chunks_s, "out": out}
-            if best is None or run["rate"] > best["rate"]:
-                best = run
-        return best
-    finally:
-        client.close()
-        cluster.close()
+    return numba.config.NUMBA_NUM_THREADS
+
+
+def one_run(runner: DaskRunner, spec: CampaignSpec, chunk: int, out: Path) -> dict:
+    marks = []
+    t0 = time.perf_counter()
+    result = run_campaign(spec, out, chunk=chunk, runner=runner, progress=lambda done, total, s: marks.append(s))
+    total_s = time.perf_counter() - t0
+    return {"chunks_s": marks[-1], "total_s": total_s, "samples": result.n_samples,
+            "rate": result.n_samples / marks[-1], "out": out}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=1200)
     ap.add_argument("--chunk", type=int, default=40)
-    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args(argv)
     spec = campaign(args.samples)
     print(f"campaign: {args.samples} samples x {len(spec.gains)} gains, chunk {args.chunk}, "
           f"best of {args.repeat}; cpu count {os.cpu_count()}; load average at start "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    import distributed
+
+    # worker processes inherit the environment at spawn; Numba reads it at import there
+    os.environ["NUMBA_NUM_THREADS"] = "1"
+    clusters, runners = [], {}
     with tempfile.TemporaryDirectory(prefix="dask-scaling-") as tmp:
-        results = {}
+        try:
+            for n in (1, 2):
+                cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                                   dashboard_address=None, silence_logs=logging.ERROR)
+                clusters.append((distributed.Client(cluster), cluster))
+                runners[n] = DaskRunner(clusters[-1][0], numba_threads=1)
+                runners[n].warmup()
+                threads = clusters[-1][0].run(_numba_threads)
+                print(f"{n} worker(s): Numba threads per worker {sorted(threads.values())}")
+            # alternate 1, 2, 1, 2, ...: a change in the machine's other load hits both alike
+            results: dict[int, dict] = {}
+            for i in range(args.repeat):
+                for n in (1, 2):
+                    r = one_run(runners[n], spec, args.chunk, Path(tmp) / f"w{n}-{i}")
+                    print(f"  run {i + 1}, {n} worker(s): {r['rate']:.1f} samples/s")
+                    if n not in results or r["rate"] > results[n]["rate"]:
+                        results[n] = r
+        finally:
+            for client, cluster in clusters:
+                client.close()
+                cluster.close()
         for n in (1, 2):
-            r = results[n] = measure(n, spec, args.chunk, args.repeat, Path(tmp))
+            r = results[n]
             print(f"{n} worker process{'es' if n > 1 else '  '} (1 thread each): {r['rate']:8.1f} samples/s "
                   f"(chunks {r['chunks_s']:.2f} s; end to end with statistics and report {r['total_s']:.2f} s)")
         same = (results[1]["out"] / "runs.parquet").read_bytes() == (results[2]["out"] / "runs.parquet").read_bytes()

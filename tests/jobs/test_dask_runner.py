@@ -2,9 +2,11 @@
 identical Parquet bytes to the in-process runner, kernels loaded on every worker before
 the fan-out, a bounded number of chunks in flight, and closing the iterator cancels."""
 
+import os
 import time
 from collections import Counter
 
+import distributed
 import pytest
 
 from jobs.dask_runner import DaskRunner, SchedulerError, make_runner
@@ -12,8 +14,6 @@ from jobs.queue import JobQueue, JobStatus
 from jobs.run import LocalRunner, run_campaign
 from jobs.spec import CampaignSpec
 from jobs.worker import Worker
-
-distributed = pytest.importorskip("distributed")
 
 SPEC = {
     "name": "dask", "seed": 21, "n_samples": 36, "t_end_s": 30.0, "gains": [0.0, 50.0],
@@ -34,12 +34,28 @@ def contents(out):
 
 @pytest.fixture(scope="module")
 def client():
-    cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
-                                       dashboard_address=None, env={"NUMBA_NUM_THREADS": "1"})
+    # one Numba thread per worker process (they inherit the environment when spawned)
+    previous = os.environ.get("NUMBA_NUM_THREADS")
+    os.environ["NUMBA_NUM_THREADS"] = "1"
+    try:
+        cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
+                                           dashboard_address=None)
+    finally:
+        if previous is None:
+            os.environ.pop("NUMBA_NUM_THREADS")
+        else:
+            os.environ["NUMBA_NUM_THREADS"] = previous
     client = distributed.Client(cluster)
+    assert set(client.run(_numba_threads).values()) == {1}
     yield client
     client.close()
     cluster.close()
+
+
+def _numba_threads():
+    import numba
+
+    return numba.config.NUMBA_NUM_THREADS
 
 
 def _kernel_signatures():

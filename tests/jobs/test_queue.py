@@ -268,3 +268,34 @@ def test_job_is_a_frozen_record(queue):
     assert isinstance(job, Job)
     with pytest.raises(AttributeError):
         job.status = JobStatus.FAILED
+
+
+CLAIMER = """
+import sys, time
+from jobs.queue import JobQueue
+q = JobQueue(sys.argv[1])
+start = float(sys.argv[3])
+while time.time() < start:
+    time.sleep(0.001)
+while (job := q.claim(sys.argv[2])) is not None:
+    print(job.id, flush=True)
+"""
+
+
+def test_two_processes_racing_never_double_claim(tmp_path):
+    """The same race across processes (SQLite's file locks, not a Python lock)."""
+    import subprocess
+    import sys
+
+    q = JobQueue(tmp_path)
+    submitted = {q.submit(spec())[0].id for _ in range(40)}
+    start = time.time() + 3.0  # both interpreters are up and waiting by then
+    procs = [subprocess.Popen([sys.executable, "-c", CLAIMER, str(tmp_path), f"p{i}", str(start)],
+                              stdout=subprocess.PIPE, text=True) for i in range(2)]
+    outs = [p.communicate(timeout=120)[0].split() for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    claimed = outs[0] + outs[1]
+    assert len(claimed) == len(set(claimed)) == 40 and set(claimed) == submitted
+    for name, ids in zip(("p0", "p1"), outs):
+        assert all(q.get(i).worker == name for i in ids)
+    q.close()
