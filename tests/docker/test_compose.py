@@ -17,6 +17,8 @@ from pathlib import Path
 
 import pytest
 import yaml
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
 
 from service.cli import build_parser
 from service.settings import ENV_PREFIX, Settings
@@ -237,8 +239,9 @@ def test_dockerfile_installs_what_the_compose_commands_run():
     extras = [e.strip() for e in (m["extras"] or "").split(",") if e.strip()]
     optional = project.get("optional-dependencies", {})
     assert set(extras) <= set(optional), f"unknown extras {set(extras) - set(optional)}"
-    required = list(project["dependencies"]) + [d for e in extras for d in optional[e]]
-    names = {re.split(r"[\s<>=!~\[;]", d, maxsplit=1)[0].lower().replace("_", "-") for d in required}
+    required = [Requirement(d) for d in list(project["dependencies"]) + [d for e in extras for d in optional[e]]]
+    names = {canonicalize_name(r.name) for r in required}
+    names |= {canonicalize_name(x) for r in required if r.name == "dask" for x in r.extras}  # dask[distributed]
     # gimbal-mc serve (fastapi under uvicorn, pydantic-settings) and dask scheduler/worker
     for needed in ("fastapi", "uvicorn", "pydantic-settings", "distributed"):
         assert needed in names, f"the image would lack {needed}: not in pyproject's dependencies {sorted(names)}"
