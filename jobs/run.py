@@ -19,7 +19,7 @@ from typing import Callable, Iterator, Protocol
 import pandas as pd
 
 import engine
-from jobs import store
+from jobs import prediction, store
 from jobs.sampling import draw
 from jobs.spec import CampaignSpec
 
@@ -81,7 +81,10 @@ def simulate_chunk(spec: CampaignSpec, start: int, stop: int) -> pd.DataFrame:
         rows.insert(1, "gain", float(gain))
         metrics["status"] = metrics["status"].astype(str)
         metrics["stick_count"] = metrics["stick_count"].astype("float64")
-        frames.append(pd.concat([rows, metrics.reset_index(drop=True)], axis=1))
+        parts = [rows, metrics.reset_index(drop=True)]
+        if spec.prediction is not None:
+            parts.append(prediction.predicted_metrics(spec, drawn.reset_index(drop=True), gain))
+        frames.append(pd.concat(parts, axis=1))
     out = pd.concat(frames, ignore_index=True)
     return out.sort_values(["sample", "gain"], kind="stable").reset_index(drop=True)
 
@@ -220,6 +223,8 @@ def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) ->
         if level is not None:
             parts = [t.assign(level_pct=level) for t in parts]
         tables.extend(parts)
+    if spec.prediction is not None:
+        tables.append(prediction.prediction_error(spec, runs).assign(table="prediction_error"))
     summary = pd.concat(tables, ignore_index=True, sort=False)
     store.write_atomic(pa.Table.from_pandas(summary, preserve_index=False), out / "summary.parquet", meta)
     if levels is not None:  # the drivers of the widest level: pooling levels would mix in the level itself

@@ -54,6 +54,8 @@ Choices this module fixes (see also :mod:`jobs.sampling`):
   ``confidence`` half-width of the mean benefit of ``metric`` (W/O minus W) is below
   ``target_halfwidth_s`` for every non-zero gain. Only for the ``random`` and ``sobol`` samplers, whose sample
   ``i`` does not depend on the design size.
+- ``prediction = {orders = [1, 2]}``: also predict the step metrics from the nominal
+  run's sensitivities (jobs.prediction); only K_V, T_C, T_DL may then vary.
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ from pydantic_core import InitErrorDetails, PydanticCustomError
 from engine.metrics import METRIC_NAMES
 from engine.params import (PARAMETER_NAMES, PRESETS, SPEC_BY_NAME, ParameterError, ParameterSpec, SimOptions,
                            load_preset, make_options)
+from jobs.prediction import PredictionOption, check_spec as check_prediction
 
 #: Largest design (rows of the sample table) a campaign may have.
 MAX_SAMPLES = 10_000_000
@@ -371,6 +374,7 @@ class CampaignSpec(BaseModel):
     requirements: list[RequirementField] = Field(default_factory=list)
     levels_pct: list[NonNegativePct] | None = Field(default=None, min_length=1, max_length=100)
     adaptive: Adaptive | None = None
+    prediction: PredictionOption | None = None  # predicted metrics beside the simulated ones (jobs.prediction)
 
     # ------------------------------------------------------------------ field checks
 
@@ -418,6 +422,8 @@ class CampaignSpec(BaseModel):
             self._check_design(err)
         if not errors and self.levels_pct is not None:
             self._check_sweep(err)
+        if not errors:
+            check_prediction(self, err)
         if errors:
             raise ValidationError.from_exception_data(type(self).__name__, errors)
         return self
