@@ -45,12 +45,23 @@ def _numba_threads() -> int:
 
 
 def one_run(runner: DaskRunner, spec: CampaignSpec, chunk: int, out: Path) -> dict:
+    """One campaign; also how busy the workers were (task compute time over workers x
+    wall time: near 1 means the runner kept every worker fed, so a ratio below the
+    worker count comes from the tasks themselves getting less CPU) and the mean chunk time."""
+    import distributed
+
     marks = []
+    n_workers = len(runner.client.nthreads())
     t0 = time.perf_counter()
-    result = run_campaign(spec, out, chunk=chunk, runner=runner, progress=lambda done, total, s: marks.append(s))
+    with distributed.get_task_stream(runner.client) as stream:
+        result = run_campaign(spec, out, chunk=chunk, runner=runner,
+                              progress=lambda done, total, s: marks.append(s))
     total_s = time.perf_counter() - t0
+    compute = [ss["stop"] - ss["start"] for t in stream.data if str(t["key"]).startswith("simulate_chunk")
+               for ss in t["startstops"] if ss["action"] == "compute"]
     return {"chunks_s": marks[-1], "total_s": total_s, "samples": result.n_samples,
-            "rate": result.n_samples / marks[-1], "out": out}
+            "rate": result.n_samples / marks[-1], "out": out,
+            "busy": sum(compute) / (n_workers * marks[-1]), "task_s": sum(compute) / max(len(compute), 1)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             for i in range(args.repeat):
                 for n in (1, 2):
                     r = one_run(runners[n], spec, args.chunk, Path(tmp) / f"w{n}-{i}")
-                    print(f"  run {i + 1}, {n} worker(s): {r['rate']:.1f} samples/s")
+                    print(f"  run {i + 1}, {n} worker(s): {r['rate']:6.1f} samples/s, workers busy "
+                          f"{100 * r['busy']:3.0f} %, mean chunk {1000 * r['task_s']:.0f} ms")
                     if n not in results or r["rate"] > results[n]["rate"]:
                         results[n] = r
         finally:
@@ -93,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         for n in (1, 2):
             r = results[n]
             print(f"{n} worker process{'es' if n > 1 else '  '} (1 thread each): {r['rate']:8.1f} samples/s "
-                  f"(chunks {r['chunks_s']:.2f} s; end to end with statistics and report {r['total_s']:.2f} s)")
+                  f"(chunks {r['chunks_s']:.2f} s, workers busy {100 * r['busy']:.0f} %, mean chunk "
+                  f"{1000 * r['task_s']:.0f} ms; end to end with statistics and report {r['total_s']:.2f} s)")
         same = (results[1]["out"] / "runs.parquet").read_bytes() == (results[2]["out"] / "runs.parquet").read_bytes()
         ratio = results[2]["rate"] / results[1]["rate"]
         print(f"ratio 2 workers / 1 worker: {ratio:.2f}x (target >= 1.7x); runs.parquet identical: {same}")

@@ -299,13 +299,18 @@ class JobQueue:
     def heartbeat(self, job_id: str, worker: str, samples_done: int) -> bool:
         """Record that ``worker`` is alive on ``job_id`` with ``samples_done`` samples on
         disk. False when the job is no longer RUNNING for this worker (dismissed, or
-        requeued after a stale heartbeat): the worker must stop."""
+        requeued after a stale heartbeat): the worker must stop. A dismissed job still
+        takes the count, so it tells how many samples stay readable."""
         now = time.time()
         with self.transaction() as db:
             cur = db.execute("UPDATE jobs SET heartbeat = ?, updated = ?, samples_done = ?"
                              " WHERE id = ? AND status = ? AND worker = ?",
                              (now, now, int(samples_done), job_id, JobStatus.RUNNING.value, worker))
-        return cur.rowcount == 1
+            if cur.rowcount == 1:
+                return True
+            db.execute("UPDATE jobs SET samples_done = max(samples_done, ?) WHERE id = ? AND status = ? AND worker = ?",
+                       (int(samples_done), job_id, JobStatus.DISMISSED.value, worker))
+        return False
 
     def finish(self, job_id: str, worker: str, status: JobStatus, message: str = "", *,
                samples_done: int | None = None) -> bool:

@@ -19,6 +19,7 @@ import logging
 import os
 import secrets
 import socket
+import sqlite3
 import threading
 import time
 from dataclasses import dataclass, field
@@ -41,6 +42,20 @@ def default_chunk(spec: CampaignSpec) -> int:
     results do not depend on the chunk size; run_campaign's resume does)."""
     total = run.checkpoints(spec)[-1]
     return max(MIN_CHUNK, min(MAX_CHUNK, -(-total // CHUNKS_PER_JOB)))
+
+
+_WARMUP = threading.Lock()
+_KERNEL = threading.Lock()
+
+
+class _OneAtATime(run.LocalRunner):
+    """The in-process runner, one chunk at a time across every job of this process."""
+
+    def run_segments(self, spec, segments):
+        for seg in segments:
+            with _KERNEL:
+                rows = run.simulate_chunk(spec, *seg)
+            yield seg, rows
 
 
 @dataclass
@@ -179,7 +194,14 @@ class Worker:
 
     def _beat(self, a: _Active) -> None:
         a.last_beat = time.monotonic()
-        if not self.queue.heartbeat(a.job.id, self.name, a.samples_done):
+        try:
+            alive = self.queue.heartbeat(a.job.id, self.name, a.samples_done)
+        except sqlite3.Error:
+            # a database that is locked or briefly unwritable is not a reason to fail the
+            # job; if it lasts past stale_after_s the job is requeued and resumed
+            log.exception("heartbeat of job %s failed", a.job.id)
+            return
+        if not alive:
             a.reason = a.reason or "dismissed"
             a.stop.set()
 
@@ -202,11 +224,17 @@ class Worker:
     def _runner(self) -> run.Runner:
         if self.runner is not None:
             return self.runner
-        if not self._warm:
-            import engine
+        import engine
+        import numba
 
-            engine.warmup()
-            self._warm = True
+        with _WARMUP:
+            if not self._warm:
+                engine.warmup()
+                self._warm = True
+        if self.max_running > 1 and numba.threading_layer() == "workqueue":
+            # Numba's fallback thread pool aborts the process when two threads launch
+            # parallel kernels at once (OpenMP and TBB allow it): run one chunk at a time
+            return _OneAtATime()
         return run.LocalRunner()
 
     def _run_job(self, a: _Active) -> None:

@@ -154,7 +154,9 @@ def test_cancel_queued_running_finished_and_unknown(queue):
     # the worker learns of it at its next heartbeat, and its finish does not undo it
     assert queue.heartbeat(running_job.id, "w", 8) is False
     assert queue.finish(running_job.id, "w", JobStatus.SUCCESSFUL) is False
-    assert queue.get(running_job.id).status is JobStatus.DISMISSED
+    dismissed_running = queue.get(running_job.id)
+    assert dismissed_running.status is JobStatus.DISMISSED
+    assert dismissed_running.samples_done == 8  # what stays readable is still counted
 
     finished = queue.get(done_job.id)
     assert queue.cancel(done_job.id) == finished  # unchanged

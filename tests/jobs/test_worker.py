@@ -142,7 +142,8 @@ def test_cancel_while_running_stops_after_the_chunk_in_flight(tmp_path):
         runner.release(10)
         worker.stop()
     stopped = queue.get(job.id)
-    assert stopped.status is JobStatus.DISMISSED and stopped.samples_done == 6
+    # the count includes the chunk that was in flight at the cancel
+    assert stopped.status is JobStatus.DISMISSED and stopped.samples_done == 12
     # what was computed stays readable
     for seg in parts(queue, job.id):
         assert pq.read_table(store.part_path(queue.job_dir(job.id), seg)).num_rows == 12
