@@ -207,3 +207,56 @@ def test_worker_settings_are_checked(tmp_path):
     with pytest.raises(ValueError, match="stale_after_s"):
         Worker(queue, heartbeat_s=5.0, stale_after_s=5.0)
     queue.close()
+
+
+CHILD_WORKER = """
+import sys, time
+from jobs.queue import JobQueue
+from jobs.run import LocalRunner
+from jobs.worker import Worker
+
+
+class Paced(LocalRunner):
+    # real chunks, spaced out so that the parent can kill this process between two of them
+    def run_segments(self, spec, segments):
+        for item in super().run_segments(spec, segments):
+            time.sleep(0.3)
+            yield item
+
+
+Worker(JobQueue(sys.argv[1]), runner=Paced(), chunk=6, name="doomed", heartbeat_s=0.1,
+       stale_after_s=1.0, poll_s=0.05).start()
+time.sleep(600)
+"""
+
+
+def test_a_worker_process_killed_mid_job_loses_nothing(tmp_path, reference):
+    """kill -9 of the process running a job: the job stays RUNNING until its heartbeat
+    goes stale, then another worker requeues and resumes it, to the same bytes."""
+    import signal
+    import subprocess
+    import sys
+
+    queue = JobQueue(tmp_path)
+    job = queue.submit(spec())[0]
+    child = subprocess.Popen([sys.executable, "-c", CHILD_WORKER, str(tmp_path)])
+    try:
+        wait_for(lambda: queue.get(job.id).samples_done >= 6, timeout=120, what="the child's first chunk")
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    killed = queue.get(job.id)
+    assert killed.status is JobStatus.RUNNING and killed.worker == "doomed"
+    on_disk = sum(b - a for a, b in parts(queue, job.id))
+    assert 6 <= on_disk < 24 and not (queue.job_dir(job.id) / "runs.parquet").exists()
+
+    worker = Worker(queue, chunk=6, name="survivor", **FAST)
+    worker.start()
+    try:
+        done = finished(queue, job.id)
+    finally:
+        worker.stop()
+    assert done.status is JobStatus.SUCCESSFUL and done.worker == "survivor" and done.attempts == 2
+    assert worker.samples_processed() == 24 - on_disk  # the dead worker's chunks were not redone
+    assert contents(queue.job_dir(job.id)) == reference
+    queue.close()
