@@ -98,6 +98,7 @@ def test_two_queues_on_one_file_racing_never_double_claim(tmp_path):
         while (job := q.claim(name)) is not None:
             with lock:
                 claims.append((job.id, name))
+            time.sleep(0.002)  # let the other claimers in (one thread would else take all)
 
     threads = [threading.Thread(target=claimer, args=(q, f"{i}")) for i, q in enumerate([first, second] * 4)]
     for t in threads:
