@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             for n in (1, 2):
                 cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                                   dashboard_address=None, silence_logs=logging.ERROR)
+                                                   dashboard_address=":0", silence_logs=logging.ERROR)
                 clusters.append((distributed.Client(cluster), cluster))
                 runners[n] = DaskRunner(clusters[-1][0], numba_threads=1)
                 runners[n].warmup()

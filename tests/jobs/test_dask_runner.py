@@ -39,7 +39,7 @@ def client():
     os.environ["NUMBA_NUM_THREADS"] = "1"
     try:
         cluster = distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1,
-                                           dashboard_address=None)
+                                           dashboard_address=":0")
     finally:
         if previous is None:
             os.environ.pop("NUMBA_NUM_THREADS")
