@@ -119,7 +119,9 @@ class DaskRunner:
             pending[fut.key] = (fut, seg)
             return fut
 
-        done = as_completed([submit(s) for s in itertools.islice(todo, self.in_flight_limit())])
+        # loop=: the client is not the process's default one (set_as_default=False)
+        done = as_completed([submit(s) for s in itertools.islice(todo, self.in_flight_limit())],
+                            loop=self.client.loop)
         try:
             for fut in done:
                 _, seg = pending.pop(fut.key)
