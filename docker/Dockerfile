@@ -22,13 +22,18 @@ RUN groupadd --system --gid 10001 gimbal \
  && mkdir -p /data "$NUMBA_CACHE_DIR" "$MPLCONFIGDIR" \
  && chown -R gimbal:gimbal /data /home/gimbal
 
-WORKDIR /app
-# the package first, the examples after: editing an example does not reinstall
+# The sources are installed from /src, which is then removed: the working directory
+# must not hold an engine/ of its own, or `python -c` (whose path starts with the
+# working directory) would compile the kernels of that copy while `gimbal-mc` and
+# `dask worker` import the installed one, and the cache warmed below would not be theirs.
+WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY engine ./engine
 COPY jobs ./jobs
 COPY service ./service
-RUN pip install "." && chown -R gimbal:gimbal /app
+RUN pip install . && rm -rf /src
+
+WORKDIR /app
 # the web page offers these in its example dropdown (looked up in the working directory)
 COPY examples ./examples
 

@@ -228,6 +228,33 @@ def test_dockerfile_warms_the_numba_cache_as_that_user():
     assert callable(engine.warmup)
 
 
+def test_the_warmed_kernels_are_the_installed_ones():
+    """The warm-up imports ``engine`` from the working directory first (``python -c``),
+    ``gimbal-mc`` and ``dask worker`` from site-packages; Numba's cache is per source
+    file, so the working directory must hold no copy of the packages."""
+    workdir, copies, removed = "/", {}, set()
+    warm_dir = None
+    for word, rest in _instructions():
+        if word == "WORKDIR":
+            workdir = str(Path(workdir, rest))
+        elif word == "COPY":
+            *sources, dest = shlex.split(rest)
+            for src in sources:
+                target = Path(workdir, dest)
+                if dest.endswith("/") or dest == ".":  # into that directory
+                    target = target / Path(src).name
+                copies[src.rstrip("/")] = str(target)
+        elif word == "RUN":
+            removed |= {str(Path(workdir, m)) for m in re.findall(r"rm -rf\s+(\S+)", rest)}
+            if "engine.warmup()" in rest:
+                warm_dir = workdir
+    assert warm_dir is not None
+    for package in ("engine", "jobs", "service"):
+        where = copies[package]
+        gone = any(where == r or where.startswith(r.rstrip("/") + "/") for r in removed)
+        assert gone or Path(where).parent != Path(warm_dir), f"{package} copied to {where}, the warm-up runs in {warm_dir}"
+
+
 def test_dockerfile_installs_what_the_compose_commands_run():
     steps = _instructions()
     installs = [rest for w, rest in steps if w == "RUN" and "pip install" in rest]
