@@ -26,6 +26,8 @@ DEFAULT_SERVER = "http://127.0.0.1:8000"
 FETCH_FILES = {"results/runs.parquet": "runs.parquet", "results/summary.parquet": "summary.parquet",
                "results/sensitivity.parquet": "sensitivity.parquet", "report": "report.html"}
 FINISHED = ("successful", "failed", "dismissed")
+#: GIL switch interval of the server process (see cmd_serve)
+SWITCH_INTERVAL_S = 0.001
 
 
 class ServerError(Exception):
@@ -142,6 +144,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from service.app import create_app
 
+    # the worker's Python (between nogil kernel calls) and the event loop share the GIL;
+    # a waiting thread gets it after at most this long (default 5 ms), and a request
+    # needs it several times, so a shorter interval bounds the latency a campaign adds
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     app = create_app(settings)
     print(f"gimbal-mc serve: http://{settings.host}:{settings.port} data {settings.data_dir.resolve()} "
           f"runner {settings.scheduler or 'in-process'}, {settings.max_running_jobs} concurrent job(s)"

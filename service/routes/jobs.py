@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import FileResponse, PlainTextResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 
 from jobs.queue import Job, JobStatus
 from service.routes import OGC_EXCEPTION, Problem
@@ -92,8 +92,11 @@ def list_jobs(request: Request, status: JobStatus | None = Query(None, descripti
 
 
 @router.get("/jobs/{job_id}", summary="A job's status and progress")
-def get_job(request: Request, job_id: str):
-    return job_status(_get_job(request, job_id))
+async def get_job(request: Request, job_id: str):
+    # the polling hot path runs on the event loop: one indexed WAL read (tens of
+    # microseconds, never waiting for a writer) costs less than the two GIL hand-offs
+    # of a thread-pool round trip while a campaign's Python code holds the GIL
+    return JSONResponse(job_status(_get_job(request, job_id)))
 
 
 @router.delete("/jobs/{job_id}", summary="Dismiss a queued or running job (finished chunks are kept)")
