@@ -68,7 +68,8 @@ class _Active:
     seconds: float = 0.0
     last_beat: float = field(default_factory=time.monotonic)
     stop: threading.Event = field(default_factory=threading.Event)
-    #: why it stops: "dismissed" (refused heartbeat) or "shutdown" (Worker.stop)
+    #: why it stops: "dismissed" (refused heartbeat), "shutdown" (Worker.stop), or
+    #: "reclaimed" (requeued and claimed back by this worker: give it back to the queue)
     reason: str = ""
 
 
@@ -213,6 +214,13 @@ class Worker:
             job = self.queue.claim(self.name, max_running=self.max_running)
             if job is None:
                 return
+            with self._lock:
+                if job.id in self._active:
+                    # our own job, requeued while our heartbeats were late (a stalled
+                    # process) and claimed back: the thread still running it goes on,
+                    # or, if told to stop meanwhile, gives it back to the queue
+                    self._active[job.id].reason = "reclaimed"
+                    continue
             a = _Active(job=job, samples_done=job.samples_done)
             a.thread = threading.Thread(target=self._run_job, args=(a,), name=f"gimbal-mc job {job.id}",
                                         daemon=True)
@@ -244,17 +252,20 @@ class Worker:
         except BaseException as exc:  # noqa: BLE001 (the job fails, the worker lives)
             status, message, n = JobStatus.FAILED, f"{type(exc).__name__}: {exc}", None
             log.exception("job %s failed", job.id)
+        # leave the active set before the row changes: once the job is back in the queue
+        # (release) a claim by this worker must start a new thread, not find this one
+        with self._lock:
+            self._active.pop(job.id, None)
+            reason = a.reason
         try:
             if status is None:
-                if a.reason == "shutdown":
+                if reason in ("shutdown", "reclaimed"):
                     self.queue.release(job.id, self.name)
             else:
                 self.queue.finish(job.id, self.name, status, message, samples_done=n)
         except Exception:
             log.exception("could not record the end of job %s (recovery will requeue it)", job.id)
         finally:
-            with self._lock:
-                self._active.pop(job.id, None)
             self._wake.set()
 
     def _campaign(self, a: _Active) -> tuple[JobStatus | None, str, int | None]:

@@ -260,3 +260,27 @@ def test_a_worker_process_killed_mid_job_loses_nothing(tmp_path, reference):
     assert worker.samples_processed() == 24 - on_disk  # the dead worker's chunks were not redone
     assert contents(queue.job_dir(job.id)) == reference
     queue.close()
+
+
+def test_a_job_requeued_under_a_live_worker_is_finished_once(tmp_path, reference):
+    """The worker looked dead (its job was requeued) but was not: it claims the job
+    back, and the job still ends SUCCESSFUL with the uninterrupted run's bytes."""
+    queue = JobQueue(tmp_path)
+    runner = GatedRunner()
+    worker = Worker(queue, runner=runner, chunk=6, max_running=2, **FAST)
+    job = queue.submit(spec())[0]
+    worker.start()
+    try:
+        runner.release()
+        wait_for(lambda: queue.get(job.id).samples_done == 6, what="the first chunk")
+        assert queue.recover_stale(0.0) == [job.id]  # as if its heartbeat had gone stale
+        wait_for(lambda: queue.get(job.id).attempts == 2, what="the worker to claim it back")
+        runner.release(10)
+        done = finished(queue, job.id)
+    finally:
+        runner.release(10)
+        worker.stop()
+    assert done.status is JobStatus.SUCCESSFUL and done.samples_done == 24
+    assert contents(queue.job_dir(job.id)) == reference
+    assert worker.running_jobs() == []
+    queue.close()
