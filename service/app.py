@@ -25,6 +25,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from jobs.queue import JobQueue
 from jobs.spec import CampaignSpec
 from service.routes import Problem, install_problem_handlers, problem_response
+from service.routes.processes import _prefers_html
 from service.settings import Settings
 
 log = logging.getLogger("gimbal_mc.service")
@@ -52,6 +53,8 @@ class BearerAuth:
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["path"] in OPEN_PATHS or scope["path"].startswith(OPEN_PREFIXES):
             return await self.app(scope, receive, send)
+        if scope["path"] == "/" and _prefers_html(Headers(scope=scope).get("accept", "")):
+            return await self.app(scope, receive, send)  # a browser's landing page is the web page
         scheme, _, credentials = Headers(scope=scope).get("authorization", "").partition(" ")
         if scheme.lower() == "bearer" and hmac.compare_digest(credentials.strip().encode(), self.token):
             return await self.app(scope, receive, send)

@@ -204,7 +204,9 @@ def test_with_a_bearer_token(server_factory, page):
     need it, and the page sends the one typed into its token field."""
     token = secrets.token_urlsafe(16)
     server = server_factory(token=token, heartbeat_s=0.5, stale_after_s=5)
-    page.goto(server.url + "/ui/")
+    page.goto(server.url + "/")  # a browser's landing page needs no token either
+    expect(page).to_have_title("gimbal-mc: jobs")
+    assert httpx.get(server.url + "/").status_code == 401  # the JSON landing does
     expect(page.locator("#list-state")).to_contain_text("Unauthorized")
     expect(page.locator("#list-state")).to_contain_text("bearer token")
 
