@@ -10,10 +10,11 @@ A dispersed sample alpha0 + d is then predicted by the Taylor polynomial
 and the step metrics are computed from the predicted trajectory with the definitions of
 engine.metrics (docs/MODEL.md): overshoot from the maximum, rise time from the 10% and
 90% crossings, settling times from the last exit from the band, each crossing located
-by the same cubic Hermite interpolation (predicted beta and beta_dot at the two grid
-ends) as the online metrics. The batch kernel loops over samples in a ``prange`` and
-over the grid inside, keeping one sample's running values in registers: memory is
-O(n_samples) for the output, never O(n_samples x grid).
+by the same cubic Hermite interpolation (predicted beta and beta_dot at the two ends of
+an integrator step) as the online metrics. The batch kernel advances LANES samples
+together over a coarse scan grid (the lanes are the inner, vectorised loop), which
+only brackets each event; the event itself is then found on the every-step grid. The
+memory is O(n_samples) for the output, never O(n_samples x grid).
 
 The polynomial is a weighted sum of basis columns: for a sample, w = [1, d_1..d_m]
 (order 1) then, for order 2, one weight per upper-triangle pair (i <= j) of the
@@ -37,18 +38,19 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from engine._jit import njit, pjit, prange
+from engine._jit import borrow, inline, njit, pjit, prange
 from engine.metrics import BANDS
 from engine.params import SENSITIVITY_PARAMS, ParameterError, Parameters, make_options
 
 #: Metrics predicted from a trajectory (the subset of METRIC_NAMES that depends on beta alone).
 PREDICTED_METRICS = ("overshoot_pct", "peak_time_s", "rise_time_s", "settling_time_2pct_s",
                      "settling_time_5pct_s", "steady_state_error_rad")
-#: Default output grid: every GRID_STEPS-th integrator step (0.25 s at dt_s = 0.05 s).
-#: With Hermite interpolation inside each interval the grid changes predicted metrics by
-#: less than 1e-4 percentage points of overshoot and 1e-3 s of settling time
-#: (tests/engine/test_predict.py), far below the prediction errors measured.
-GRID_STEPS = 5
+#: Default scan grid: every GRID_STEPS-th integrator step (1 s at dt_s = 0.05 s). The scan
+#: only finds the grid interval of each event (peak, 10%/90% crossings, last band
+#: exit); the value is then found on the every-step grid around it, so the metrics
+#: equal those of an every-step scan (tests/engine/test_predict.py, 50% dispersions)
+#: unless the response leaves a band and comes back within one scan interval.
+GRID_STEPS = 20
 
 P_OVERSHOOT, P_PEAK_TIME, P_RISE, P_TS2, P_TS5, P_SSE = range(6)
 N_PREDICTED = 6
@@ -66,7 +68,9 @@ class PredictionBasis:
     ``beta`` and ``beta_dot``: (n_grid, K) float64, time-major; column 0 the nominal
     value (rad, rad/s), columns 1..m the first derivatives d/d params[i] (per unit of
     the parameter), then (order 2) the m(m+1)/2 second derivatives of
-    :func:`pair_list`. ``t_s``: (n_grid,) grid times, s.
+    :func:`pair_list`. ``t_s``: (n_grid,) grid times, s. The ``fine_*`` arrays are
+    the same on every integrator step (dt_s); the scan grid is the fine rows
+    ``fine_index`` (every dt_out_s, and the last step).
     """
 
     params: tuple[str, ...]
@@ -77,12 +81,16 @@ class PredictionBasis:
     beta: np.ndarray
     beta_dot: np.ndarray
     nominal_stick_count: int
+    fine_t_s: np.ndarray
+    fine_beta: np.ndarray
+    fine_beta_dot: np.ndarray
+    fine_index: np.ndarray
     nominal_metrics: dict[str, float] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
         """False when the nominal run failed (non-finite values): every prediction is NaN."""
-        return bool(np.isfinite(self.beta).all() and np.isfinite(self.beta_dot).all())
+        return bool(np.isfinite(self.fine_beta).all() and np.isfinite(self.fine_beta_dot).all())
 
     def n_columns(self, order: int) -> int:
         m = len(self.params)
@@ -98,7 +106,8 @@ def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, 
                      **options: Any) -> PredictionBasis:
     """Run the nominal case once in jets and keep what a prediction needs.
 
-    Arguments as :func:`engine.trajectory`; ``dt_out_s`` defaults to GRID_STEPS x dt_s.
+    Arguments as :func:`engine.trajectory`; ``dt_out_s``, the scan grid, defaults to
+    GRID_STEPS x dt_s (a multiple of dt_s). The run itself is recorded on every step.
     """
     from engine.simulate import resolve_parameters, simulate, trajectory
 
@@ -108,11 +117,17 @@ def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, 
                              "a non-empty subset of " + ", ".join(SENSITIVITY_PARAMS) + " without repeats")
     names = tuple(a for a in SENSITIVITY_PARAMS if a in names)
     opts = make_options(t_end_s=t_end_s, **options)
-    if dt_out_s is None:
-        dt_out_s = GRID_STEPS * opts.dt_s
+    stride = GRID_STEPS if dt_out_s is None else int(round(dt_out_s / opts.dt_s))
+    if dt_out_s is not None and (stride < 1 or abs(stride * opts.dt_s - dt_out_s) > 1e-9 * dt_out_s):
+        raise ParameterError("dt_out_s", f"{dt_out_s} is not a multiple of dt_s={opts.dt_s}",
+                             f"a multiple of {opts.dt_s}")
     p = resolve_parameters(params, preset, gain)
-    df = trajectory(p, t_end_s=t_end_s, dt_out_s=dt_out_s, sensitivity="closed_loop", sensitivity_params=names,
+    df = trajectory(p, t_end_s=t_end_s, dt_out_s=opts.dt_s, sensitivity="closed_loop", sensitivity_params=names,
                     order=order, **options)
+    n_fine = len(df)
+    index = np.arange(0, n_fine, stride, dtype=np.int64)
+    if index[-1] != n_fine - 1:
+        index = np.append(index, n_fine - 1)
     m = len(names)
     cols = {}
     for state, value in (("beta", "beta_rad"), ("beta_dot", "beta_dot_rad_s")):
@@ -122,10 +137,12 @@ def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, 
         cols[state] = np.ascontiguousarray(df[c].to_numpy(dtype=np.float64))
     nominal = simulate({k: [v] for k, v in p.as_dict().items()}, preset=p, t_end_s=t_end_s, **options)
     row = nominal.iloc[0]
+    t_fine = df["t_s"].to_numpy(dtype=np.float64)
     return PredictionBasis(
-        params=names, order=order, nominal=p, step_rad=opts.step_rad, t_s=df["t_s"].to_numpy(dtype=np.float64),
-        beta=cols["beta"], beta_dot=cols["beta_dot"], nominal_stick_count=int(row["stick_count"]),
-        nominal_metrics={k: float(row[k]) for k in PREDICTED_METRICS})
+        params=names, order=order, nominal=p, step_rad=opts.step_rad, t_s=t_fine[index],
+        beta=np.ascontiguousarray(cols["beta"][index]), beta_dot=np.ascontiguousarray(cols["beta_dot"][index]),
+        nominal_stick_count=int(row["stick_count"]), fine_t_s=t_fine, fine_beta=cols["beta"],
+        fine_beta_dot=cols["beta_dot"], fine_index=index, nominal_metrics={k: float(row[k]) for k in PREDICTED_METRICS})
 
 
 def delta_table(basis: PredictionBasis, deltas: Any, relative: bool = False) -> np.ndarray:
@@ -186,7 +203,7 @@ def predict(deltas: Any, *, basis: PredictionBasis | None = None, order: int = 2
     d = delta_table(basis, deltas, relative)
     out = np.full((d.shape[0], N_PREDICTED), np.nan)
     if basis.ok and d.shape[0]:
-        predict_metrics(basis.beta, basis.beta_dot, basis.t_s, d, order, basis.step_rad, out)
+        predict_metrics(basis, d, order, out)
     df = pd.DataFrame(out, columns=list(PREDICTED_METRICS))
     if hasattr(deltas, "index"):
         df.index = deltas.index
@@ -217,7 +234,7 @@ def weights(d: np.ndarray, order: int) -> np.ndarray:
 
 # ------------------------------------------------------------------ kernels
 
-@njit
+@inline
 def _sample_weights(d, s, order, w):
     m = d.shape[1]
     w[0] = 1.0
@@ -231,7 +248,7 @@ def _sample_weights(d, s, order, w):
                 q += 1
 
 
-@njit
+@inline
 def _value(basis, row, w, k):
     # fixed summation order, so a sample's value does not depend on the batch
     acc = basis[row, 0] * w[0]
@@ -254,7 +271,7 @@ def _trajectories(basis, w, k, out):
     _trajectories_serial(basis, np.ascontiguousarray(w), k, out)
 
 
-@njit
+@borrow
 def _hermite_peak(t0, h, b0, b1, w0, w1, sgn):
     """(time, value) of the largest sgn*p on [t0, t0+h], p the cubic Hermite interpolant."""
     best_th = 0.0
@@ -292,11 +309,64 @@ def _hermite_peak(t0, h, b0, b1, w0, w1, sgn):
     return t0 + best_th * h, sgn * best
 
 
+WINDOW = 3  # fine rows searched on each side of a coarse estimate
+
+
+@inline
+def _fine_row_near(ft, f0, f1, t_est):
+    """The fine row at or before t_est, within [f0, f1 - 1] (the fine grid is uniform
+    but for its last step, so the row follows from the time)."""
+    h = ft[f0 + 1] - ft[f0]
+    g = f0 + int((t_est - ft[f0]) / h) if h > 0.0 and t_est > ft[f0] else f0
+    return min(max(g, f0), f1 - 1)
+
+
+@inline
+def _linear_estimate(t0, t1, b0, b1, level):
+    return t0 + (level - b0) / (b1 - b0) * (t1 - t0) if b1 != b0 else t0
+
+
+@borrow
+def _rise_crossing(basis, dbasis, t, fbasis, fdbasis, ft, fidx, w, k, j, sgn, level):
+    """First crossing of ``level`` in the coarse interval [j - 1, j], on the fine grid:
+    the coarse chord says where; WINDOW fine rows around it are searched, all of
+    the interval when that window does not start below the level."""
+    f0 = fidx[j - 1]
+    f1 = fidx[j]
+    t_est = _linear_estimate(t[j - 1], t[j], _value(basis, j - 1, w, k), _value(basis, j, w, k), level)
+    g = _fine_row_near(ft, f0, f1, t_est)
+    lo = max(g - WINDOW, f0)
+    hi = min(g + WINDOW + 1, f1)
+    if lo == f0 or sgn * _value(fbasis, lo, w, k) < sgn * level:
+        res = _first_crossing(fbasis, fdbasis, ft, w, k, lo, hi, sgn, level)
+        if not math.isnan(res):
+            return res
+    return _first_crossing(fbasis, fdbasis, ft, w, k, f0, f1, sgn, level)
+
+
+@borrow
+def _settling(basis, dbasis, t, fbasis, fdbasis, ft, fidx, w, k, j, r, band):
+    """Last entry into the band in the coarse interval [j (outside), j + 1 (inside)],
+    on the fine grid, searched around the coarse chord's entry as above."""
+    f0 = fidx[j]
+    f1 = fidx[j + 1]
+    b0 = _value(basis, j, w, k)
+    level = r * (1.0 + band) if b0 / r > 1.0 else r * (1.0 - band)
+    t_est = _linear_estimate(t[j], t[j + 1], b0, _value(basis, j + 1, w, k), level)
+    g = _fine_row_near(ft, f0, f1, t_est)
+    lo = max(g - WINDOW, f0)
+    hi = min(g + WINDOW + 1, f1)
+    half = band * abs(r)
+    if abs(r - _value(fbasis, lo, w, k)) > half and (hi == f1 or abs(r - _value(fbasis, hi, w, k)) <= half):
+        return _band_entry(fbasis, fdbasis, ft, w, k, lo, hi, r, band)
+    return _band_entry(fbasis, fdbasis, ft, w, k, f0, f1, r, band)
+
+
 LANES = 128  # samples advanced together: the inner loops over lanes vectorise (no reduction)
 BLOCK = 8 * LANES  # samples per parallel task
 
 
-@njit
+@inline
 def _lane_values(basis, wl, k, row, nl, vals):
     """vals[l] = _value(basis, row, wl[:, l], k) for the nl lanes (same summation order)."""
     c = basis[row, 0]
@@ -308,7 +378,7 @@ def _lane_values(basis, wl, k, row, nl, vals):
             vals[lane] += c * wl[q, lane]
 
 
-@njit
+@borrow
 def hermite_root(t0, h, b0, b1, w0, w1, level):
     """The instant in [t0, t0+h] where the cubic Hermite interpolant crosses ``level``.
 
@@ -324,6 +394,8 @@ def hermite_root(t0, h, b0, b1, w0, w1, level):
         t3 = t2 * th
         val = ((2 * t3 - 3 * t2 + 1) * b0 + (t3 - 2 * t2 + th) * h * w0
                + (-2 * t3 + 3 * t2) * b1 + (t3 - t2) * h * w1) - level
+        if val == 0.0:
+            break
         if (val > 0.0) == (f_lo > 0.0):
             lo = th
         else:
@@ -331,29 +403,58 @@ def hermite_root(t0, h, b0, b1, w0, w1, level):
         slope = ((6 * t2 - 6 * th) * b0 + (3 * t2 - 4 * th + 1) * h * w0
                  + (-6 * t2 + 6 * th) * b1 + (3 * t2 - 2 * th) * h * w1)
         nxt = th - val / slope if slope != 0.0 else 0.5 * (lo + hi)
+        if abs(nxt - th) <= 1e-14:
+            th = nxt
+            break
         if not lo < nxt < hi:
             nxt = 0.5 * (lo + hi)
-        if abs(nxt - th) <= 1e-14 or hi - lo <= 1e-14:
+        if hi - lo <= 1e-14:
             th = nxt
             break
         th = nxt
     return t0 + th * h
 
 
-@njit
-def _crossing(basis, dbasis, t, w, k, row, level):
-    """Hermite crossing of ``level`` in the grid interval [row - 1, row]."""
-    return hermite_root(t[row - 1], t[row] - t[row - 1], _value(basis, row - 1, w, k), _value(basis, row, w, k),
-                        _value(dbasis, row - 1, w, k), _value(dbasis, row, w, k), level)
+@borrow
+def _first_crossing(fbasis, fdbasis, ft, w, k, f0, f1, sgn, level):
+    """First crossing of ``level`` upwards (in sgn*beta) between fine rows f0 and f1,
+    which bracket it: on the step where it happens, by the Hermite interpolant."""
+    prev = _value(fbasis, f0, w, k)
+    for j in range(f0 + 1, f1 + 1):
+        v = _value(fbasis, j, w, k)
+        if sgn * prev < sgn * level <= sgn * v:
+            return hermite_root(ft[j - 1], ft[j] - ft[j - 1], prev, v, _value(fdbasis, j - 1, w, k),
+                                _value(fdbasis, j, w, k), level)
+        prev = v
+    return math.nan
 
 
-@njit
-def _metrics_lanes(basis, dbasis, t, wl, k, nl, r, lane_state, vals, prev, w, out, s0):
+@borrow
+def _band_entry(fbasis, fdbasis, ft, w, k, f0, f1, r, band):
+    """Last entry into the band |r - beta| <= band*|r| between fine rows f0 (outside)
+    and f1 (inside): the last step that starts outside, by the Hermite interpolant."""
+    half = band * abs(r)
+    last = f0
+    for j in range(f0 + 1, f1):
+        if abs(r - _value(fbasis, j, w, k)) > half:
+            last = j
+    b0 = _value(fbasis, last, w, k)
+    b1 = _value(fbasis, last + 1, w, k)
+    level = r * (1.0 + band) if b0 / r > 1.0 else r * (1.0 - band)
+    return hermite_root(ft[last], ft[last + 1] - ft[last], b0, b1, _value(fdbasis, last, w, k),
+                        _value(fdbasis, last + 1, w, k), level)
+
+
+@borrow
+def _metrics_lanes(basis, dbasis, t, fbasis, fdbasis, ft, fidx, wl, k, nl, r, smax, imax, i10, i90, last2, last5, vals,
+                   prev, w, out, s0):
     """Metrics of nl predicted trajectories (weights wl[:, lane]) into out[s0 + lane].
 
     One pass over the grid keeps, per lane, the grid maximum and its row, the first
-    rows past 10% and 90% of r and the last rows outside each band; crossings and the
-    peak are then refined between grid points with the lane's own weights.
+    rows past 10% and 90% of r and the last rows outside each band; crossings are then
+    refined between grid points with the lane's own weights, and the peak on the fine
+    grid (fbasis: every step) around the grid maximum: the peak is a reversal, where
+    beta'' jumps by 2 T_C / J_A, so an interpolant across it is only O(h^2) accurate.
     """
     n = basis.shape[0]
     ar = abs(r)
@@ -362,8 +463,6 @@ def _metrics_lanes(basis, dbasis, t, wl, k, nl, r, lane_state, vals, prev, w, ou
     band5 = BANDS[1] * ar
     lev10 = 0.1 * ar
     lev90 = 0.9 * ar
-    smax, imax, i10, i90, last2, last5 = (lane_state[0], lane_state[1], lane_state[2], lane_state[3],
-                                          lane_state[4], lane_state[5])
     _lane_values(basis, wl, k, 0, nl, prev)
     for lane in range(nl):
         v = prev[lane]
@@ -401,39 +500,61 @@ def _metrics_lanes(basis, dbasis, t, wl, k, nl, r, lane_state, vals, prev, w, ou
     for lane in range(nl):
         for q in range(k):
             w[q] = wl[q, lane]
-        o = out[s0 + lane]
+        s = s0 + lane
         bmax = sgn * smax[lane]
         im = int(imax[lane])
-        t_pk = t[im]
-        # the peak between grid points: the Hermite interpolant on both neighbouring intervals
+        # the coarse interpolant says where the peak is; the fine rows around it decide
+        t_est = t[im]
+        best = bmax
         for lo in (im - 1, im):
             if lo >= 0 and lo + 1 < n:
                 tp, vp = _hermite_peak(t[lo], t[lo + 1] - t[lo], _value(basis, lo, w, k), _value(basis, lo + 1, w, k),
                                        _value(dbasis, lo, w, k), _value(dbasis, lo + 1, w, k), sgn)
+                if (vp - best) * r > 0.0:
+                    best = vp
+                    t_est = tp
+        nf = fbasis.shape[0]
+        jm = fidx[im]
+        g = _fine_row_near(ft, 0, nf - 1, t_est)
+        for j in range(max(g - WINDOW, 0), min(g + WINDOW + 1, nf - 1) + 1):
+            v = _value(fbasis, j, w, k)
+            if (v - bmax) * r > 0.0:
+                bmax = v
+                jm = j
+        t_pk = ft[jm]
+        # the peak between steps: the Hermite interpolant on both neighbouring intervals
+        for lo in (jm - 1, jm):
+            if lo >= 0 and lo + 1 < nf:
+                tp, vp = _hermite_peak(ft[lo], ft[lo + 1] - ft[lo], _value(fbasis, lo, w, k),
+                                       _value(fbasis, lo + 1, w, k), _value(fdbasis, lo, w, k),
+                                       _value(fdbasis, lo + 1, w, k), sgn)
                 if (vp - bmax) * r > 0.0:
                     bmax = vp
                     t_pk = tp
-        o[P_OVERSHOOT] = max(0.0, 100.0 * (bmax - r) / r)
-        o[P_PEAK_TIME] = t_pk
+        out[s, P_OVERSHOOT] = max(0.0, 100.0 * (bmax - r) / r)
+        out[s, P_PEAK_TIME] = t_pk
         j10 = int(i10[lane])
         j90 = int(i90[lane])
-        t10 = _crossing(basis, dbasis, t, w, k, j10, 0.1 * r) if j10 > 0 else math.nan
-        t90 = _crossing(basis, dbasis, t, w, k, j90, 0.9 * r) if j90 > 0 else math.nan
-        o[P_RISE] = t90 - t10
-        o[P_SSE] = r - prev[lane]
+        t10 = math.nan
+        t90 = math.nan
+        if j10 > 0:
+            t10 = _rise_crossing(basis, dbasis, t, fbasis, fdbasis, ft, fidx, w, k, j10, sgn, 0.1 * r)
+        if j90 > 0:
+            t90 = _rise_crossing(basis, dbasis, t, fbasis, fdbasis, ft, fidx, w, k, j90, sgn, 0.9 * r)
+        out[s, P_RISE] = t90 - t10
+        out[s, P_SSE] = r - prev[lane]
         for slot, last, band in ((P_TS2, last2[lane], BANDS[0]), (P_TS5, last5[lane], BANDS[1])):
             j = int(last)
             if j == n - 1:
-                o[slot] = math.nan
+                out[s, slot] = math.nan
             elif j < 0:
-                o[slot] = t[0]
+                out[s, slot] = t[0]
             else:
-                level = r * (1.0 + band) if _value(basis, j, w, k) / r > 1.0 else r * (1.0 - band)
-                o[slot] = _crossing(basis, dbasis, t, w, k, j + 1, level)
+                out[s, slot] = _settling(basis, dbasis, t, fbasis, fdbasis, ft, fidx, w, k, j, r, band)
 
 
 @pjit
-def _predict_kernel(basis, dbasis, t, d, order, r, out):
+def _predict_kernel(basis, dbasis, t, fbasis, fdbasis, ft, fidx, d, order, r, out):
     n = d.shape[0]
     m = d.shape[1]
     k = 1 + m + (m * (m + 1) // 2 if order == 2 else 0)
@@ -450,11 +571,12 @@ def _predict_kernel(basis, dbasis, t, d, order, r, out):
                 _sample_weights(d, s0 + lane, order, w)
                 for q in range(k):
                     wl[q, lane] = w[q]
-            _metrics_lanes(basis, dbasis, t, wl, k, nl, r, lane_state, vals, prev, w, out, s0)
+            _metrics_lanes(basis, dbasis, t, fbasis, fdbasis, ft, fidx, wl, k, nl, r, lane_state[0], lane_state[1],
+                           lane_state[2], lane_state[3], lane_state[4], lane_state[5], vals, prev, w, out, s0)
 
 
-def predict_metrics(beta: np.ndarray, beta_dot: np.ndarray, t_s: np.ndarray, d: np.ndarray, order: int,
-                    step_rad: float, out: np.ndarray) -> None:
-    """Kernel entry: basis arrays (n_grid, K), deltas d (n, m), out (n, N_PREDICTED)."""
-    _predict_kernel(np.ascontiguousarray(beta), np.ascontiguousarray(beta_dot), np.ascontiguousarray(t_s),
-                    np.ascontiguousarray(d, dtype=np.float64), int(order), float(step_rad), out)
+def predict_metrics(basis: PredictionBasis, d: np.ndarray, order: int, out: np.ndarray) -> None:
+    """Kernel entry: deltas d (n, m) absolute, out (n, N_PREDICTED)."""
+    _predict_kernel(basis.beta, basis.beta_dot, basis.t_s, basis.fine_beta, basis.fine_beta_dot, basis.fine_t_s,
+                    basis.fine_index, np.ascontiguousarray(d, dtype=np.float64), int(order), float(basis.step_rad),
+                    out)

@@ -25,7 +25,7 @@ def no_stick_params():
 @pytest.fixture(scope="module", params=[0.0, 50.0], ids=["W/O", "K_s=50"])
 def case(request):
     p = no_stick_params()
-    basis = prediction_basis(p, gain=request.param, t_end_s=80.0)
+    basis = prediction_basis(p, gain=request.param, t_end_s=80.0, dt_out_s=0.25)
     return p, request.param, basis
 
 
@@ -91,9 +91,10 @@ def test_zero_delta_metrics_match_the_simulated_nominal(case):
     sim = basis.nominal_metrics
     for order in (1, 2):
         pred = predict({}, basis=basis, order=order).iloc[0]
-        # the grid (0.25 s, Hermite inside) against the engine's online metrics (0.05 s steps)
-        assert abs(pred["overshoot_pct"] - sim["overshoot_pct"]) < 1e-4
-        assert abs(pred["peak_time_s"] - sim["peak_time_s"]) < 0.02
+        # Hermite on the steps against the engine's online metrics (which locate the
+        # reversal at the peak as an event)
+        assert abs(pred["overshoot_pct"] - sim["overshoot_pct"]) < 2e-5
+        assert abs(pred["peak_time_s"] - sim["peak_time_s"]) < 5e-3
         assert abs(pred["rise_time_s"] - sim["rise_time_s"]) < 1e-4
         for m in ("settling_time_2pct_s", "settling_time_5pct_s"):
             assert abs(pred[m] - sim[m]) < 1e-3 or (math.isnan(pred[m]) and math.isnan(sim[m]))
@@ -141,6 +142,16 @@ def test_kernel_metrics_match_a_numpy_reading_on_a_fine_grid():
                 assert math.isnan(pred[m][i])
             else:
                 assert abs(pred[m][i] - row[m]) < 0.02, (i, m, pred[m][i], row[m])
+
+
+def test_the_scan_grid_changes_no_metric():
+    p = engine.load_preset()
+    rng = np.random.default_rng(11)
+    deltas = {a: rng.uniform(-0.5, 0.5, 3000) for a in ALPHAS}
+    every_step = predict(deltas, basis=prediction_basis(p, gain=0.0, dt_out_s=0.05), relative=True)
+    for dt in (0.25, 1.0, 2.0):
+        coarse = predict(deltas, basis=prediction_basis(p, gain=0.0, dt_out_s=dt), relative=True)
+        assert np.allclose(coarse.to_numpy(), every_step.to_numpy(), rtol=0, atol=1e-9, equal_nan=True), dt
 
 
 def test_batches_are_bitwise_independent_of_their_split():
