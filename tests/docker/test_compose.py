@@ -2,8 +2,10 @@
 file parses; every command it runs is one the image's own CLIs accept (``gimbal-mc``'s
 argparse parser, the ``dask`` subcommands' click parsers); the services point at each
 other (scheduler address, data volume); every ``GIMBAL_MC_*`` variable it sets is a
-setting the service reads and is valid; and the Dockerfile builds from a slim base,
-installs what those commands need, warms the Numba cache and runs as a non-root user.
+setting the service reads and is valid; the Dockerfile builds from a slim base,
+installs what those commands need, warms the Numba cache and runs as a non-root user;
+and the four commands, run as processes on loopback, serve a campaign computed on the
+two Dask workers.
 """
 
 from __future__ import annotations
@@ -11,6 +13,11 @@ from __future__ import annotations
 import os
 import re
 import shlex
+import signal
+import socket
+import subprocess
+import sys
+import time
 import tomllib
 from importlib import metadata
 from pathlib import Path
@@ -293,3 +300,98 @@ def test_dockerfile_default_command_is_one_gimbal_mc_accepts():
     assert args.data_dir == _env()["GIMBAL_MC_DATA_DIR"]
     exposed = [rest for w, rest in _instructions() if w == "EXPOSE"]
     assert str(args.port) in " ".join(exposed)
+
+
+# --------------------------------------------------------------------------- the commands, run
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_the_compose_commands_run_together_on_loopback(compose, tmp_path):
+    """The four compose commands, as written but on loopback (host names and ports
+    swapped for free local ones, /data for a temp dir), run as processes: a campaign
+    submitted to the service runs on the two Dask workers, and its runs.parquet equals
+    an in-process run's, byte for byte."""
+    import distributed
+    import httpx
+
+    import engine
+    from jobs.run import run_campaign
+    from jobs.spec import CampaignSpec
+
+    engine.warmup()  # compile (or load) once here, so the three processes below load the cache
+    sched_port, http_port = _free_port(), _free_port()
+    data = tmp_path / "data"
+    token = "compose-test-token"
+    words = {"0.0.0.0": "127.0.0.1", "8786": str(sched_port), "8000": str(http_port), "/data": str(data)}
+
+    def argv(service: dict) -> list[str]:
+        """The service's command with loopback addresses; the console scripts run by this Python."""
+        cmd = [words.get(w, w.replace("dask-scheduler:8786", f"127.0.0.1:{sched_port}")) for w in _command(service)]
+        exe = {"gimbal-mc": [sys.executable, "-m", "service.cli"], "dask": [sys.executable, "-m", "dask"]}
+        return exe[cmd[0]] + cmd[1:]
+
+    base_env = {k: v for k, v in os.environ.items() if not k.startswith(ENV_PREFIX)}
+    base_env["PYTHONPATH"] = str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")
+    procs: list[subprocess.Popen] = []
+
+    def start(service: dict, env: dict[str, str], name: str) -> None:
+        log = open(tmp_path / f"{name}.log", "wb")
+        procs.append(subprocess.Popen(argv(service), cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT,
+                                      start_new_session=True))
+        log.close()
+
+    def logs() -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in tmp_path.glob("*.log"))
+
+    (serve_name, serve), = _by_command(compose, "gimbal-mc", "serve").items()
+    try:
+        for name, s in _by_command(compose, "dask", "scheduler").items():
+            start(s, base_env, name)
+        for name, s in _by_command(compose, "dask", "worker").items():
+            start(s, {**base_env, "NUMBA_NUM_THREADS": "1"}, name)
+        with distributed.Client(f"tcp://127.0.0.1:{sched_port}", timeout=60, set_as_default=False) as client:
+            client.wait_for_workers(2, timeout=90)
+        env = {**base_env, **{k: _interpolate(v, {f"{ENV_PREFIX}TOKEN": token})
+                              for k, v in _environment(serve).items()}}
+        env[f"{ENV_PREFIX}DATA_DIR"] = str(data)
+        start(serve, env, serve_name)
+        url = f"http://127.0.0.1:{http_port}"
+        headers = {"Authorization": f"Bearer {token}"}
+        deadline = time.monotonic() + 90
+        while True:
+            assert all(p.poll() is None for p in procs), logs()
+            try:
+                if httpx.get(url + "/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.monotonic() < deadline, logs()
+            time.sleep(0.1)
+
+        spec = {"name": "compose", "seed": 5, "n_samples": 12, "t_end_s": 10.0, "gains": [0.0, 50.0],
+                "dispersions": {"K_V": {"kind": "uniform", "pct": 25}, "T_C": {"kind": "uniform", "pct": 25}}}
+        r = httpx.post(url + "/processes/dispersion-campaign/execution", json=spec, headers=headers)
+        assert r.status_code == 201, r.text
+        job_id = r.json()["jobID"]
+        deadline = time.monotonic() + 120
+        while (job := httpx.get(f"{url}/jobs/{job_id}", headers=headers).json())["status"] in ("accepted", "running"):
+            assert time.monotonic() < deadline, logs()
+            time.sleep(0.1)
+        assert job["status"] == "successful", (job, logs())
+        served = httpx.get(f"{url}/jobs/{job_id}/results/runs.parquet", headers=headers).content
+        run_campaign(CampaignSpec.from_mapping(spec), tmp_path / "local")
+        assert served == (tmp_path / "local" / "runs.parquet").read_bytes()
+    finally:
+        for p in reversed(procs):  # the service first, the scheduler last
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
