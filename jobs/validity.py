@@ -182,6 +182,35 @@ def summary_lines(result: ValidityResult) -> list[str]:
     return lines
 
 
+def level_table(result: ValidityResult, gain: float) -> list[str]:
+    """A markdown table of the curves at one gain: relative trajectory error by order and
+    class, and the smooth class' overshoot and 5% settling RMS errors."""
+    t = result.table[result.table["gain"] == gain]
+
+    def v(x, order, cls, col):
+        r = x[(x["order"] == order) & (x["stick_slip"] == cls)]
+        return float(r[col].iloc[0]) if len(r) and r["n"].iloc[0] > 0 else math.nan
+
+    def f(x, spec):
+        return "-" if not math.isfinite(x) else format(x, spec)
+
+    lines = ["| level | stick-slip in play | traj. error / deviation, order 1: none / in play | order 2: none / in play "
+             "| order 2 / order 1 (none) | overshoot RMS error, pct points, o1 / o2 (none) "
+             "| 5% settling RMS error, s, o1 / o2 (none) |",
+             "|---:|---:|---:|---:|---:|---:|---:|"]
+    for level, x in t.groupby("level_pct"):
+        ratio = v(x, 2, "none", "traj_rms_error_rad") / v(x, 1, "none", "traj_rms_error_rad")
+        lines.append(
+            f"| {level:g}% | {100 * v(x, 1, 'all', 'stick_fraction'):.0f}% "
+            f"| {f(v(x, 1, 'none', 'traj_rel_error'), '.3f')} / {f(v(x, 1, 'in_play', 'traj_rel_error'), '.3f')} "
+            f"| {f(v(x, 2, 'none', 'traj_rel_error'), '.4f')} / {f(v(x, 2, 'in_play', 'traj_rel_error'), '.3f')} "
+            f"| {f(ratio, '.3f')} "
+            f"| {f(v(x, 1, 'none', 'overshoot_rms_error_pct'), '.1e')} / {f(v(x, 2, 'none', 'overshoot_rms_error_pct'), '.1e')} "
+            f"| {f(v(x, 1, 'none', 'settling_time_5pct_rms_error_s'), '.1e')} / "
+            f"{f(v(x, 2, 'none', 'settling_time_5pct_rms_error_s'), '.1e')} |")
+    return lines
+
+
 def plot(result: ValidityResult, path: Path) -> None:
     """The error curves against the level, one row of panels per gain."""
     import matplotlib

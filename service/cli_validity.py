@@ -45,7 +45,7 @@ def parse_gains(raw: str | None) -> list[float] | None:
 
 def cmd_validity(args: argparse.Namespace) -> int:
     from engine.params import SENSITIVITY_PARAMS
-    from jobs.validity import summary_lines, validity_report, write_report
+    from jobs.validity import level_table, summary_lines, validity_report, write_report
 
     levels = parse_levels(args.levels)
     gains = parse_gains(args.gains)
@@ -70,6 +70,9 @@ def cmd_validity(args: argparse.Namespace) -> int:
     if not args.quiet:
         for line in summary_lines(result):
             print(line)
+        for gain in sorted(result.table["gain"].unique()):
+            print(f"\nK_s = {gain:g}:")
+            print("\n".join(level_table(result, gain)))
         print(f"-> {paths['table']}, {paths['figure']}, {paths['findings']}")
     return 0
 

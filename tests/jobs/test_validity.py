@@ -67,6 +67,7 @@ def test_cli_writes_table_figure_and_findings(tmp_path, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     assert "first-order relative trajectory error passes 10%" in text
+    assert "| 25% |" in text  # the per-level table
     table = pd.read_parquet(out / "validity.parquet")
     assert sorted(table["level_pct"].unique()) == [10.0, 25.0]
     assert (out / "validity.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
