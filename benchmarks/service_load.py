@@ -2,7 +2,7 @@
 ``--clients`` concurrent clients (httpx async, one connection each) submit small jobs
 and poll job status for ``--duration`` seconds.
 
-    python benchmarks/service_load.py [--samples 30000] [--clients 50] [--duration 30] [--think 0.1]
+    python benchmarks/service_load.py [--samples 12000] [--clients 50] [--duration 30] [--think 0.5]
 
 Printed: the latency of ``GET /jobs/{id}`` (p50, p99, max; measured in the clients, so
 it includes their own event loop's delay), the failed request count (a transport error
@@ -13,9 +13,14 @@ changes in the machine's other load). Both times are end to end: chunks, merge,
 statistics and report; the service's is the job's started..finished. The service's
 worker loads its kernels on a small job first, as the CLI baseline runs warm.
 
-Each client, ``--think`` s apart: a status poll of the campaign (timed), and every
-tenth request a submit of a small low-priority job (which queues behind the campaign)
-followed by polls of that job.
+Each client, ``--think`` s apart (default 0.5 s, the poll interval of ``gimbal-mc submit
+--wait``): a status poll (timed) of the campaign or of its own job, and every tenth
+request a submit of a small low-priority job (which queues behind the campaign).
+
+For scale, the same clients first poll the idle server for ``--reference`` s (status
+polls only, so that the worker stays idle): the latency the machine gives without a
+campaign. On a shared machine that floor moves with the other load; it is printed
+beside the figures under load, with the load average.
 """
 
 from __future__ import annotations
@@ -103,7 +108,8 @@ def wait_job(client: httpx.Client, job_id: str, timeout: float = 3600) -> dict:
     raise SystemExit(f"job {job_id} did not finish")
 
 
-async def load(url: str, campaign_id: str, clients: int, duration: float, think: float) -> dict:
+async def load(url: str, campaign_id: str, clients: int, duration: float, think: float,
+               submit: bool = True) -> dict:
     latencies: list[float] = []
     failures: dict[str, int] = {}
     counts = {"requests": 0, "submits": 0}
@@ -121,7 +127,7 @@ async def load(url: str, campaign_id: str, clients: int, duration: float, think:
             while time.perf_counter() < stop_at:
                 i += 1
                 try:
-                    if i % 10 == 1:
+                    if submit and i % 10 == 1:
                         r = await http.post(EXECUTE, json={**SMALL, "name": f"load-{k}-{i}"},
                                             params={"priority": -1})
                         counts["submits"] += 1
@@ -151,10 +157,11 @@ def pct(values: list[float], q: float) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--samples", type=int, default=30_000)
+    ap.add_argument("--samples", type=int, default=12_000)
     ap.add_argument("--clients", type=int, default=50)
     ap.add_argument("--duration", type=float, default=30.0)
-    ap.add_argument("--think", type=float, default=0.1, help="seconds between one client's requests")
+    ap.add_argument("--think", type=float, default=0.5, help="seconds between one client's requests")
+    ap.add_argument("--reference", type=float, default=10.0, help="seconds of polls of the idle server first")
     args = ap.parse_args(argv)
 
     spec_doc = campaign(args.samples)
@@ -179,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
             with httpx.Client(base_url=url, timeout=30) as client:
                 warm = client.post(EXECUTE, json={**SMALL, "name": "warm-up"}).json()["jobID"]
                 wait_job(client, warm)
+                idle = asyncio.run(load(url, warm, args.clients, args.reference, args.think, submit=False)) \
+                    if args.reference > 0 else None
                 job_id = client.post(EXECUTE, json=spec_doc).json()["jobID"]
                 load_start = time.time()
                 res = asyncio.run(load(url, job_id, args.clients, args.duration, args.think))
@@ -210,6 +219,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  requests: {res['requests']} ({res['submits']} submits), failed: {n_fail} {res['failures'] or ''}")
         print(f"  GET /jobs/{{id}} latency: p50 {1e3 * statistics.median(lat):.1f} ms, p99 "
               f"{1e3 * pct(lat, 99):.1f} ms, max {1e3 * max(lat):.1f} ms over {len(lat)} polls")
+        if idle is not None and idle["latencies"]:
+            il = idle["latencies"]
+            print(f"  idle server, same clients (polls only): p50 {1e3 * statistics.median(il):.1f} ms, p99 "
+                  f"{1e3 * pct(il, 99):.1f} ms over {len(il)} polls, failed: {sum(idle['failures'].values())}")
         print(f"  throughput through the service / CLI: {service_rate / baseline:.3f} "
               f"(targets: p99 <= 50 ms, 0 failed, ratio >= 0.90)")
         print(f"  load average at the end: {loadavg()}")

@@ -28,6 +28,8 @@ FETCH_FILES = {"results/runs.parquet": "runs.parquet", "results/summary.parquet"
 FINISHED = ("successful", "failed", "dismissed")
 #: GIL switch interval of the server process (see cmd_serve)
 SWITCH_INTERVAL_S = 0.001
+#: seconds uvicorn keeps an idle client connection open
+KEEP_ALIVE_S = 75
 
 
 class ServerError(Exception):
@@ -152,8 +154,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
     print(f"gimbal-mc serve: http://{settings.host}:{settings.port} data {settings.data_dir.resolve()} "
           f"runner {settings.scheduler or 'in-process'}, {settings.max_running_jobs} concurrent job(s)"
           f"{', bearer token required' if settings.token else ''}", file=sys.stderr, flush=True)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level, workers=None,
-                timeout_graceful_shutdown=15)
+    # keep-alive well above a polling client's interval and above httpx's own 5 s pool
+    # expiry: a server closing an idle connection just as the client reuses it fails
+    # that request (the keep-alive race)
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
+                timeout_keep_alive=KEEP_ALIVE_S, timeout_graceful_shutdown=15)
     return 0
 
 

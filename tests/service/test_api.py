@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -336,8 +337,10 @@ def test_result_paths_cannot_escape_the_data_directory(live_server, done_job):
     assert raw_get(live_server, f"/jobs/{job_id}/results/runs.parquet")[1].startswith(b"PAR1")
 
 
-def test_bearer_token(server_factory):
-    server = server_factory(token="s3cret-token")
+def test_bearer_token_queue_limit_and_retention(server_factory):
+    """One server with a token, room for one queued job and a retention of ~1 s."""
+    server = server_factory(token="s3cret-token", max_queued_jobs=1, result_retention_days=1 / 86400,
+                            purge_interval_s=0.3, chunk_samples=200)
     import httpx
 
     assert httpx.get(server.url + "/health").status_code == 200  # the liveness probe stays open
@@ -351,6 +354,26 @@ def test_bearer_token(server_factory):
     with server.client() as c:
         assert c.get("/jobs").status_code == 200
         assert c.post(EXECUTE, json={**SPEC, "n_samples": 0}).status_code == 422
+
+        # queue limit: one job runs, one waits, the next is refused with Retry-After
+        running = c.post(EXECUTE, json=LONG_SPEC).json()["jobID"]
+        wait_for(c, running, lambda j: j["status"] == "running")
+        queued = c.post(EXECUTE, json={**LONG_SPEC, "name": "second"}).json()["jobID"]
+        doc = problem(c.post(EXECUTE, json={**LONG_SPEC, "name": "third"}), 429)
+        assert "max_queued = 1" in doc["detail"]
+        assert int(c.post(EXECUTE, json=SPEC).headers["retry-after"]) > 0
+        for job_id in (queued, running):
+            c.delete(f"/jobs/{job_id}")
+
+        # retention: a finished job and its directory go once older than the retention
+        small = c.post(EXECUTE, json={**SPEC, "n_samples": 4}).json()["jobID"]
+        wait_for(c, small, lambda j: j["status"] == "successful")
+        deadline = time.monotonic() + 30
+        while c.get(f"/jobs/{small}").status_code != 404 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert c.get(f"/jobs/{small}").status_code == 404
+        assert not (server.data_dir / "jobs" / small).exists()
+        assert c.get(f"/jobs/{running}").status_code == 404  # dismissed jobs are purged too
 
 
 def test_serve_refuses_a_public_address_without_a_token(tmp_path, monkeypatch, capsys):
