@@ -53,7 +53,7 @@ HEADERS = {"Content-Security-Policy": CSP, "X-Content-Type-Options": "nosniff", 
            "Cache-Control": "no-cache"}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _template(name: str) -> string.Template:
     return string.Template((TEMPLATES / name).read_text(encoding="utf-8"))
 

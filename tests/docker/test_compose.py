@@ -102,7 +102,7 @@ def test_compose_runs_the_service_a_scheduler_and_two_workers(compose):
 
 
 def test_the_service_command_is_one_gimbal_mc_accepts(compose):
-    (name, service), = _by_command(compose, "gimbal-mc", "serve").items()
+    service, = _by_command(compose, "gimbal-mc", "serve").values()
     args = build_parser().parse_args(_command(service)[1:])
     assert args.command == "serve" and callable(args.func)
     assert args.host == "0.0.0.0"
@@ -123,7 +123,7 @@ def test_the_dask_commands_are_ones_dask_accepts(compose):
     (sched_name, scheduler), = _by_command(compose, "dask", "scheduler").items()
     port = _dask_command(_command(scheduler)).params["port"]
     names = set()
-    for name, worker in _by_command(compose, "dask", "worker").items():
+    for worker in _by_command(compose, "dask", "worker").values():
         params = _dask_command(_command(worker)).params
         assert params["scheduler"] == f"tcp://{sched_name}:{port}"
         assert sched_name in worker.get("depends_on", [])
@@ -139,7 +139,7 @@ def test_dask_command_check_rejects_an_unknown_option():
 
 
 def test_every_gimbal_mc_variable_is_a_valid_setting(compose, monkeypatch):
-    (name, service), = _by_command(compose, "gimbal-mc", "serve").items()
+    service, = _by_command(compose, "gimbal-mc", "serve").values()
     env = _environment(service)
     ours = {k: v for k, v in env.items() if k.startswith(ENV_PREFIX)}
     assert f"{ENV_PREFIX}TOKEN" in ours  # it binds 0.0.0.0: no start without a token

@@ -19,10 +19,9 @@ from pathlib import Path
 import httpx
 import pyarrow.parquet as pq
 import pytest
-
 from playwright.sync_api import Page, expect, sync_playwright
 
-CHROMIUM = os.environ.get("GIMBAL_MC_TEST_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM = os.environ.get("CHROMIUM_PATH", "/usr/bin/chromium")
 # without the background-networking flags chromium keeps trying to reach Google's
 # services, and on a closed network those attempts fail the page's own connections
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
