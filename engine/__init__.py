@@ -1,7 +1,8 @@
 """gimbal-mc engine: the beta gimbal plant, sensitivity models, control law, fast batch
 integrator and an independent reference model. Pure numerics: no files, no network.
 
-Public API: :func:`simulate`, :func:`trajectory`, :class:`Parameters`,
+Public API: :func:`simulate`, :func:`trajectory`, :func:`predict` (metrics from the
+sensitivities, see :func:`prediction_basis`), :class:`Parameters`,
 :func:`load_preset`, :class:`SimOptions`, :class:`ParameterError`.
 """
 

@@ -205,3 +205,10 @@ def test_columns_are_the_predicted_metrics():
     df = engine.predict({"K_V": [0.05]}, relative=True, gain=0.0, t_end_s=60.0)
     assert tuple(df.columns) == PREDICTED_METRICS
     assert set(PREDICTED_METRICS) <= set(engine.METRIC_NAMES)
+
+
+def test_a_failed_nominal_run_predicts_nan_without_raising():
+    basis = prediction_basis(gain=0.0, t_end_s=30.0, max_events=1)  # stops at its first event
+    assert not basis.ok
+    pred = predict({"K_V": [0.0, 1.0]}, basis=basis)
+    assert pred.isna().all().all()
