@@ -141,7 +141,8 @@ def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, 
     return PredictionBasis(
         params=names, order=order, nominal=p, step_rad=opts.step_rad, t_s=t_fine[index],
         beta=np.ascontiguousarray(cols["beta"][index]), beta_dot=np.ascontiguousarray(cols["beta_dot"][index]),
-        nominal_stick_count=0 if pd.isna(row["stick_count"]) else int(row["stick_count"]), fine_t_s=t_fine, fine_beta=cols["beta"],
+        nominal_stick_count=0 if pd.isna(row["stick_count"]) else int(row["stick_count"]), fine_t_s=t_fine,
+        fine_beta=cols["beta"],
         fine_beta_dot=cols["beta_dot"], fine_index=index, nominal_metrics={k: float(row[k]) for k in PREDICTED_METRICS})
 
 

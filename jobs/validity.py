@@ -135,7 +135,8 @@ def findings(table: pd.DataFrame, threshold: float) -> dict:
     return out
 
 
-def validity_report(levels: Sequence[float] = DEFAULT_LEVELS, samples: int = 300, *, gains: Sequence[float] | None = None,
+def validity_report(levels: Sequence[float] = DEFAULT_LEVELS, samples: int = 300, *,
+                    gains: Sequence[float] | None = None,
                     seed: int = 0, preset: str = "paper", t_end_s: float = 150.0,
                     params: Sequence[str] = SENSITIVITY_PARAMS, threshold: float = DEFAULT_THRESHOLD,
                     **options) -> ValidityResult:
@@ -194,10 +195,10 @@ def level_table(result: ValidityResult, gain: float) -> list[str]:
     def f(x, spec):
         return "-" if not math.isfinite(x) else format(x, spec)
 
-    lines = ["| level | stick-slip in play | traj. error / deviation, order 1: none / in play | order 2: none / in play "
-             "| order 2 / order 1 (none) | overshoot RMS error, pct points, o1 / o2 (none) "
-             "| 5% settling RMS error, s, o1 / o2 (none) |",
-             "|---:|---:|---:|---:|---:|---:|---:|"]
+    header = ("| level | stick-slip in play | traj. error / deviation, order 1: none / in play "
+              "| order 2: none / in play | order 2 / order 1 (none) | overshoot RMS error, pct points, o1 / o2 (none) "
+              "| 5% settling RMS error, s, o1 / o2 (none) |")
+    lines = [header, "|---:|---:|---:|---:|---:|---:|---:|"]
     for level, x in t.groupby("level_pct"):
         ratio = v(x, 2, "none", "traj_rms_error_rad") / v(x, 1, "none", "traj_rms_error_rad")
         lines.append(
@@ -205,7 +206,8 @@ def level_table(result: ValidityResult, gain: float) -> list[str]:
             f"| {f(v(x, 1, 'none', 'traj_rel_error'), '.3f')} / {f(v(x, 1, 'in_play', 'traj_rel_error'), '.3f')} "
             f"| {f(v(x, 2, 'none', 'traj_rel_error'), '.4f')} / {f(v(x, 2, 'in_play', 'traj_rel_error'), '.3f')} "
             f"| {f(ratio, '.3f')} "
-            f"| {f(v(x, 1, 'none', 'overshoot_rms_error_pct'), '.1e')} / {f(v(x, 2, 'none', 'overshoot_rms_error_pct'), '.1e')} "
+            f"| {f(v(x, 1, 'none', 'overshoot_rms_error_pct'), '.1e')} / "
+            f"{f(v(x, 2, 'none', 'overshoot_rms_error_pct'), '.1e')} "
             f"| {f(v(x, 1, 'none', 'settling_time_5pct_rms_error_s'), '.1e')} / "
             f"{f(v(x, 2, 'none', 'settling_time_5pct_rms_error_s'), '.1e')} |")
     return lines

@@ -82,7 +82,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Paired Monte Carlo of simulated against predicted (first and second order) "
                                    "responses at each dispersion level of K_V, T_C, T_DL (uniform, +-level%%): "
                                    "RMS trajectory, overshoot and settling-time errors, split by stick-slip.")
-    p.add_argument("--levels", default="5,10,15,20,25,30,40,50", help="dispersion levels, percent (default: %(default)s)")
+    p.add_argument("--levels", default="5,10,15,20,25,30,40,50",
+                   help="dispersion levels, percent (default: %(default)s)")
     p.add_argument("--samples", type=int, default=300, help="samples per level (default: %(default)s)")
     p.add_argument("--gains", default=None, help="K_s values (default: 0 and the preset's K_s)")
     p.add_argument("--params", default="K_V,T_C,T_DL", help="dispersed and differentiated parameters")

@@ -108,7 +108,7 @@ def numpy_metrics(t, beta, r):
     for b in beta:
         row = {"overshoot_pct": max(0.0, 100 * (b.max() - r) / r), "steady_state_error_rad": r - b[-1]}
 
-        def first_crossing(level):
+        def first_crossing(level, b=b):
             i = int(np.argmax(b >= level))
             return t[i - 1] + (level - b[i - 1]) / (b[i] - b[i - 1]) * (t[i] - t[i - 1])
 

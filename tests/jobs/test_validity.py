@@ -26,7 +26,7 @@ def rows(t, cls, order):
 def test_no_sample_is_dropped(report):
     t = report.table
     assert list(t.columns) == COLUMNS
-    for (level, order), g in t.groupby(["level_pct", "order"]):
+    for _, g in t.groupby(["level_pct", "order"]):
         n = g.set_index("stick_slip")["n"]
         assert n["all"] == SAMPLES == n["none"] + n["in_play"]
 
