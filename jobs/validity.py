@@ -130,6 +130,11 @@ def findings(table: pd.DataFrame, threshold: float) -> dict:
                 e2 = float(o2["traj_rms_error_rad"].to_numpy()[o2["level_pct"].to_numpy() == PAPER_CLAIM_PCT][0])
                 entry["order2_over_order1_at_25pct"] = e2 / e1 if e1 > 0 else math.nan
                 entry["n_at_25pct"] = int(o1["n"].to_numpy()[at][0])
+                at2 = o2["level_pct"].to_numpy() == PAPER_CLAIM_PCT
+                entry["metric_order2_over_order1_at_25pct"] = {
+                    m: (float(o2[col].to_numpy()[at2][0]) / float(o1[col].to_numpy()[at][0])
+                        if float(o1[col].to_numpy()[at][0]) > 0 else math.nan)
+                    for m, col in METRIC_ERRORS.items()}
             per[cls] = entry
         out["per_gain"][float(gain)] = per
     return out
@@ -169,6 +174,10 @@ def summary_lines(result: ValidityResult) -> list[str]:
             lines.append(f"gain {gain:g}, stick-slip {cls}: first-order relative trajectory error passes "
                          f"{100 * thr:g}% at {where}; at 25% second/first order error = {ratio:.3f} "
                          f"(n = {e.get('n_at_25pct', 0)})")
+            metric_ratios = e.get("metric_order2_over_order1_at_25pct", {})
+            if metric_ratios:
+                lines.append("    at 25%, second/first order RMS error of " + ", ".join(
+                    f"{m} {r:.3f}" for m, r in metric_ratios.items()))
     t = result.table
     stick = t[(t["order"] == 1) & (t["stick_slip"] == "all")]
     for gain, g in stick.groupby("gain"):
@@ -197,8 +206,8 @@ def level_table(result: ValidityResult, gain: float) -> list[str]:
 
     header = ("| level | stick-slip in play | traj. error / deviation, order 1: none / in play "
               "| order 2: none / in play | order 2 / order 1 (none) | overshoot RMS error, pct points, o1 / o2 (none) "
-              "| 5% settling RMS error, s, o1 / o2 (none) |")
-    lines = [header, "|---:|---:|---:|---:|---:|---:|---:|"]
+              "| 5% settling RMS error, s, o1 / o2 (none) | 2% settling RMS error, s, o1 / o2 (none) |")
+    lines = [header, "|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for level, x in t.groupby("level_pct"):
         ratio = v(x, 2, "none", "traj_rms_error_rad") / v(x, 1, "none", "traj_rms_error_rad")
         lines.append(
@@ -209,7 +218,9 @@ def level_table(result: ValidityResult, gain: float) -> list[str]:
             f"| {f(v(x, 1, 'none', 'overshoot_rms_error_pct'), '.1e')} / "
             f"{f(v(x, 2, 'none', 'overshoot_rms_error_pct'), '.1e')} "
             f"| {f(v(x, 1, 'none', 'settling_time_5pct_rms_error_s'), '.1e')} / "
-            f"{f(v(x, 2, 'none', 'settling_time_5pct_rms_error_s'), '.1e')} |")
+            f"{f(v(x, 2, 'none', 'settling_time_5pct_rms_error_s'), '.1e')} "
+            f"| {f(v(x, 1, 'none', 'settling_time_2pct_rms_error_s'), '.1e')} / "
+            f"{f(v(x, 2, 'none', 'settling_time_2pct_rms_error_s'), '.1e')} |")
     return lines
 
 
