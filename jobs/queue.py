@@ -143,6 +143,24 @@ CREATE INDEX IF NOT EXISTS jobs_heartbeat ON jobs (status, heartbeat);
 """
 
 
+@dataclass
+class _Connection:
+    """One thread's connection; ``lock`` is held for each transaction, so that close()
+    from another thread never closes it mid-statement."""
+
+    db: sqlite3.Connection
+    lock: threading.Lock
+    thread: threading.Thread
+    generation: int
+
+    def close(self) -> None:
+        with self.lock:
+            try:
+                self.db.close()
+            except sqlite3.ProgrammingError:
+                pass
+
+
 class JobQueue:
     """Jobs in ``data_dir/queue.sqlite3``; results in ``data_dir/jobs/<id>/``.
 
@@ -160,7 +178,8 @@ class JobQueue:
         self.path = self.data_dir / DB_NAME
         self.max_queued = max_queued
         self._local = threading.local()
-        self._connections: list[sqlite3.Connection] = []
+        self._connections: list[_Connection] = []
+        self._generation = 0
         self._lock = threading.Lock()
         with self.transaction() as db:
             for statement in SCHEMA.split(";"):
@@ -168,56 +187,70 @@ class JobQueue:
                     db.execute(statement)
 
     # ------------------------------------------------------------------ connections
-    def _connection(self) -> sqlite3.Connection:
-        db = getattr(self._local, "db", None)
-        if db is None:
-            # isolation_level=None: no implicit transactions, every one is explicit below
-            db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
-                                 timeout=BUSY_TIMEOUT_MS / 1000)
-            db.row_factory = sqlite3.Row
-            db.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
-            db.execute("PRAGMA journal_mode = WAL")
-            # NORMAL in WAL mode: a committed transaction survives a process crash (kill -9);
-            # only a power loss may drop the last few, which recover_stale would redo.
-            db.execute("PRAGMA synchronous = NORMAL")
-            self._local.db = db
-            with self._lock:
-                self._connections.append(db)
-        return db
+    def _connection(self) -> "_Connection":
+        c = getattr(self._local, "connection", None)
+        if c is not None and c.generation == self._generation:
+            return c
+        # isolation_level=None: no implicit transactions, every one is explicit below
+        db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
+                             timeout=BUSY_TIMEOUT_MS / 1000)
+        db.row_factory = sqlite3.Row
+        db.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+        db.execute("PRAGMA journal_mode = WAL")
+        # NORMAL in WAL mode: a committed transaction survives a process crash (kill -9);
+        # only a power loss may drop the last few, which recover_stale would redo.
+        db.execute("PRAGMA synchronous = NORMAL")
+        c = self._local.connection = _Connection(db, threading.Lock(), threading.current_thread(),
+                                                 self._generation)
+        with self._lock:
+            # a thread that has ended (a finished job's) no longer needs its connection:
+            # close it here, or every job would leave three open files behind
+            alive = []
+            for other in self._connections:
+                if other.thread.is_alive():
+                    alive.append(other)
+                else:
+                    other.close()
+            self._connections = alive + [c]
+        return c
 
     @contextmanager
     def transaction(self) -> Iterator[sqlite3.Connection]:
         """``BEGIN IMMEDIATE`` ... ``COMMIT`` (``ROLLBACK`` on an exception): the write lock
         is taken up front, so a read-then-write (claim, submit) cannot race another writer."""
-        db = self._connection()
-        db.execute("BEGIN IMMEDIATE")
-        try:
-            yield db
-        except BaseException:
-            db.execute("ROLLBACK")
-            raise
-        db.execute("COMMIT")
+        c = self._connection()
+        with c.lock:
+            c.db.execute("BEGIN IMMEDIATE")
+            try:
+                yield c.db
+            except BaseException:
+                c.db.execute("ROLLBACK")
+                raise
+            c.db.execute("COMMIT")
 
     @contextmanager
     def _snapshot(self) -> Iterator[sqlite3.Connection]:
         """A read transaction (``BEGIN DEFERRED``): a consistent view that never waits for a writer."""
-        db = self._connection()
-        db.execute("BEGIN")
-        try:
-            yield db
-        finally:
-            db.execute("COMMIT")
+        c = self._connection()
+        with c.lock:
+            c.db.execute("BEGIN")
+            try:
+                yield c.db
+            finally:
+                c.db.execute("COMMIT")
 
     def close(self) -> None:
-        """Close every connection this object opened (in any thread)."""
+        """Close every connection this object opened, in any thread, each once it is not
+        in a transaction. The object stays usable: a later call opens a new connection."""
         with self._lock:
-            for db in self._connections:
-                try:
-                    db.close()
-                except sqlite3.ProgrammingError:
-                    pass
-            self._connections.clear()
-        self._local = threading.local()
+            for c in self._connections:
+                c.close()
+            self._connections = []
+            self._generation += 1
+
+    def open_connections(self) -> int:
+        with self._lock:
+            return len(self._connections)
 
     # ------------------------------------------------------------------ submit, read
     def submit(self, spec: CampaignSpec, *, priority: int = 0,

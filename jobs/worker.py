@@ -123,14 +123,15 @@ class Worker:
         stale-heartbeat recovery of the next worker."""
         self._stopping.set()
         self._wake.set()
+        deadline = time.monotonic() + timeout
+        # the supervisor first: a job it is claiming right now must be in the list below
+        if self._supervisor is not None:
+            self._supervisor.join(max(0.0, deadline - time.monotonic()))
         with self._lock:
             active = list(self._active.values())
         for a in active:
             a.reason = a.reason or "shutdown"
             a.stop.set()
-        deadline = time.monotonic() + timeout
-        if self._supervisor is not None:
-            self._supervisor.join(max(0.0, deadline - time.monotonic()))
         for a in active:
             if a.thread is not None:
                 a.thread.join(max(0.0, deadline - time.monotonic()))

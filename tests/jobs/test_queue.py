@@ -302,3 +302,17 @@ def test_two_processes_racing_never_double_claim(tmp_path):
     for name, ids in zip(("p0", "p1"), outs):
         assert all(q.get(i).worker == name for i in ids)
     q.close()
+
+
+def test_connections_of_ended_threads_are_closed(queue):
+    """Each job runs in its own thread with its own connection: they must not pile up."""
+    job = queue.submit(spec())[0]
+    for _ in range(20):
+        t = threading.Thread(target=queue.get, args=(job.id,))
+        t.start()
+        t.join()
+    queue.get(job.id)
+    assert queue.open_connections() <= 2  # this thread's, and at most the last ended one
+    queue.close()
+    assert queue.open_connections() == 0
+    assert queue.get(job.id) == job  # usable again after close
