@@ -119,11 +119,11 @@ class Purger:
                 return
 
 
-def make_worker(queue: JobQueue, settings: Settings):
+def make_worker(queue: JobQueue, settings: Settings, runner=None):
     from jobs.worker import Worker
 
-    runner = None  # the worker's in-process default; distributed is imported only for a cluster
-    if settings.scheduler:
+    # None: the worker's in-process default; distributed is imported only for a cluster
+    if runner is None and settings.scheduler:
         from jobs.dask_runner import make_runner
 
         runner = make_runner(settings.scheduler)
@@ -145,9 +145,10 @@ def _openapi(app: FastAPI):
     return app.openapi_schema
 
 
-def create_app(settings: Settings | None = None, *, start_worker: bool = True) -> FastAPI:
+def create_app(settings: Settings | None = None, *, start_worker: bool = True, runner=None) -> FastAPI:
     """The service over ``settings.data_dir``. With ``start_worker`` the app's lifespan
-    starts a Worker (and stops it on shutdown: a job in flight goes back to the queue).
+    starts a Worker (and stops it on shutdown: a job in flight goes back to the queue)
+    with ``runner`` (a jobs.run.Runner), or else the one ``settings.scheduler`` names.
     ``app.state`` holds ``settings``, ``queue`` and ``worker`` (None until started)."""
     from importlib import metadata
 
@@ -155,6 +156,9 @@ def create_app(settings: Settings | None = None, *, start_worker: bool = True) -
     from service.routes import processes
 
     settings = settings or Settings()
+    # gimbal-mc serve checks this before listening; here it also covers `uvicorn --factory`
+    # when GIMBAL_MC_HOST names the address uvicorn binds
+    settings.check_exposure()
     queue = JobQueue(settings.data_dir, max_queued=settings.max_queued_jobs)
 
     @asynccontextmanager
@@ -162,7 +166,7 @@ def create_app(settings: Settings | None = None, *, start_worker: bool = True) -
         purger = Purger(queue, settings.result_retention_days * 86400.0, settings.purge_interval_s)
         purger.start()
         if start_worker:
-            app.state.worker = make_worker(queue, settings)
+            app.state.worker = make_worker(queue, settings, runner)
             app.state.worker.start()
         try:
             yield

@@ -146,11 +146,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     from service.app import create_app
 
+    runner = None
+    if settings.scheduler:
+        from jobs.dask_runner import SchedulerError, make_runner
+
+        try:  # connect before listening: a wrong address is bad input, not a failed startup
+            runner = make_runner(settings.scheduler)
+        except SchedulerError as exc:
+            raise InputError("scheduler", str(exc).split(": ", 1)[-1]) from None
+
     # the worker's Python (between nogil kernel calls) and the event loop share the GIL;
     # a waiting thread gets it after at most this long (default 5 ms), and a request
     # needs it several times, so a shorter interval bounds the latency a campaign adds
     sys.setswitchinterval(SWITCH_INTERVAL_S)
-    app = create_app(settings)
+    app = create_app(settings, runner=runner)
     print(f"gimbal-mc serve: http://{settings.host}:{settings.port} data {settings.data_dir.resolve()} "
           f"runner {settings.scheduler or 'in-process'}, {settings.max_running_jobs} concurrent job(s)"
           f"{', bearer token required' if settings.token else ''}", file=sys.stderr, flush=True)
