@@ -251,11 +251,18 @@ def _sample_weights(d, s, order, w):
 
 @inline
 def _value(basis, row, w, k):
-    # fixed summation order, so a sample's value does not depend on the batch
-    acc = basis[row, 0] * w[0]
-    for q in range(1, k):
-        acc += basis[row, q] * w[q]
-    return acc
+    # a fixed summation order, so a sample's value does not depend on the batch; two
+    # interleaved partial sums halve the chain of dependent additions
+    acc0 = basis[row, 0] * w[0]
+    acc1 = 0.0
+    q = 1
+    while q + 1 < k:
+        acc1 += basis[row, q] * w[q]
+        acc0 += basis[row, q + 1] * w[q + 1]
+        q += 2
+    if q < k:
+        acc1 += basis[row, q] * w[q]
+    return acc0 + acc1
 
 
 @njit
@@ -368,15 +375,23 @@ BLOCK = 8 * LANES  # samples per parallel task
 
 
 @inline
-def _lane_values(basis, wl, k, row, nl, vals):
-    """vals[l] = _value(basis, row, wl[:, l], k) for the nl lanes (same summation order)."""
+def _lane_values(basis, wl, k, row, nl, vals, odd):
+    """vals[l] = _value(basis, row, wl[:, l], k) for the nl lanes (the same summation
+    order, so the scan and the event location agree to the bit); odd: scratch."""
     c = basis[row, 0]
     for lane in range(nl):
         vals[lane] = c * wl[0, lane]
+        odd[lane] = 0.0
     for q in range(1, k):
         c = basis[row, q]
-        for lane in range(nl):
-            vals[lane] += c * wl[q, lane]
+        if q % 2 == 1:
+            for lane in range(nl):
+                odd[lane] += c * wl[q, lane]
+        else:
+            for lane in range(nl):
+                vals[lane] += c * wl[q, lane]
+    for lane in range(nl):
+        vals[lane] += odd[lane]
 
 
 @borrow
@@ -448,7 +463,7 @@ def _band_entry(fbasis, fdbasis, ft, w, k, f0, f1, r, band):
 
 @borrow
 def _metrics_lanes(basis, dbasis, t, fbasis, fdbasis, ft, fidx, wl, k, nl, r, smax, imax, i10, i90, last2, last5, vals,
-                   prev, w, out, s0):
+                   prev, odd, w, out, s0):
     """Metrics of nl predicted trajectories (weights wl[:, lane]) into out[s0 + lane].
 
     One pass over the grid keeps, per lane, the grid maximum and its row, the first
@@ -464,7 +479,7 @@ def _metrics_lanes(basis, dbasis, t, fbasis, fdbasis, ft, fidx, wl, k, nl, r, sm
     band5 = BANDS[1] * ar
     lev10 = 0.1 * ar
     lev90 = 0.9 * ar
-    _lane_values(basis, wl, k, 0, nl, prev)
+    _lane_values(basis, wl, k, 0, nl, prev, odd)
     for lane in range(nl):
         v = prev[lane]
         smax[lane] = sgn * v
@@ -475,7 +490,7 @@ def _metrics_lanes(basis, dbasis, t, fbasis, fdbasis, ft, fidx, wl, k, nl, r, sm
         last5[lane] = 0.0 if abs(r - v) > band5 else -1.0
     rising = True  # until every lane has passed 90% of r: afterwards no rise crossing is looked for
     for row in range(1, n):
-        _lane_values(basis, wl, k, row, nl, vals)
+        _lane_values(basis, wl, k, row, nl, vals, odd)
         fr = float(row)
         if rising:
             pending = 0
@@ -566,6 +581,7 @@ def _predict_kernel(basis, dbasis, t, fbasis, fdbasis, ft, fidx, d, order, r, ou
         lane_state = np.empty((6, LANES))
         vals = np.empty(LANES)
         prev = np.empty(LANES)
+        odd = np.empty(LANES)
         for s0 in range(blk * BLOCK, min(n, (blk + 1) * BLOCK), LANES):
             nl = min(LANES, n - s0)
             for lane in range(nl):
@@ -573,7 +589,8 @@ def _predict_kernel(basis, dbasis, t, fbasis, fdbasis, ft, fidx, d, order, r, ou
                 for q in range(k):
                     wl[q, lane] = w[q]
             _metrics_lanes(basis, dbasis, t, fbasis, fdbasis, ft, fidx, wl, k, nl, r, lane_state[0], lane_state[1],
-                           lane_state[2], lane_state[3], lane_state[4], lane_state[5], vals, prev, w, out, s0)
+                           lane_state[2], lane_state[3], lane_state[4], lane_state[5], vals, prev, odd, w, out,
+                           s0)
 
 
 def predict_metrics(basis: PredictionBasis, d: np.ndarray, order: int, out: np.ndarray) -> None:
