@@ -89,7 +89,7 @@ def basis_for(spec: Any, gain: float) -> PredictionBasis:
     kw = spec.simulate_kwargs()
     names = tuple(p for p in SENSITIVITY_PARAMS if p in varying_params(spec)) or SENSITIVITY_PARAMS
     kw["sensitivity_params"] = list(names)
-    # on every integrator step: the grid then adds no metric error of its own (engine.predict.GRID_STEPS)
+    # scan every integrator step: no band excursion, however brief, is missed (engine.predict.GRID_STEPS)
     kw["dt_out_s"] = spec.sim_options().dt_s
     key = json.dumps(kw, sort_keys=True)
     return _basis(key, tuple(sorted(spec.fixed_params().items())), float(gain), max(spec.prediction.orders))
