@@ -53,6 +53,8 @@ def cmd_validity(args: argparse.Namespace) -> int:
         raise InputError("samples", f"got {args.samples}", f"2..{MAX_SAMPLES}")
     if not (math.isfinite(args.threshold) and 0.0 < args.threshold < 1.0):
         raise InputError("threshold", f"got {args.threshold}", "0 < threshold < 1")
+    if args.seed < 0:
+        raise InputError("seed", f"got {args.seed}", ">= 0")
     if not (math.isfinite(args.t_end) and args.t_end > 0):
         raise InputError("t-end", f"got {args.t_end}", "> 0 s")
     params = [p.strip() for p in args.params.split(",") if p.strip()]
@@ -80,7 +82,7 @@ def cmd_validity(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("validity", help="how far the sensitivity-based prediction can be trusted",
                        description="Paired Monte Carlo of simulated against predicted (first and second order) "
-                                   "responses at each dispersion level of K_V, T_C, T_DL (uniform, +-level%%): "
+                                   "responses at each dispersion level of K_V, T_C, T_DL (uniform, +-level%): "
                                    "RMS trajectory, overshoot and settling-time errors, split by stick-slip.")
     p.add_argument("--levels", default="5,10,15,20,25,30,40,50",
                    help="dispersion levels, percent (default: %(default)s)")

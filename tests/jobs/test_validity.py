@@ -84,6 +84,8 @@ def test_cli_writes_table_figure_and_findings(tmp_path, capsys):
     (["--params", "sigma"], "params"),
     (["--threshold", "2"], "threshold"),
     (["--gains", "0,nan"], "gains"),
+    (["--seed", "-1"], "seed"),
+    (["--t-end", "0"], "t-end"),
 ])
 def test_cli_bad_input_exits_2_naming_the_field(tmp_path, capsys, argv, field):
     rc = main(["validity", *argv, "--out", str(tmp_path / "x")])
