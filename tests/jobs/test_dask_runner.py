@@ -45,7 +45,8 @@ def client():
             os.environ.pop("NUMBA_NUM_THREADS")
         else:
             os.environ["NUMBA_NUM_THREADS"] = previous
-    client = distributed.Client(cluster)
+    # not the process's default client, as in the service: nothing may rely on one
+    client = distributed.Client(cluster, set_as_default=False)
     assert set(client.run(_numba_threads).values()) == {1}
     yield client
     client.close()
@@ -118,6 +119,17 @@ def test_a_queued_job_through_dask_equals_a_direct_run(client, tmp_path):
     assert done.status is JobStatus.SUCCESSFUL, done.message
     assert contents(queue.job_dir(job.id)) == contents(reference)
     queue.close()
+
+
+def test_a_runner_made_from_the_scheduler_address(client, tmp_path):
+    runner = make_runner(client.scheduler.address)
+    try:
+        assert isinstance(runner, DaskRunner)
+        run_campaign(spec(seed=23), tmp_path / "dask", chunk=12, runner=runner)
+    finally:
+        runner.close()
+    run_campaign(spec(seed=23), tmp_path / "local", chunk=36)
+    assert contents(tmp_path / "dask") == contents(tmp_path / "local")
 
 
 def test_make_runner():
