@@ -1,0 +1,427 @@
+"""Calibration of the `paper` preset's unknown motor and inertia values against the
+paper's two tables (shared/paper/READING.md lists the 20 numbers).
+
+What is fitted and why
+----------------------
+* Continuous (log10 scale, differential evolution): ``K_T``, ``J_A``, ``K_BEMF``, ``L_M``
+  and ``K_s_scale``. ``R_M`` is held at :data:`R_M_FIXED`: the response depends on the
+  motor only through ``K_T/R_M`` (torque per volt), ``L_M/R_M`` (electrical time constant)
+  and ``K_BEMF`` (scale the current by ``R_M`` and the equations are unchanged), so a free
+  ``R_M`` would be an unidentifiable direction.
+* ``K_s_scale``: the effective sensitivity gain is ``K_s = K_s_scale * 50``. In the printed
+  units the gain of 50 cannot matter: the plant-form filter d(beta_dot)/dK_V is a low-pass
+  of ``-beta_dot/J_A`` whose DC gain is at most ``1/K_V`` and whose time constant is at most
+  ``J_A/K_V``; the fed-back voltage is at most ``50*move/J_A``, which is 0.06 V for any
+  ``J_A`` slow enough (>= ~800) to hold it over the 30 s the tables talk about, against
+  ~150 V of PID voltage at the edge of the 2% band. docs/CALIBRATION.md has the numbers.
+* Discrete choices: settling band (2% or 5%) and sign of the sensitivity term are integer
+  variables of the same search; derivative placement (rate or error) and the voltage limit
+  (none or one of :data:`V_LIMITS_V`) are options of a whole batch and are searched as an
+  outer loop. The stick-slip velocity band is a documented non-choice: the engine's Karnopp
+  model has a zero-width band with located events.
+
+Objective: the 20 residuals (model - paper), each divided by its acceptance tolerance
+(1.5 percentage points of overshoot, 3.5 s of settling), through the soft-L1 loss
+(:func:`objective_of_values`); the RMS of the same normalized residuals is reported beside
+it. An unsettled run counts as settling at the horizon ``t_end_s``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+import engine
+from engine.params import Parameters, load_preset
+
+#: The paper's tables: (case, feedback) -> (overshoot_pct, settling_time_s).
+PAPER_TABLE: dict[tuple[str, str], tuple[float, float]] = {
+    ("nominal", "W"): (10.0, 28.0), ("nominal", "W/O"): (10.0, 35.0),
+    ("K_V+20%", "W"): (8.0, 28.0), ("K_V+20%", "W/O"): (8.0, 35.0),
+    ("K_V-20%", "W"): (9.0, 33.0), ("K_V-20%", "W/O"): (9.0, 42.0),
+    ("T_C+20%", "W"): (8.0, 30.0), ("T_C+20%", "W/O"): (8.0, 30.0),
+    ("T_C-20%", "W"): (8.0, 30.0), ("T_C-20%", "W/O"): (8.0, 90.0),
+}
+#: Every case of the paper's experiments: parameter multipliers on the preset.
+CASES: dict[str, dict[str, float]] = {
+    "nominal": {},
+    "K_V+20%": {"K_V": 1.2}, "K_V-20%": {"K_V": 0.8},
+    "T_C+20%": {"T_C": 1.2}, "T_C-20%": {"T_C": 0.8},
+    "T_DL+20%": {"T_DL": 1.2}, "T_DL-20%": {"T_DL": 0.8},
+    "T_S+20%": {"T_S": 1.2}, "T_S-20%": {"T_S": 0.8},
+}
+TABLE_CASES: tuple[str, ...] = ("nominal", "K_V+20%", "K_V-20%", "T_C+20%", "T_C-20%")
+FEEDBACK: tuple[str, ...] = ("W", "W/O")
+METRICS: tuple[str, ...] = ("overshoot_pct", "settling_time_s")
+TOLERANCE: dict[str, float] = {"overshoot_pct": 1.5, "settling_time_s": 3.5}
+#: The 20 numbers in a fixed order: (case, feedback, metric).
+TARGETS: tuple[tuple[str, str, str], ...] = tuple((c, f, m) for c in TABLE_CASES for f in FEEDBACK for m in METRICS)
+
+PAPER_GAIN = 50.0  # V-in-lbf-s^2/rad, the paper's sensitivity gain
+R_M_FIXED = 100.0  # ohm; only K_T/R_M and L_M/R_M are identifiable
+FIT_NAMES: tuple[str, ...] = ("K_T", "J_A", "K_BEMF", "L_M", "K_s_scale")
+#: log10 bounds of the continuous variables
+LOG10_BOUNDS: dict[str, tuple[float, float]] = {
+    "K_T": (-1.0, 3.0),      # in-lbf/A, i.e. K_T/R_M from 1e-3 to 10
+    "J_A": (-1.0, 5.0),      # in-lbf-s^2
+    "K_BEMF": (-2.0, 4.5),   # V-s/rad
+    "L_M": (-3.0, 1.0),      # H, i.e. L_M/R_M from 10 us to 0.1 s
+    "K_s_scale": (-1.0, 7.0),
+}
+BANDS: tuple[int, ...] = (2, 5)
+DERIVATIVES: tuple[str, ...] = ("rate", "error")
+V_LIMITS_V: tuple[float, ...] = (math.inf, 3000.0)
+T_END_S = 150.0
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The discrete model choices the paper leaves open."""
+
+    band_pct: int = 2
+    derivative: str = "rate"
+    sign: int = 1  # sign of K_s in V_cmd = ... - K_s*S
+    v_limit_V: float = math.inf
+
+    def options(self) -> dict:
+        return {"derivative": self.derivative, "v_limit_V": self.v_limit_V}
+
+    def as_dict(self) -> dict:
+        return {"band_pct": self.band_pct, "derivative": self.derivative, "sign": self.sign,
+                "v_limit_V": "none" if math.isinf(self.v_limit_V) else self.v_limit_V}
+
+
+def settling_column(band_pct: int) -> str:
+    return f"settling_time_{int(band_pct)}pct_s"
+
+
+def case_frame(candidates: pd.DataFrame, base: Parameters, case: str, gains: np.ndarray) -> pd.DataFrame:
+    """One row per candidate: the candidate's columns over ``base``, the case's multipliers,
+    and ``K_s`` = ``gains`` (shape (n,))."""
+    frame = candidates.copy()
+    for name in ("K_V", "T_C", "T_DL", "T_S"):
+        if name not in frame.columns:
+            frame[name] = getattr(base, name)
+    for name, mult in CASES[case].items():
+        frame[name] = frame[name] * mult
+    frame["K_s"] = gains
+    return frame.reset_index(drop=True)
+
+
+def case_metrics(candidates: pd.DataFrame, gains_w: np.ndarray, choice_options: Mapping, *,
+                 cases: Sequence[str] = TABLE_CASES, base: Parameters | None = None,
+                 t_end_s: float = T_END_S) -> dict[tuple[str, str], pd.DataFrame]:
+    """Metrics of every (case, feedback) for n candidates, in ONE batch call.
+
+    ``candidates``: n rows of parameter symbols; ``gains_w``: (n,) effective K_s of the W
+    runs (W/O runs use 0). Returns {(case, "W" or "W/O"): metrics frame of n rows}.
+    """
+    base = load_preset("paper") if base is None else base
+    n = len(candidates)
+    zero = np.zeros(n)
+    frames, keys = [], []
+    for case in cases:
+        for fb, g in (("W", gains_w), ("W/O", zero)):
+            frames.append(case_frame(candidates, base, case, g))
+            keys.append((case, fb))
+    big = pd.concat(frames, ignore_index=True)
+    metrics = engine.simulate(big, preset=base, t_end_s=t_end_s, **dict(choice_options))
+    return {key: metrics.iloc[i * n:(i + 1) * n].reset_index(drop=True) for i, key in enumerate(keys)}
+
+
+def model_values(metrics: Mapping[tuple[str, str], pd.DataFrame], band_pct: np.ndarray | int,
+                 t_end_s: float = T_END_S) -> np.ndarray:
+    """(n, 20) model values in TARGETS order; ``band_pct`` scalar or (n,) of 2/5.
+    An unsettled run's settling time is ``t_end_s``."""
+    n = len(next(iter(metrics.values())))
+    band = np.broadcast_to(np.asarray(band_pct), (n,))
+    out = np.empty((n, len(TARGETS)))
+    for j, (case, fb, metric) in enumerate(TARGETS):
+        m = metrics[(case, fb)]
+        if metric == "overshoot_pct":
+            v = m["overshoot_pct"].to_numpy(dtype=float)
+        else:
+            v = np.where(band == 2, m["settling_time_2pct_s"].to_numpy(dtype=float),
+                         m["settling_time_5pct_s"].to_numpy(dtype=float))
+            v = np.where(np.isfinite(v), v, t_end_s)
+        out[:, j] = np.where(np.isfinite(v), v, 1e3)  # a failed run: far from everything
+    return out
+
+
+def paper_values() -> np.ndarray:
+    """(20,) the paper's numbers in TARGETS order."""
+    return np.array([PAPER_TABLE[(c, f)][METRICS.index(m)] for c, f, m in TARGETS])
+
+
+def normalized_residuals(values: np.ndarray) -> np.ndarray:
+    """(model - paper) / tolerance, same shape as ``values`` (..., 20)."""
+    tol = np.array([TOLERANCE[m] for _, _, m in TARGETS])
+    return (values - paper_values()) / tol
+
+
+def rms_of_values(values: np.ndarray) -> np.ndarray:
+    """RMS of the normalized residuals, shape values.shape[:-1]."""
+    r = normalized_residuals(values)
+    return np.sqrt(np.mean(r * r, axis=-1))
+
+
+def objective_of_values(values: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """The fit's objective, shape values.shape[:-1]: the mean soft-L1 loss
+    2*(sqrt(1 + r^2) - 1) of the normalized residuals r. Quadratic within a tolerance,
+    linear beyond it, so that one number the model cannot reach (the 90 s) does not
+    outweigh all the others, as it would in a least-squares (RMS) fit."""
+    r = normalized_residuals(values)
+    loss = 2.0 * (np.sqrt(1.0 + r * r) - 1.0)
+    if weights is None:
+        return np.mean(loss, axis=-1)
+    return np.sum(loss * weights, axis=-1) / np.sum(weights)
+
+
+def target_weights(exclude: Sequence[tuple[str, str, str]] = ()) -> np.ndarray:
+    """(20,) 1 for every target, 0 for the (case, feedback, metric) in ``exclude``:
+    for the conflict analysis (a fit that leaves a number out)."""
+    w = np.ones(len(TARGETS))
+    for t in exclude:
+        if tuple(t) not in TARGETS:
+            raise engine.ParameterError("exclude", f"unknown target {t!r}", "(case, feedback, metric) of TARGETS")
+        w[TARGETS.index(tuple(t))] = 0.0
+    return w
+
+
+# ------------------------------------------------------------------- decision vector
+
+def decode(x: np.ndarray) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
+    """Decision matrix (n, 7): log10 of FIT_NAMES, then band index, sign index.
+    Returns (candidate parameter frame, effective gains (n,), band_pct (n,))."""
+    x = np.atleast_2d(x)
+    p = {name: 10.0 ** x[:, j] for j, name in enumerate(FIT_NAMES)}
+    band = np.where(np.rint(x[:, 5]) >= 1, 5, 2)
+    sign = np.where(np.rint(x[:, 6]) >= 1, -1.0, 1.0)
+    gains = sign * p.pop("K_s_scale") * PAPER_GAIN
+    frame = pd.DataFrame({**p, "R_M": np.full(len(x), R_M_FIXED)})
+    return frame, gains, band
+
+
+def bounds() -> list[tuple[float, float]]:
+    return [LOG10_BOUNDS[n] for n in FIT_NAMES] + [(0, 1), (0, 1)]
+
+
+@dataclass
+class Fit:
+    """The best candidate of one outer (derivative, voltage limit) search."""
+
+    choice: Choice
+    parameters: dict[str, float]
+    K_s_scale: float
+    objective: float
+    values: np.ndarray  # (20,) model values in TARGETS order
+    evaluations: int
+    seconds: float
+
+
+@dataclass
+class CalibrationResult:
+    best: Fit
+    fits: list[Fit] = field(default_factory=list)
+    seed: int = 0
+    settings: dict = field(default_factory=dict)
+
+
+def search(derivative: str, v_limit_V: float, *, seed: int, popsize: int = 12, maxiter: int = 40,
+           base: Parameters | None = None, progress: Callable[[str], None] | None = None,
+           exclude: Sequence[tuple[str, str, str]] = ()) -> Fit:
+    """Differential evolution over the continuous variables, band and sign for one
+    (derivative, voltage limit); the whole population is evaluated in one batch."""
+    from scipy.optimize import differential_evolution
+
+    base = load_preset("paper") if base is None else base
+    opts = {"derivative": derivative, "v_limit_V": v_limit_V}
+    weights = target_weights(exclude)
+    count = [0]
+    t0 = time.perf_counter()
+
+    def f(xt: np.ndarray) -> np.ndarray:
+        x = xt.T
+        frame, gains, band = decode(x)
+        vals = model_values(case_metrics(frame, gains, opts, base=base), band)
+        count[0] += len(x)
+        return objective_of_values(vals, weights)
+
+    def cb(xk, convergence=None):
+        if progress is not None:
+            progress(f"  {derivative}/{v_limit_V:g} V: {count[0]} candidates, {time.perf_counter() - t0:.0f} s")
+
+    res = differential_evolution(f, bounds(), seed=seed, popsize=popsize, maxiter=maxiter, tol=1e-6,
+                                 integrality=[False] * 5 + [True, True], vectorized=True,
+                                 updating="deferred", polish=False, init="sobol", callback=cb)
+    frame, gains, band = decode(res.x)
+    params = {k: float(frame[k].iloc[0]) for k in frame.columns}
+    choice = Choice(band_pct=int(band[0]), derivative=derivative, sign=int(np.sign(gains[0])),
+                    v_limit_V=v_limit_V)
+    params["K_s"] = float(gains[0])
+    vals = evaluate(params, choice, base=base)
+    return Fit(choice=choice, parameters=params, K_s_scale=abs(float(gains[0])) / PAPER_GAIN,
+               objective=float(objective_of_values(vals, weights)), values=vals, evaluations=count[0],
+               seconds=time.perf_counter() - t0)
+
+
+def evaluate(parameters: Mapping[str, float], choice: Choice, *, base: Parameters | None = None,
+             t_end_s: float = T_END_S) -> np.ndarray:
+    """(20,) model values in TARGETS order for one parameter set (K_s is the W gain)."""
+    base = load_preset("paper") if base is None else base
+    p = dict(parameters)
+    gain = float(p.pop("K_s"))
+    frame = pd.DataFrame({k: [v] for k, v in p.items()})
+    return model_values(case_metrics(frame, np.array([gain]), choice.options(), base=base, t_end_s=t_end_s),
+                        choice.band_pct, t_end_s)[0]
+
+
+def calibrate(seed: int = 0, *, popsize: int = 12, maxiter: int = 40,
+              derivatives: Sequence[str] = DERIVATIVES, v_limits_V: Sequence[float] = V_LIMITS_V,
+              progress: Callable[[str], None] | None = None) -> CalibrationResult:
+    """Outer loop over (derivative, voltage limit), inner differential evolution seeded
+    with ``seed + k`` for the k-th outer combination; the best objective wins."""
+    base = load_preset("paper")
+    fits = []
+    k = 0
+    for d in derivatives:
+        for v in v_limits_V:
+            fit = search(d, float(v), seed=seed + k, popsize=popsize, maxiter=maxiter, base=base, progress=progress)
+            fits.append(fit)
+            if progress is not None:
+                progress(f"{d}, v_limit {v:g} V: objective {fit.objective:.3f}, band {fit.choice.band_pct}%, "
+                         f"sign {fit.choice.sign:+d}, K_s scale {fit.K_s_scale:.4g}, {fit.seconds:.0f} s")
+            k += 1
+    best = min(fits, key=lambda f: f.objective)
+    return CalibrationResult(best=best, fits=fits, seed=seed,
+                             settings={"popsize": popsize, "maxiter": maxiter, "derivatives": list(derivatives),
+                                       "v_limits_V": [("none" if math.isinf(v) else v) for v in v_limits_V]})
+
+
+# ---------------------------------------------------------------------- the preset file
+
+def acceptance(values: np.ndarray) -> dict[str, bool]:
+    """The issue's acceptance criteria on (20,) model values in TARGETS order."""
+    v = {t: values[i] for i, t in enumerate(TARGETS)}
+    out = {}
+    out["nominal within 1.5 pp and 3.5 s"] = all(
+        abs(v[("nominal", f, "overshoot_pct")] - PAPER_TABLE[("nominal", f)][0]) <= 1.5
+        and abs(v[("nominal", f, "settling_time_s")] - PAPER_TABLE[("nominal", f)][1]) <= 3.5 for f in FEEDBACK)
+    order = True
+    for c in TABLE_CASES:
+        w, wo = v[(c, "W", "settling_time_s")], v[(c, "W/O", "settling_time_s")]
+        order &= (abs(w - wo) <= 2.0) if c == "T_C+20%" else (w < wo)
+    out["W settles before W/O (T_C+20%: within 2 s)"] = bool(order)
+    out["T_C-20%: W/O settling >= 1.5 x W"] = bool(
+        v[("T_C-20%", "W/O", "settling_time_s")] >= 1.5 * v[("T_C-20%", "W", "settling_time_s")])
+    out["W overshoot <= W/O + 1 pp"] = all(
+        v[(c, "W", "overshoot_pct")] <= v[(c, "W/O", "overshoot_pct")] + 1.0 for c in TABLE_CASES)
+    return out
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, float):
+        return repr(float(v)) if math.isfinite(v) else ('"inf"' if v > 0 else '"-inf"')
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(type(v))
+
+
+def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate") -> str:
+    """The `paper` preset's TOML text: parameters, options and provenance with residuals."""
+    base = load_preset("paper")
+    fit = result.best
+    params = base.as_dict()
+    params.update({k: fit.parameters[k] for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A", "K_s")})
+    res = fit.values - paper_values()
+    lines = [
+        "# The `paper` preset: Space Station Freedom beta gimbal, \"Space Station Freedom beta",
+        "# gimbal control via sensitivity models\" (see shared/paper/).",
+        "#",
+        "# Friction and PID gains are the paper's. R_M is fixed (only K_T/R_M and L_M/R_M are",
+        "# identifiable); L_M, K_BEMF, K_T, J_A, the effective sensitivity gain K_s and the",
+        "# discrete options below are FITTED to the paper's two tables by",
+        f"# `{command}` (jobs/calibration.py, docs/CALIBRATION.md). Written by that command.",
+        "",
+        "[provenance]",
+        'status = "calibrated"',
+        f"command = {_toml_value(command)}",
+        f"seed = {result.seed}",
+        'objective = "mean over the 20 table numbers of 2*(sqrt(1 + r^2) - 1), r = (model - paper) / tolerance; tolerance 1.5 pp overshoot, 3.5 s settling; unsettled = settling at t_end_s"',
+        f"objective_value = {fit.objective!r}",
+        f"rms_normalized = {float(rms_of_values(fit.values))!r}",
+        f"t_end_s = {T_END_S!r}",
+        f"popsize = {result.settings.get('popsize')}",
+        f"maxiter = {result.settings.get('maxiter')}",
+        f"paper_gain = {PAPER_GAIN!r}",
+        f"K_s_scale = {fit.K_s_scale!r}",
+        'K_s_note = "K_s = sign * K_s_scale * paper_gain: the gain of 50 in its printed units has no measurable effect (docs/CALIBRATION.md)"',
+        f"rms_overshoot_pct = {float(np.sqrt(np.mean(res[0::2] ** 2)))!r}",
+        f"rms_settling_time_s = {float(np.sqrt(np.mean(res[1::2] ** 2)))!r}",
+        "",
+        "[provenance.acceptance]",
+    ]
+    for k, ok in acceptance(fit.values).items():
+        lines.append(f"{_toml_value(k)} = {_toml_value(bool(ok))}")
+    lines += ["", "[provenance.searched]"]
+    for f in result.fits:
+        key = f"{f.choice.derivative}_{'none' if math.isinf(f.choice.v_limit_V) else int(f.choice.v_limit_V)}"
+        lines.append(f"{key} = {f.objective!r}")
+    lines += ["", "# one row per number of the paper's tables: paper value, model value, model - paper"]
+    for (case, fb, metric), model, paper in zip(TARGETS, fit.values, paper_values()):
+        lines += ["[[provenance.residuals]]",
+                  f"case = {_toml_value(case)}", f"feedback = {_toml_value(fb)}", f"metric = {_toml_value(metric)}",
+                  f"paper = {float(paper)!r}", f"model = {float(model)!r}", f"residual = {float(model - paper)!r}"]
+    lines += ["", "[options]",
+              "# SimOptions of the paper's experiments; settling_band_pct picks settling_time_{2,5}pct_s",
+              f"settling_band_pct = {fit.choice.band_pct}",
+              f"derivative = {_toml_value(fit.choice.derivative)}",
+              f"v_limit_V = {_toml_value(float(fit.choice.v_limit_V))}",
+              "", "[parameters]"]
+    units = {s.symbol: s.unit for s in engine.params.PARAMETER_SPECS}
+    for name in engine.PARAMETER_NAMES:
+        lines.append(f"{name} = {params[name]!r}    # {units[name]}".rstrip(" #"))
+    return "\n".join(lines) + "\n"
+
+
+def preset_options(doc: Mapping | None = None) -> tuple[Choice, dict]:
+    """(Choice, SimOptions kwargs) of the preset document's [options] table."""
+    doc = engine.preset_document("paper") if doc is None else doc
+    o = dict(doc.get("options", {}))
+    v = o.get("v_limit_V", math.inf)
+    v = float(v) if not isinstance(v, str) else float(v)
+    params = doc["parameters"]
+    choice = Choice(band_pct=int(o.get("settling_band_pct", 2)), derivative=str(o.get("derivative", "rate")),
+                    sign=1 if params.get("K_s", 0.0) >= 0 else -1, v_limit_V=v)
+    return choice, choice.options()
+
+
+def preset_residuals(doc: Mapping | None = None) -> tuple[np.ndarray, float]:
+    """Recompute the preset's (20,) model - paper residuals and objective from its own
+    parameters and options (the check that the published residuals are reproducible)."""
+    doc = engine.preset_document("paper") if doc is None else doc
+    choice, _ = preset_options(doc)
+    p = Parameters.from_mapping(doc["parameters"])
+    values = evaluate({k: getattr(p, k) for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A", "K_s")}, choice, base=p)
+    return values - paper_values(), float(objective_of_values(values))
+
+
+def result_table(values: np.ndarray) -> pd.DataFrame:
+    """Long table: case, feedback, metric, paper, model, residual, tolerance."""
+    rows = []
+    for (case, fb, metric), model, paper in zip(TARGETS, values, paper_values()):
+        rows.append({"case": case, "feedback": fb, "metric": metric, "paper": paper, "model": float(model),
+                     "residual": float(model - paper), "tolerance": TOLERANCE[metric]})
+    return pd.DataFrame(rows)

@@ -1,0 +1,150 @@
+"""The paper's experiments rerun with the calibrated `paper` preset, beside its numbers.
+
+* :func:`paper_tables` -- every case of :data:`jobs.calibration.CASES` (nominal, K_V, T_C,
+  T_DL and T_S +-20%), W (the preset's K_s) and W/O (K_s = 0): long format, one row per
+  (case, source, feedback) with ``overshoot_pct`` and ``settling_time_s`` (the preset's
+  settling band). The paper prints no numbers for T_DL and T_S ("no improvement, no
+  degradation"): those paper rows carry NaN.
+* :func:`benefit_vs_level` -- the paper's claim that the benefit is small below 5%
+  tolerance and large near 25%: at each level a paired Monte Carlo (the same seeded
+  samples, uniform +-level on every friction parameter, run W and W/O); the benefit is
+  settling(W/O) - settling(W), mean with a Student t interval. An unsettled run counts as
+  settling at the horizon.
+* :func:`run_paper` writes both tables as Parquet and a PNG of each.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+
+import engine
+from jobs import calibration as cal
+from jobs.gain_sweep import dispersed_samples, settling_values
+from jobs.stats import t_interval
+
+LEVELS_PCT: tuple[float, ...] = tuple(np.arange(0.0, 30.01, 2.5))
+PAPER_NOTES = {"T_DL": "paper: no improvement, no degradation", "T_S": "paper: no improvement, no degradation"}
+
+
+def preset_setup():
+    """(Parameters, SimOptions kwargs, settling band in %) of the `paper` preset."""
+    doc = engine.preset_document("paper")
+    choice, options = cal.preset_options(doc)
+    return engine.Parameters.from_mapping(doc["parameters"]), options, choice.band_pct
+
+
+def paper_tables(t_end_s: float = cal.T_END_S) -> pd.DataFrame:
+    """Columns: case, source ('paper'/'model'), feedback ('W'/'W/O'), overshoot_pct,
+    settling_time_s, note. 36 rows (9 cases x 2 sources x 2 feedbacks)."""
+    p, options, band = preset_setup()
+    cases = tuple(cal.CASES)
+    frame = pd.DataFrame({k: [getattr(p, k)] for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A")})
+    metrics = cal.case_metrics(frame, np.array([p.K_s]), options, cases=cases, base=p, t_end_s=t_end_s)
+    rows = []
+    for case in cases:
+        note = PAPER_NOTES.get(case.split("+")[0].split("-")[0], "")
+        for fb in cal.FEEDBACK:
+            paper = cal.PAPER_TABLE.get((case, fb), (math.nan, math.nan))
+            rows.append({"case": case, "source": "paper", "feedback": fb, "overshoot_pct": paper[0],
+                         "settling_time_s": paper[1], "note": note})
+        for fb in cal.FEEDBACK:
+            m = metrics[(case, fb)].iloc[0]
+            s = float(m[cal.settling_column(band)])
+            rows.append({"case": case, "source": "model", "feedback": fb, "overshoot_pct": float(m["overshoot_pct"]),
+                         "settling_time_s": s if math.isfinite(s) else math.nan,
+                         "note": "" if math.isfinite(s) else f"unsettled at {t_end_s:g} s"})
+    return pd.DataFrame(rows)
+
+
+def benefit_vs_level(levels_pct: Sequence[float] = LEVELS_PCT, samples: int = 400, seed: int = 0,
+                     t_end_s: float = cal.T_END_S, confidence: float = 0.95) -> pd.DataFrame:
+    """One row per level: level_pct, samples, mean settling W and W/O, mean benefit with its
+    t interval (s), the fraction of samples W settles faster, p95 settling W and W/O."""
+    if samples < 2:
+        raise engine.ParameterError("samples", f"got {samples!r}", ">= 2")
+    p, options, band = preset_setup()
+    draws = [dispersed_samples(p, lv / 100.0, samples, seed + k) for k, lv in enumerate(levels_pct)]
+    stacked = pd.concat(draws, ignore_index=True)
+    big = pd.concat([stacked.assign(K_s=p.K_s), stacked.assign(K_s=0.0)], ignore_index=True)
+    m = engine.simulate(big, preset=p, t_end_s=t_end_s, **options)
+    n_all = len(stacked)
+    w_all = settling_values(m.iloc[:n_all], band, t_end_s)
+    wo_all = settling_values(m.iloc[n_all:], band, t_end_s)
+    rows = []
+    for k, lv in enumerate(levels_pct):
+        sl = slice(k * samples, (k + 1) * samples)
+        w, wo = w_all[sl], wo_all[sl]
+        d = wo - w
+        lo, hi = t_interval(d, confidence) if np.ptp(d) > 0 else (float(d.mean()), float(d.mean()))
+        rows.append({"level_pct": float(lv), "samples": samples, "settling_W_mean_s": float(w.mean()),
+                     "settling_WO_mean_s": float(wo.mean()), "benefit_mean_s": float(d.mean()),
+                     "benefit_ci_low_s": lo, "benefit_ci_high_s": hi,
+                     "win_rate": float(np.mean(d > 1e-9)),
+                     "settling_W_p95_s": float(np.percentile(w, 95)), "settling_WO_p95_s": float(np.percentile(wo, 95))})
+    return pd.DataFrame(rows)
+
+
+# ---------------------------------------------------------------------------- figures
+
+def tables_png(tables: pd.DataFrame) -> bytes:
+    from jobs.report import Figures
+
+    figs = Figures()
+    with figs.context():
+        fig, axes = figs.new(ncols=2, width=11.0, height=4.2, bottom_in=1.1)
+        cases = list(dict.fromkeys(tables["case"]))
+        x = np.arange(len(cases))
+        styles = {("paper", "W"): ("o", "C0", "paper W"), ("paper", "W/O"): ("s", "C1", "paper W/O"),
+                  ("model", "W"): ("x", "C0", "model W"), ("model", "W/O"): ("+", "C1", "model W/O")}
+        for ax, col, label in zip(axes, ("overshoot_pct", "settling_time_s"), ("overshoot (%)", "settling time (s)")):
+            for (src, fb), (mk, color, name) in styles.items():
+                sel = tables[(tables["source"] == src) & (tables["feedback"] == fb)].set_index("case").reindex(cases)
+                off = -0.12 if fb == "W" else 0.12
+                ax.plot(x + off, sel[col].to_numpy(float), mk, color=color, ms=8 if src == "model" else 6,
+                        mfc="none" if src == "paper" else color, label=name, ls="none")
+            ax.set_xticks(x)
+            ax.set_xticklabels(cases, rotation=45, ha="right")
+            ax.set_ylabel(label)
+        axes[0].legend(loc="best")
+        axes[0].set_title("paper (open markers) and calibrated model (crosses)")
+        return figs.png(fig)
+
+
+def benefit_png(curve: pd.DataFrame) -> bytes:
+    from jobs.report import Figures
+
+    figs = Figures()
+    with figs.context():
+        fig, (ax,) = figs.new(width=8.0, height=4.0)
+        lv = curve["level_pct"].to_numpy(float)
+        ax.fill_between(lv, curve["benefit_ci_low_s"], curve["benefit_ci_high_s"], alpha=0.3, color="C0",
+                        label="95% t interval")
+        ax.plot(lv, curve["benefit_mean_s"], "o-", color="C0", label="mean benefit")
+        ax.axhline(0.0, color="k", lw=0.8)
+        ax.axvspan(0, 5, color="0.9", zorder=0, label="paper: little benefit below 5%")
+        ax.set_xlabel("dispersion level (+- %, uniform on every friction parameter)")
+        ax.set_ylabel("settling W/O - W (s)")
+        ax.set_title(f"paired Monte Carlo, {int(curve['samples'].iloc[0])} samples per level")
+        ax.legend(loc="best")
+        return figs.png(fig)
+
+
+def run_paper(out: Path | str, *, samples: int = 400, seed: int = 0,
+              levels_pct: Sequence[float] = LEVELS_PCT) -> dict[str, Path]:
+    """Write paper_tables.parquet/.png and benefit_vs_level.parquet/.png under ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tables = paper_tables()
+    curve = benefit_vs_level(levels_pct, samples=samples, seed=seed)
+    paths = {"paper_tables": out / "paper_tables.parquet", "benefit_vs_level": out / "benefit_vs_level.parquet",
+             "paper_tables_png": out / "paper_tables.png", "benefit_vs_level_png": out / "benefit_vs_level.png"}
+    tables.to_parquet(paths["paper_tables"], index=False)
+    curve.to_parquet(paths["benefit_vs_level"], index=False)
+    paths["paper_tables_png"].write_bytes(tables_png(tables))
+    paths["benefit_vs_level_png"].write_bytes(benefit_png(curve))
+    return paths

@@ -1,0 +1,206 @@
+"""Subcommands ``calibrate``, ``paper`` and ``gain sweep`` / ``gain lq``.
+
+``calibrate`` fits the `paper` preset to the paper's tables and writes the preset file;
+``paper`` reruns the paper's experiments with the preset; ``gain`` designs the
+sensitivity-feedback gain (a dispersed sweep, and the LQ design on the linearized plant).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+from service.cli import InputError, _jsonable
+
+
+def _positive_int(name: str, value: int, low: int = 1) -> int:
+    if value < low:
+        raise InputError(name, f"got {value}", f">= {low}")
+    return value
+
+
+def _progress(quiet: bool):
+    if quiet:
+        return None
+    import sys
+
+    return lambda line: print(line, file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------ calibrate
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from jobs import calibration as cal
+
+    _positive_int("popsize", args.popsize, 5)
+    _positive_int("maxiter", args.maxiter)
+    derivatives = tuple(args.derivative or cal.DERIVATIVES)
+    v_limits = []
+    for raw in (args.v_limit or ["none", *[f"{v:g}" for v in cal.V_LIMITS_V if math.isfinite(v)]]):
+        if raw == "none":
+            v_limits.append(math.inf)
+            continue
+        try:
+            v = float(raw)
+        except ValueError:
+            raise InputError("v-limit", f"not a number: {raw!r}", "'none' or a voltage > 0") from None
+        if not (math.isfinite(v) and v > 0):
+            raise InputError("v-limit", f"got {raw!r}", "'none' or a voltage > 0")
+        v_limits.append(v)
+    result = cal.calibrate(args.seed, popsize=args.popsize, maxiter=args.maxiter, derivatives=derivatives,
+                           v_limits_V=v_limits, progress=_progress(args.quiet))
+    command = f"gimbal-mc calibrate --seed {args.seed} --popsize {args.popsize} --maxiter {args.maxiter}"
+    text = cal.preset_text(result, command=command)
+    out = Path(args.out) if args.out else Path(cal.__file__).resolve().parents[1] / "engine" / "presets" / "paper.toml"
+    out.write_text(text)
+    best = result.best
+    if args.json:
+        print(json.dumps(_jsonable({"objective": best.objective, "choice": best.choice.as_dict(),
+                                    "parameters": best.parameters, "K_s_scale": best.K_s_scale,
+                                    "residuals": cal.result_table(best.values).to_dict("records"),
+                                    "acceptance": cal.acceptance(best.values), "out": str(out)}), indent=2))
+        return 0
+    print(cal.result_table(best.values).to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    print(f"objective (mean soft-L1 of residual/tolerance) {best.objective:.4f}; "
+          f"RMS of residual/tolerance {float(cal.rms_of_values(best.values)):.4f}; choice {best.choice.as_dict()}; "
+          f"K_s scale {best.K_s_scale:.4g}")
+    for k, ok in cal.acceptance(best.values).items():
+        print(f"  {'PASS' if ok else 'FAIL'}  {k}")
+    print(f"written {out}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- paper
+
+def cmd_paper(args: argparse.Namespace) -> int:
+    from jobs import paper
+
+    _positive_int("samples", args.samples, 2)
+    levels = paper.LEVELS_PCT
+    if args.levels:
+        try:
+            levels = tuple(float(s) for s in args.levels.split(","))
+        except ValueError:
+            raise InputError("levels", f"not a list of numbers: {args.levels!r}", "comma-separated 0..99") from None
+        if not levels or any(not (0 <= lv < 100) for lv in levels):
+            raise InputError("levels", f"got {args.levels!r}", "comma-separated, each 0 <= level < 100")
+    paths = paper.run_paper(args.out, samples=args.samples, seed=args.seed, levels_pct=levels)
+    import pandas as pd
+
+    tables = pd.read_parquet(paths["paper_tables"])
+    wide = tables.pivot_table(index="case", columns=["source", "feedback"], values=["overshoot_pct", "settling_time_s"],
+                              sort=False, dropna=False)
+    pd.set_option("display.width", 200)
+    print(wide.round(1).to_string())
+    curve = pd.read_parquet(paths["benefit_vs_level"])
+    print(curve[["level_pct", "benefit_mean_s", "benefit_ci_low_s", "benefit_ci_high_s", "win_rate"]]
+          .round(2).to_string(index=False))
+    for p in paths.values():
+        print(f"written {p}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- gain
+
+def _gain_grid(raw: str) -> list[float]:
+    try:
+        gains = [float(s) for s in raw.split(",") if s.strip()]
+    except ValueError:
+        raise InputError("gains", f"not a list of numbers: {raw!r}", "comma-separated finite numbers") from None
+    if not gains or not all(math.isfinite(g) for g in gains):
+        raise InputError("gains", f"got {raw!r}", "comma-separated finite numbers")
+    return gains
+
+
+def cmd_gain_sweep(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from jobs.gain_sweep import gain_sweep
+    from jobs.paper import preset_setup
+
+    _positive_int("samples", args.samples)
+    if not 0 <= args.level < 100:
+        raise InputError("level", f"got {args.level}", "0 <= level < 100 (percent)")
+    p, options, band = preset_setup()
+    gains = _gain_grid(args.gains) if args.gains else list(np.round(np.linspace(0.0, 2.0, 11) * p.K_s, 6))
+    curve = gain_sweep(gains, level=args.level / 100.0, samples=args.samples, seed=args.seed,
+                       statistic_name=args.statistic, base=p, options=options, band_pct=band)
+    if args.out:
+        curve.to_parquet(args.out, index=False)
+    if args.json:
+        best = curve.loc[curve["best"]].iloc[0]
+        print(json.dumps(_jsonable({"best_K_s": best["K_s"], "statistic": args.statistic,
+                                    "curve": curve.to_dict("records")}), indent=2))
+        return 0
+    print(curve.round(3).to_string(index=False))
+    best = curve.loc[curve["best"]].iloc[0]
+    print(f"best K_s {best['K_s']:g} ({args.statistic} {best[args.statistic]:.3f}) at +-{args.level:g}%, "
+          f"{args.samples} samples, seed {args.seed}")
+    return 0
+
+
+def cmd_gain_lq(args: argparse.Namespace) -> int:
+    from engine.gain_design import lq_design
+    from jobs.paper import preset_setup
+
+    p, _, _ = preset_setup()
+    d = lq_design(p, q_beta=args.q_beta, q_z=args.q_z, q_s=args.q_s, r=args.r)
+    doc = {"sensitivity_gain": d.sensitivity_gain, "gains": d.gains(), "stable": d.stable,
+           "eigenvalues": [[float(e.real), float(e.imag)] for e in d.eigenvalues], "preset_K_s": p.K_s,
+           "weights": {"q_beta": args.q_beta, "q_z": args.q_z, "q_s": float(d.Q[-1, -1]), "r": args.r}}
+    if args.json:
+        print(json.dumps(_jsonable(doc), indent=2))
+        return 0
+    for name, k in d.gains().items():
+        print(f"K[{name}] = {k:.6g}")
+    print("closed-loop eigenvalues (1/s): " + ", ".join(f"{e.real:.4g}{e.imag:+.4g}j" for e in d.eigenvalues))
+    print(f"LQ sensitivity-feedback gain on d(beta_dot)/dK_V: {d.sensitivity_gain:.6g} "
+          f"(preset K_s {p.K_s:.6g}); stable: {d.stable}")
+    return 0
+
+
+# ------------------------------------------------------------------------- register
+
+def register(sub) -> None:
+    cal = sub.add_parser("calibrate", help="fit the paper preset's motor and inertia values to the paper's tables")
+    cal.add_argument("--seed", type=int, default=0, help="differential evolution seed (default 0)")
+    cal.add_argument("--out", metavar="FILE", help="preset file to write (default: engine/presets/paper.toml)")
+    cal.add_argument("--popsize", type=int, default=12, help="DE population per variable (default 12)")
+    cal.add_argument("--maxiter", type=int, default=50, help="DE generations per outer choice (default 50)")
+    cal.add_argument("--derivative", action="append", choices=("rate", "error"),
+                     help="derivative placements to search (repeatable; default both)")
+    cal.add_argument("--v-limit", action="append", metavar="V",
+                     help="voltage limits to search: 'none' or volts (repeatable; default none and 3000)")
+    cal.add_argument("--quiet", action="store_true", help="no progress lines")
+    cal.add_argument("--json", action="store_true", help="print JSON")
+    cal.set_defaults(func=cmd_calibrate)
+
+    pap = sub.add_parser("paper", help="rerun the paper's experiments beside its tables")
+    pap.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    pap.add_argument("--samples", type=int, default=400, metavar="N",
+                     help="Monte Carlo samples per dispersion level (default 400)")
+    pap.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
+    pap.add_argument("--levels", metavar="L1,L2,...", help="dispersion levels in percent (default 0,2.5,...,30)")
+    pap.set_defaults(func=cmd_paper)
+
+    gain = sub.add_parser("gain", help="design the sensitivity-feedback gain")
+    gsub = gain.add_subparsers(dest="gain_command", required=True)
+    sw = gsub.add_parser("sweep", help="K_s minimizing a statistic at a dispersion level")
+    sw.add_argument("--level", type=float, default=25.0, help="dispersion level, +- percent (default 25)")
+    sw.add_argument("--samples", type=int, default=200, metavar="N", help="samples (default 200)")
+    sw.add_argument("--seed", type=int, default=0)
+    sw.add_argument("--gains", metavar="G1,G2,...", help="gain grid (default 0..2x the preset K_s, 11 points)")
+    sw.add_argument("--statistic", default="p95_settling_time_s",
+                    choices=("p95_settling_time_s", "mean_settling_time_s", "mean_quadratic_cost"))
+    sw.add_argument("--out", metavar="FILE.parquet", help="write the curve")
+    sw.add_argument("--json", action="store_true")
+    sw.set_defaults(func=cmd_gain_sweep)
+    lq = gsub.add_parser("lq", help="LQ design on the linearized plant augmented with the sensitivity states")
+    lq.add_argument("--q-beta", type=float, default=1.0, help="weight on beta^2 (default 1)")
+    lq.add_argument("--q-z", type=float, default=1e-3, help="weight on the integral of the error squared (default 1e-3)")
+    lq.add_argument("--q-s", type=float, default=None, help="weight on d(beta_dot)/dK_V squared (default q_beta*K_V^2)")
+    lq.add_argument("--r", type=float, default=1e-8, help="weight on V_M^2 (default 1e-8)")
+    lq.add_argument("--json", action="store_true")
+    lq.set_defaults(func=cmd_gain_lq)

@@ -1,0 +1,104 @@
+"""The calibration: its objective reproduces the preset's published residuals, a
+reduced-size run is reproducible and writes a preset that reproduces its own residuals,
+and the claims it rests on (non-identifiable R_M, the printed gain's size) hold."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import engine
+from jobs import calibration as cal
+
+
+def test_preset_published_residuals_are_reproduced():
+    doc = engine.preset_document("paper")
+    prov = doc["provenance"]
+    assert prov["status"] == "calibrated"
+    published = prov["residuals"]
+    assert [(r["case"], r["feedback"], r["metric"]) for r in published] == list(cal.TARGETS)
+    paper = np.array([r["paper"] for r in published])
+    assert np.array_equal(paper, cal.paper_values())
+    residuals, objective = cal.preset_residuals(doc)
+    np.testing.assert_allclose(residuals, [r["residual"] for r in published], rtol=0, atol=1e-6)
+    assert objective == pytest.approx(prov["objective_value"], rel=1e-9, abs=1e-12)
+    values = residuals + cal.paper_values()
+    assert float(cal.rms_of_values(values)) == pytest.approx(prov["rms_normalized"], rel=1e-9)
+    assert cal.acceptance(values) == dict(prov["acceptance"])
+    # the stored effective gain is the paper's gain times the published scale
+    assert abs(doc["parameters"]["K_s"]) == pytest.approx(prov["K_s_scale"] * prov["paper_gain"], rel=1e-12)
+
+
+def test_objective_and_acceptance_on_known_values():
+    paper = cal.paper_values()
+    assert float(cal.objective_of_values(paper)) == 0.0
+    assert float(cal.rms_of_values(paper)) == 0.0
+    tol = np.array([cal.TOLERANCE[m] for _, _, m in cal.TARGETS])
+    # every number off by exactly one tolerance: RMS 1, soft-L1 2*(sqrt(2) - 1)
+    assert float(cal.rms_of_values(paper + tol)) == pytest.approx(1.0)
+    assert float(cal.objective_of_values(paper - tol)) == pytest.approx(2 * (math.sqrt(2) - 1))
+    # the paper's own numbers meet every acceptance criterion
+    assert all(cal.acceptance(paper).values())
+    worse = paper.copy()
+    worse[cal.TARGETS.index(("T_C-20%", "W/O", "settling_time_s"))] = 40.0
+    acc = cal.acceptance(worse)
+    assert not acc["T_C-20%: W/O settling >= 1.5 x W"]
+    assert acc["nominal within 1.5 pp and 3.5 s"]
+
+
+def test_decode_maps_band_and_sign():
+    x = np.array([[1.0, 2.0, 0.0, -2.0, 0.0, 0.0, 0.0],
+                  [1.0, 2.0, 0.0, -2.0, 1.0, 1.0, 1.0]])
+    frame, gains, band = cal.decode(x)
+    assert list(band) == [2, 5]
+    np.testing.assert_allclose(gains, [cal.PAPER_GAIN, -10.0 * cal.PAPER_GAIN])
+    np.testing.assert_allclose(frame["K_T"], 10.0)
+    np.testing.assert_allclose(frame["J_A"], 100.0)
+    np.testing.assert_allclose(frame["L_M"], 0.01)
+    assert (frame["R_M"] == cal.R_M_FIXED).all()
+
+
+def test_only_K_T_over_R_M_and_L_M_over_R_M_matter():
+    """The reason R_M is not fitted: scaling R_M, K_T and L_M together changes nothing."""
+    p = engine.load_preset("paper")
+    choice, options = cal.preset_options()
+    rows = pd.DataFrame({"R_M": [p.R_M, 3.0 * p.R_M], "K_T": [p.K_T, 3.0 * p.K_T], "L_M": [p.L_M, 3.0 * p.L_M],
+                         "T_C": [4.8, 4.8]})
+    m = engine.simulate(rows, preset=p, t_end_s=100.0, **options)
+    for col in ("overshoot_pct", "settling_time_2pct_s", "settling_time_5pct_s", "iae"):
+        a, b = m[col].to_numpy(float)
+        assert a == pytest.approx(b, rel=1e-6, abs=1e-9), col
+
+
+def test_printed_gain_of_50_has_no_measurable_effect():
+    """Why an effective gain scale is fitted: on the calibrated plant, and on slower and
+    faster inertias, K_s = 50 moves the settling time by far less than the table's 7 s."""
+    p = engine.load_preset("paper")
+    choice, options = cal.preset_options()
+    col = cal.settling_column(choice.band_pct)
+    for J in (p.J_A, 10.0 * p.J_A, 2500.0):
+        frame = pd.DataFrame({"J_A": [J, J], "K_s": [0.0, choice.sign * cal.PAPER_GAIN]})
+        m = engine.simulate(frame, preset=p, t_end_s=150.0, **options)
+        s0, s50 = m[col].to_numpy(float)
+        assert abs(s50 - s0) < 0.5 or (np.isnan(s0) and np.isnan(s50)), J
+
+
+def test_reduced_calibration_is_reproducible_and_self_consistent(tmp_path):
+    kw = dict(popsize=5, maxiter=1, derivatives=("rate",), v_limits_V=(math.inf,))
+    a = cal.calibrate(7, **kw)
+    b = cal.calibrate(7, **kw)
+    assert a.best.objective == b.best.objective
+    assert a.best.parameters == b.best.parameters
+    assert np.isfinite(a.best.objective) and a.best.evaluations > 0
+    text = cal.preset_text(a, command="test")
+    doc = tomllib.loads(text)
+    assert doc["provenance"]["seed"] == 7
+    assert len(doc["provenance"]["residuals"]) == len(cal.TARGETS)
+    engine.Parameters.from_mapping(doc["parameters"])  # a valid parameter set
+    residuals, objective = cal.preset_residuals(doc)
+    np.testing.assert_allclose(residuals, [r["residual"] for r in doc["provenance"]["residuals"]], atol=1e-6)
+    assert objective == pytest.approx(a.best.objective, rel=1e-9)
