@@ -1,26 +1,30 @@
 """The job service under load: while a campaign runs through a real ``gimbal-mc serve``,
 ``--clients`` concurrent clients (httpx async, one connection each) submit small jobs
-and poll job status for ``--duration`` seconds.
+and poll job status.
 
-    python benchmarks/service_load.py [--samples 12000] [--clients 50] [--duration 30] [--think 0.5]
+    python benchmarks/service_load.py [--samples 6000] [--rounds 3] [--clients 50] [--think 0.5]
+
+Rounds alternate a CLI run and a service run of the same campaign: CLI, service, CLI,
+service, ..., CLI (``run_campaign`` in this process, the same spec and chunk size as the
+server's worker). The clients load the server for the whole of every service run (at
+least ``--min-load`` seconds in all). A round's throughput ratio is the service run's
+samples per second (the job's started..finished) over the mean of the CLI runs just
+before and after it, which brackets changes in the machine's other load; the median
+over the rounds is the figure. Both times are end to end: chunks, merge, statistics,
+report. The server's worker loads its kernels on a small job first, as the CLI
+baseline runs warm. Every service run's runs.parquet must equal the CLI's bytes.
 
 Printed: the latency of ``GET /jobs/{id}`` (p50, p99, max; measured in the clients, so
 it includes their own event loop's delay), the failed request count (a transport error
-or any status >= 400), and the campaign's throughput through the service as a ratio to
-the CLI's: ``run_campaign`` in this process on the same spec and chunk size, once
-before and once after the service run (their mean is the baseline, which brackets
-changes in the machine's other load). Both times are end to end: chunks, merge,
-statistics and report; the service's is the job's started..finished. The service's
-worker loads its kernels on a small job first, as the CLI baseline runs warm.
+or any status >= 400), and the throughput ratio per round. For scale, the same clients
+first poll the idle server for ``--reference`` s (polls only, so the worker stays idle):
+the latency this machine gives without a campaign, which on a shared machine moves
+with the other load (the load average is printed).
 
-Each client, ``--think`` s apart (default 0.5 s, the poll interval of ``gimbal-mc submit
---wait``): a status poll (timed) of the campaign or of its own job, and every tenth
-request a submit of a small low-priority job (which queues behind the campaign).
-
-For scale, the same clients first poll the idle server for ``--reference`` s (status
-polls only, so that the worker stays idle): the latency the machine gives without a
-campaign. On a shared machine that floor moves with the other load; it is printed
-beside the figures under load, with the load average.
+Each client, ``--think`` s apart (default 0.5 s, the poll interval of ``gimbal-mc
+submit --wait``): a status poll (timed) of the campaign or of its own job, and every
+tenth request a submit of a small low-priority job, which queues behind the campaign;
+those are dismissed between rounds so that the worker is idle during the CLI runs.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import shutil
 import signal
 import socket
 import statistics
@@ -35,6 +40,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from datetime import datetime
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,6 +53,7 @@ from jobs.spec import CampaignSpec  # noqa: E402
 from jobs.worker import default_chunk  # noqa: E402
 
 EXECUTE = "/processes/dispersion-campaign/execution"
+FINISHED = ("successful", "failed", "dismissed")
 
 
 def campaign(n_samples: int) -> dict:
@@ -70,11 +77,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def cli_baseline(spec: CampaignSpec, chunk: int, out: Path) -> float:
+def cli_rate(spec: CampaignSpec, chunk: int, out: Path) -> tuple[float, bytes]:
+    """Samples per second of run_campaign in this process; the runs.parquet bytes."""
     t0 = time.perf_counter()
     result = run_campaign(spec, out, chunk=chunk)
     seconds = time.perf_counter() - t0
-    return result.n_samples / seconds
+    runs = (out / "runs.parquet").read_bytes()
+    shutil.rmtree(out)
+    return result.n_samples / seconds, runs
 
 
 def start_server(data: Path, port: int, chunk: int) -> subprocess.Popen:
@@ -102,52 +112,88 @@ def wait_job(client: httpx.Client, job_id: str, timeout: float = 3600) -> dict:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         job = client.get(f"/jobs/{job_id}").json()
-        if job["status"] in ("successful", "failed", "dismissed"):
+        if job["status"] in FINISHED:
             return job
         time.sleep(0.25)
     raise SystemExit(f"job {job_id} did not finish")
 
 
-async def load(url: str, campaign_id: str, clients: int, duration: float, think: float,
-               submit: bool = True) -> dict:
-    latencies: list[float] = []
-    failures: dict[str, int] = {}
-    counts = {"requests": 0, "submits": 0}
+def dismiss_waiting(client: httpx.Client) -> int:
+    n = 0
+    while True:
+        page = client.get("/jobs", params={"status": "accepted", "limit": 1000}).json()["jobs"]
+        if not page:
+            return n
+        for job in page:
+            client.delete(f"/jobs/{job['jobID']}")
+            n += 1
 
-    def fail(kind: str) -> None:
-        failures[kind] = failures.get(kind, 0) + 1
 
+class Load:
+    """Figures gathered by the clients over one or more periods."""
+
+    def __init__(self) -> None:
+        self.latencies: list[float] = []
+        self.failures: dict[str, int] = {}
+        self.requests = 0
+        self.submits = 0
+        self.seconds = 0.0
+
+    def fail(self, kind: str) -> None:
+        self.failures[kind] = self.failures.get(kind, 0) + 1
+
+
+async def run_load(url: str, target: str, clients: int, think: float, figures: Load, *, submit: bool,
+                   duration: float | None = None, min_duration: float = 0.0) -> None:
+    """Clients until ``duration`` s have passed, or (duration None) until job ``target``
+    is finished and at least ``min_duration`` s have passed."""
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    stop = asyncio.Event()
+    t_start = time.perf_counter()
     async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as http:
-        stop_at = time.perf_counter() + duration
+
+        async def watch() -> None:
+            while True:
+                await asyncio.sleep(0.25)
+                elapsed = time.perf_counter() - t_start
+                if duration is not None:
+                    if elapsed >= duration:
+                        break
+                elif elapsed >= min_duration:
+                    try:
+                        if (await http.get(f"/jobs/{target}")).json()["status"] in FINISHED:
+                            break
+                    except httpx.HTTPError:
+                        pass
+            stop.set()
 
         async def client(k: int) -> None:
             own: str | None = None
             i = 0
-            while time.perf_counter() < stop_at:
+            while not stop.is_set():
                 i += 1
                 try:
                     if submit and i % 10 == 1:
                         r = await http.post(EXECUTE, json={**SMALL, "name": f"load-{k}-{i}"},
                                             params={"priority": -1})
-                        counts["submits"] += 1
+                        figures.submits += 1
                         if r.status_code == 201:
                             own = r.json()["jobID"]
                     else:
-                        target = campaign_id if (i % 2 == 0 or own is None) else own
+                        job = target if (i % 2 == 0 or own is None) else own
                         t0 = time.perf_counter()
-                        r = await http.get(f"/jobs/{target}")
-                        latencies.append(time.perf_counter() - t0)
-                    counts["requests"] += 1
+                        r = await http.get(f"/jobs/{job}")
+                        figures.latencies.append(time.perf_counter() - t0)
+                    figures.requests += 1
                     if r.status_code >= 400:
-                        fail(f"HTTP {r.status_code}")
+                        figures.fail(f"HTTP {r.status_code}")
                 except httpx.HTTPError as exc:
-                    counts["requests"] += 1
-                    fail(type(exc).__name__)
+                    figures.requests += 1
+                    figures.fail(type(exc).__name__)
                 await asyncio.sleep(think)
 
-        await asyncio.gather(*(client(k) for k in range(clients)))
-    return {"latencies": latencies, "failures": failures, **counts}
+        await asyncio.gather(watch(), *(client(k) for k in range(clients)))
+    figures.seconds += time.perf_counter() - t_start
 
 
 def pct(values: list[float], q: float) -> float:
@@ -155,80 +201,86 @@ def pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, max(0, round(q / 100 * (len(ordered) - 1))))]
 
 
+def latency_line(figures: Load) -> str:
+    lat = figures.latencies
+    if not lat:
+        return "no polls"
+    return (f"p50 {1e3 * statistics.median(lat):.1f} ms, p99 {1e3 * pct(lat, 99):.1f} ms, "
+            f"max {1e3 * max(lat):.1f} ms over {len(lat)} polls")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--samples", type=int, default=12_000)
+    ap.add_argument("--samples", type=int, default=6000, help="campaign size (each round)")
+    ap.add_argument("--rounds", type=int, default=3, help="service runs (between CLI runs)")
     ap.add_argument("--clients", type=int, default=50)
-    ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--think", type=float, default=0.5, help="seconds between one client's requests")
+    ap.add_argument("--min-load", type=float, default=30.0, help="seconds of load in all, at least")
     ap.add_argument("--reference", type=float, default=10.0, help="seconds of polls of the idle server first")
     args = ap.parse_args(argv)
 
     spec_doc = campaign(args.samples)
     spec = CampaignSpec.from_mapping(spec_doc)
     chunk = default_chunk(spec)
-    print(f"gimbal-mc service load: {args.samples} samples x 2 gains, chunk {chunk}; {args.clients} clients "
-          f"for {args.duration:g} s, {args.think:g} s think time; {os.cpu_count()} CPUs; load {loadavg()}")
+    print(f"gimbal-mc service load: {args.samples} samples x 2 gains (chunk {chunk}), {args.rounds} rounds; "
+          f"{args.clients} clients, {args.think:g} s think time; {os.cpu_count()} CPUs; load {loadavg()}")
+    ok = True
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         import engine
 
         engine.warmup()
-        cli_before = cli_baseline(spec, chunk, tmp / "cli1")
-        print(f"  CLI run_campaign (before): {cli_before:8.1f} samples/s")
-
         data = tmp / "data"
         data.mkdir()
         port = free_port()
         proc = start_server(data, port, chunk)
         url = f"http://127.0.0.1:{port}"
+        idle, loaded = Load(), Load()
+        cli_rates, service_rates, ratios = [], [], []
         try:
             with httpx.Client(base_url=url, timeout=30) as client:
                 warm = client.post(EXECUTE, json={**SMALL, "name": "warm-up"}).json()["jobID"]
                 wait_job(client, warm)
-                idle = asyncio.run(load(url, warm, args.clients, args.reference, args.think, submit=False)) \
-                    if args.reference > 0 else None
-                job_id = client.post(EXECUTE, json=spec_doc).json()["jobID"]
-                load_start = time.time()
-                res = asyncio.run(load(url, job_id, args.clients, args.duration, args.think))
-                load_end = time.time()
-                job = wait_job(client, job_id)
-                metrics = client.get("/metrics").text
-                served = client.get(f"/jobs/{job_id}/results/runs.parquet").content
+                if args.reference > 0:
+                    asyncio.run(run_load(url, warm, args.clients, args.think, idle, submit=False,
+                                         duration=args.reference))
+                rate, cli_runs = cli_rate(spec, chunk, tmp / "cli")
+                cli_rates.append(rate)
+                for r in range(args.rounds):
+                    left = max(0.0, args.min_load - loaded.seconds) / (args.rounds - r)
+                    job_id = client.post(EXECUTE, json=spec_doc).json()["jobID"]
+                    asyncio.run(run_load(url, job_id, args.clients, args.think, loaded, submit=True,
+                                         min_duration=left))
+                    job = wait_job(client, job_id)
+                    dismiss_waiting(client)
+                    started = datetime.fromisoformat(job["started"]).timestamp()
+                    finished = datetime.fromisoformat(job["finished"]).timestamp()
+                    service_rates.append(job["samples_done"] / (finished - started))
+                    same = client.get(f"/jobs/{job_id}/results/runs.parquet").content == cli_runs
+                    ok = ok and same and job["status"] == "successful"
+                    rate, _ = cli_rate(spec, chunk, tmp / "cli")
+                    cli_rates.append(rate)
+                    ratios.append(service_rates[-1] / ((cli_rates[-2] + cli_rates[-1]) / 2))
+                    print(f"  round {r + 1}: CLI {cli_rates[-2]:6.1f}, service {service_rates[-1]:6.1f}, CLI "
+                          f"{cli_rates[-1]:6.1f} samples/s -> ratio {ratios[-1]:.3f}; "
+                          f"runs.parquet identical to the CLI's: {same}; load {loadavg()}")
         finally:
             proc.send_signal(signal.SIGTERM)
             try:
                 proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 proc.kill()
-        cli_after = cli_baseline(spec, chunk, tmp / "cli2")
-        print(f"  CLI run_campaign (after):  {cli_after:8.1f} samples/s")
-
-        from datetime import datetime
-
-        started = datetime.fromisoformat(job["started"]).timestamp()
-        finished = datetime.fromisoformat(job["finished"]).timestamp()
-        service_rate = job["samples_done"] / (finished - started)
-        baseline = (cli_before + cli_after) / 2
-        overlap = max(0.0, min(finished, load_end) - max(started, load_start)) / (finished - started)
-        same = served == (tmp / "cli1" / "runs.parquet").read_bytes()
-        lat = res["latencies"]
-        n_fail = sum(res["failures"].values())
-        print(f"  service job: {job['status']}, {finished - started:.1f} s, {service_rate:8.1f} samples/s; "
-              f"load during {100 * overlap:.0f} % of it; runs.parquet identical to the CLI's: {same}")
-        print(f"  requests: {res['requests']} ({res['submits']} submits), failed: {n_fail} {res['failures'] or ''}")
-        print(f"  GET /jobs/{{id}} latency: p50 {1e3 * statistics.median(lat):.1f} ms, p99 "
-              f"{1e3 * pct(lat, 99):.1f} ms, max {1e3 * max(lat):.1f} ms over {len(lat)} polls")
-        if idle is not None and idle["latencies"]:
-            il = idle["latencies"]
-            print(f"  idle server, same clients (polls only): p50 {1e3 * statistics.median(il):.1f} ms, p99 "
-                  f"{1e3 * pct(il, 99):.1f} ms over {len(il)} polls, failed: {sum(idle['failures'].values())}")
-        print(f"  throughput through the service / CLI: {service_rate / baseline:.3f} "
-              f"(targets: p99 <= 50 ms, 0 failed, ratio >= 0.90)")
+        n_fail = sum(loaded.failures.values()) + sum(idle.failures.values())
+        print(f"  under load ({loaded.seconds:.0f} s in all): {loaded.requests} requests "
+              f"({loaded.submits} submits), failed: {n_fail} {loaded.failures or ''}")
+        print(f"  GET /jobs/{{id}} while a campaign runs: {latency_line(loaded)}")
+        if args.reference > 0:
+            print(f"  GET /jobs/{{id}}, idle server, same clients: {latency_line(idle)}")
+        print(f"  throughput through the service / CLI, median of {len(ratios)} rounds: "
+              f"{statistics.median(ratios):.3f} (rounds: {', '.join(f'{x:.3f}' for x in ratios)})")
+        print("  targets: p99 <= 50 ms, 0 failed, ratio >= 0.90")
         print(f"  load average at the end: {loadavg()}")
-        qd = [line for line in metrics.splitlines() if line.startswith("gimbal_mc_queue_depth")]
-        print(f"  {qd[0] if qd else ''}")
-    return 0 if job["status"] == "successful" else 1
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
