@@ -81,6 +81,7 @@ class PredictionBasis:
     beta: np.ndarray
     beta_dot: np.ndarray
     nominal_stick_count: int
+    nominal_event_count: int
     fine_t_s: np.ndarray
     fine_beta: np.ndarray
     fine_beta_dot: np.ndarray
@@ -141,7 +142,8 @@ def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, 
     return PredictionBasis(
         params=names, order=order, nominal=p, step_rad=opts.step_rad, t_s=t_fine[index],
         beta=np.ascontiguousarray(cols["beta"][index]), beta_dot=np.ascontiguousarray(cols["beta_dot"][index]),
-        nominal_stick_count=0 if pd.isna(row["stick_count"]) else int(row["stick_count"]), fine_t_s=t_fine,
+        nominal_stick_count=0 if pd.isna(row["stick_count"]) else int(row["stick_count"]),
+        nominal_event_count=int(row["event_count"]), fine_t_s=t_fine,
         fine_beta=cols["beta"],
         fine_beta_dot=cols["beta_dot"], fine_index=index, nominal_metrics={k: float(row[k]) for k in PREDICTED_METRICS})
 
@@ -220,7 +222,7 @@ def predict_trajectories(deltas: Any, *, basis: PredictionBasis, order: int = 2,
     w = weights(d, order)
     k = w.shape[1]
     out = np.empty((d.shape[0], basis.t_s.shape[0]))
-    _trajectories(basis.beta, w, k, out)
+    _trajectories(basis.beta, np.ascontiguousarray(w), k, out)
     return out
 
 
@@ -266,17 +268,12 @@ def _value(basis, row, w, k):
 
 
 @njit
-def _trajectories_serial(basis, w, k, out):
-    for s in range(w.shape[0]):
-        for row in range(basis.shape[0]):
-            acc = basis[row, 0] * w[s, 0]
-            for q in range(1, k):
-                acc += basis[row, q] * w[s, q]
-            out[s, row] = acc
-
-
 def _trajectories(basis, w, k, out):
-    _trajectories_serial(basis, np.ascontiguousarray(w), k, out)
+    # the kernel's own sums: these are the values the metrics are read from
+    for s in range(w.shape[0]):
+        ws = w[s]
+        for row in range(basis.shape[0]):
+            out[s, row] = _value(basis, row, ws, k)
 
 
 @borrow
@@ -517,22 +514,14 @@ def _metrics_lanes(basis, dbasis, t, fbasis, fdbasis, ft, fidx, wl, k, nl, r, sm
         for q in range(k):
             w[q] = wl[q, lane]
         s = s0 + lane
-        bmax = sgn * smax[lane]
         im = int(imax[lane])
-        # the coarse interpolant says where the peak is; the fine rows around it decide
-        t_est = t[im]
-        best = bmax
-        for lo in (im - 1, im):
-            if lo >= 0 and lo + 1 < n:
-                tp, vp = _hermite_peak(t[lo], t[lo + 1] - t[lo], _value(basis, lo, w, k), _value(basis, lo + 1, w, k),
-                                       _value(dbasis, lo, w, k), _value(dbasis, lo + 1, w, k), sgn)
-                if (vp - best) * r > 0.0:
-                    best = vp
-                    t_est = tp
+        # the peak on the fine grid, over both coarse intervals around the coarse maximum;
+        # the first fine row to reach it wins (on a stuck plateau: where the plateau starts)
         nf = fbasis.shape[0]
-        jm = fidx[im]
-        g = _fine_row_near(ft, 0, nf - 1, t_est)
-        for j in range(max(g - WINDOW, 0), min(g + WINDOW + 1, nf - 1) + 1):
+        f_lo = fidx[max(im - 1, 0)]
+        jm = f_lo
+        bmax = _value(fbasis, f_lo, w, k)
+        for j in range(f_lo + 1, fidx[min(im + 1, n - 1)] + 1):
             v = _value(fbasis, j, w, k)
             if (v - bmax) * r > 0.0:
                 bmax = v

@@ -26,9 +26,12 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from engine.params import SENSITIVITY_PARAMS
 from engine.predict import PREDICTED_METRICS, PredictionBasis, predict, prediction_basis
 
-#: Stick-slip classes of a sample: ``none`` (neither the nominal nor the sample sticks),
-#: ``in_play`` (one of them sticks: the response is not smooth in alpha there), ``all``.
-STICK_CLASSES = ("none", "in_play", "all")
+#: Stick-slip classes of a sample: ``none`` (neither the nominal nor the sample sticks);
+#: ``in_play`` (one of them sticks), split into ``in_play_same`` (the sample sticks as
+#: often as the nominal, with as many switches: the same event sequence, which the
+#: jets' jump conditions follow) and ``in_play_changed`` (a stick or a switch appears or
+#: disappears: the response is not differentiable in alpha there); ``all``.
+STICK_CLASSES = ("none", "in_play", "in_play_same", "in_play_changed", "all")
 ERROR_COLUMNS = ["gain", "metric", "order", "stick_slip", "n", "n_nan", "bias", "rms_error", "mean_abs_error",
                  "p95_abs_error", "max_abs_error", "rms_simulated_spread"]
 
@@ -109,11 +112,15 @@ def predicted_metrics(spec: Any, drawn: pd.DataFrame, gain: float) -> pd.DataFra
     return pd.concat(parts, axis=1).reset_index(drop=True)
 
 
-def stick_class(runs: pd.DataFrame, nominal_sticks: dict[float, bool]) -> np.ndarray:
-    """``in_play`` where the sample or its gain's nominal sticks, else ``none``."""
-    sticks = runs["stick_count"].to_numpy(dtype=np.float64) > 0
-    nominal = runs["gain"].map(nominal_sticks).to_numpy(dtype=bool)
-    return np.where(sticks | nominal, "in_play", "none")
+def class_masks(stick_count: np.ndarray, event_count: np.ndarray, nominal_sticks: np.ndarray,
+                nominal_events: np.ndarray) -> dict[str, np.ndarray]:
+    """Boolean masks of STICK_CLASSES for samples with these counts, against their
+    nominal's (arrays of the same length: a campaign mixes gains)."""
+    sticks = np.asarray(stick_count, dtype=np.float64)
+    in_play = (sticks > 0) | (np.asarray(nominal_sticks) > 0)
+    same = (sticks == nominal_sticks) & (np.asarray(event_count, dtype=np.float64) == nominal_events)
+    return {"none": ~in_play, "in_play": in_play, "in_play_same": in_play & same,
+            "in_play_changed": in_play & ~same, "all": np.ones(len(sticks), bool)}
 
 
 def error_rows(pred: np.ndarray, sim: np.ndarray) -> dict[str, float]:
@@ -137,8 +144,10 @@ def prediction_error(spec: Any, runs: pd.DataFrame) -> pd.DataFrame:
     unsettled); they are counted, not silently dropped. ``rms_simulated_spread``: the
     simulated metric's standard deviation, the scale the error is to be read against.
     """
-    nominal_sticks = {g: basis_for(spec, g).nominal_stick_count > 0 for g in spec.gains}
-    classes = stick_class(runs, nominal_sticks)
+    gain_col = runs["gain"]
+    masks = class_masks(runs["stick_count"].to_numpy(dtype=np.float64), runs["event_count"].to_numpy(dtype=np.float64),
+                        gain_col.map({g: basis_for(spec, g).nominal_stick_count for g in spec.gains}).to_numpy(float),
+                        gain_col.map({g: basis_for(spec, g).nominal_event_count for g in spec.gains}).to_numpy(float))
     by_level = "level_pct" in runs.columns
     rows = []
     group_keys = ["gain", "level_pct"] if by_level else ["gain"]
@@ -148,9 +157,8 @@ def prediction_error(spec: Any, runs: pd.DataFrame) -> pd.DataFrame:
             for metric in PREDICTED_METRICS:
                 sim = runs[metric].to_numpy(dtype=np.float64)[idx]
                 pred = runs[column(metric, order)].to_numpy(dtype=np.float64)[idx]
-                cls = classes[idx]
                 for name in STICK_CLASSES:
-                    sel = np.ones(len(idx), bool) if name == "all" else cls == name
+                    sel = masks[name][idx]
                     row = {"gain": float(key[0]), "metric": metric, "order": order, "stick_slip": name,
                            **error_rows(pred[sel], sim[sel])}
                     if by_level:

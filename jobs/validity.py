@@ -13,10 +13,13 @@ the simulated response from the nominal one (what the prediction has to explain)
 the RMS errors of overshoot and settling times. Metrics are predicted on the
 integrator's own grid (dt_s), so the grid adds no error of its own.
 
-Stick-slip: a sample is ``in_play`` when it or its nominal sticks (stick_count > 0);
-the response then is not differentiable in alpha (a stick is a change of the event
-sequence), no Taylor order converges there, and those samples are reported in their
-own class as well as in ``all``; none is dropped. ``none`` is the smooth case.
+Stick-slip: a sample is ``in_play`` when it or its nominal sticks (stick_count > 0),
+and then ``in_play_same`` when it sticks as often, with as many switches, as the
+nominal (the jets carry the sensitivities across those switches: the response is
+smooth in alpha there, up to the jump conditions' accuracy) or ``in_play_changed``
+when a stick or a switch appears or disappears: the response is not differentiable
+there and no Taylor order converges. Every class is reported, and ``all``; no sample
+is dropped. ``none`` is the smooth case without sticking.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ import pandas as pd
 import engine
 from engine.params import SENSITIVITY_PARAMS, load_preset
 from engine.predict import predict, predict_trajectories, prediction_basis
-from jobs.prediction import STICK_CLASSES
+from jobs.prediction import STICK_CLASSES, class_masks
 
 DEFAULT_LEVELS = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 50.0)
 TRAJECTORY_DT_S = 0.25
@@ -45,7 +48,7 @@ METRIC_ERRORS = {"overshoot_pct": "overshoot_rms_error_pct", "settling_time_2pct
                  "settling_time_5pct_s": "settling_time_5pct_rms_error_s", "rise_time_s": "rise_time_rms_error_s"}
 COLUMNS = (["gain", "level_pct", "order", "stick_slip", "n", "traj_rms_error_rad", "traj_rms_deviation_rad",
             "traj_rel_error", "traj_max_error_rad"] + list(METRIC_ERRORS.values())
-           + ["settling_time_2pct_n_nan", "stick_fraction"])
+           + ["settling_time_2pct_n_nan", "stick_fraction", "changed_fraction"])
 
 
 @dataclass(frozen=True)
@@ -75,8 +78,8 @@ def level_rows(basis, gain: float, level: float, u: np.ndarray, t_end_s: float, 
     beta_sim = traj["beta_rad"].to_numpy().reshape(n, -1)
     every = int(round(TRAJECTORY_DT_S / (basis.t_s[1] - basis.t_s[0])))
     deltas = {a: rel[:, i] for i, a in enumerate(names)}
-    sticks = (sim["stick_count"].to_numpy(dtype=np.float64) > 0) | (basis.nominal_stick_count > 0)
-    classes = np.where(sticks, "in_play", "none")
+    masks = class_masks(sim["stick_count"].to_numpy(dtype=np.float64), sim["event_count"].to_numpy(dtype=np.float64),
+                        np.full(n, float(basis.nominal_stick_count)), np.full(n, float(basis.nominal_event_count)))
     deviation = beta_sim - basis.beta[::every, 0][None, :]
     rows = []
     for order in (1, 2):
@@ -84,12 +87,13 @@ def level_rows(basis, gain: float, level: float, u: np.ndarray, t_end_s: float, 
         err = beta_pred - beta_sim
         pred = predict(deltas, basis=basis, order=order, relative=True)
         for name in STICK_CLASSES:
-            sel = np.ones(n, bool) if name == "all" else classes == name
+            sel = masks[name]
             e, dev = err[sel], deviation[sel]
             row = {"gain": gain, "level_pct": level, "order": order, "stick_slip": name, "n": int(sel.sum()),
                    "traj_rms_error_rad": _rms(e), "traj_rms_deviation_rad": _rms(dev),
                    "traj_max_error_rad": float(np.abs(e).max()) if e.size else math.nan,
-                   "stick_fraction": float(sticks.mean())}
+                   "stick_fraction": float(masks["in_play"].mean()),
+                   "changed_fraction": float(masks["in_play_changed"].mean())}
             row["traj_rel_error"] = row["traj_rms_error_rad"] / row["traj_rms_deviation_rad"] if e.size else math.nan
             for metric, col in METRIC_ERRORS.items():
                 d = pred[metric].to_numpy()[sel] - sim[metric].to_numpy(dtype=np.float64)[sel]
@@ -144,10 +148,14 @@ def validity_report(levels: Sequence[float] = DEFAULT_LEVELS, samples: int = 300
                     gains: Sequence[float] | None = None,
                     seed: int = 0, preset: str = "paper", t_end_s: float = 150.0,
                     params: Sequence[str] = SENSITIVITY_PARAMS, threshold: float = DEFAULT_THRESHOLD,
-                    **options) -> ValidityResult:
+                    nominal: dict[str, float] | None = None, **options) -> ValidityResult:
     """Paired Monte Carlo of simulated against predicted responses at each level (see
-    the module docstring). ``gains`` default: 0 (W/O) and the preset's K_s."""
+    the module docstring). ``gains`` default: 0 (W/O) and the preset's K_s. ``nominal``:
+    parameter values that replace the preset's (e.g. ``{"T_S": 0.0}``: no static
+    friction above Coulomb's, so nothing sticks at nominal)."""
     base = load_preset(preset)
+    if nominal:
+        base = base.replace(**nominal)
     gains = [0.0, base.K_s] if gains is None else [float(g) for g in gains]
     levels = sorted(float(v) for v in levels)
     u = draws(samples, len(params), seed)
@@ -161,66 +169,75 @@ def validity_report(levels: Sequence[float] = DEFAULT_LEVELS, samples: int = 300
     return ValidityResult(table, findings(table, threshold))
 
 
+REPORTED_CLASSES = ("none", "in_play_same", "in_play_changed", "all")
+
+
 def summary_lines(result: ValidityResult) -> list[str]:
+    """The findings in words, per gain and stick-slip class (classes without samples at
+    25% are left out)."""
     f = result.findings
     thr = f["threshold_rel_error"]
     lines = []
     for gain, per in f["per_gain"].items():
-        for cls in ("none", "all"):
+        for cls in REPORTED_CLASSES:
             e = per[cls]
+            if not e.get("n_at_25pct"):
+                continue
             lvl = e["first_order_passes_threshold_at_pct"]
             where = f"{lvl:.1f}%" if math.isfinite(lvl) else "beyond the largest level"
             ratio = e.get("order2_over_order1_at_25pct", math.nan)
             lines.append(f"gain {gain:g}, stick-slip {cls}: first-order relative trajectory error passes "
                          f"{100 * thr:g}% at {where}; at 25% second/first order error = {ratio:.3f} "
-                         f"(n = {e.get('n_at_25pct', 0)})")
+                         f"(n = {e['n_at_25pct']})")
             metric_ratios = e.get("metric_order2_over_order1_at_25pct", {})
             if metric_ratios:
                 lines.append("    at 25%, second/first order RMS error of " + ", ".join(
                     f"{m} {r:.3f}" for m, r in metric_ratios.items()))
     t = result.table
-    stick = t[(t["order"] == 1) & (t["stick_slip"] == "all")]
-    for gain, g in stick.groupby("gain"):
+    pooled = t[(t["order"] == 1) & (t["stick_slip"] == "all")]
+    for gain, g in pooled.groupby("gain"):
         sticking = g[g["stick_fraction"] > 0]
-        if len(sticking):
-            lines.append(f"gain {gain:g}: stick-slip in play from {sticking['level_pct'].min():g}% "
-                         f"({100 * sticking['stick_fraction'].iloc[0]:.1f}% of samples) up to "
-                         f"{100 * g['stick_fraction'].max():.1f}% at {g['level_pct'].max():g}%; there the "
-                         "response is not differentiable and neither order converges (class in_play)")
-        else:
+        changed = g[g["changed_fraction"] > 0]
+        if not len(sticking):
             lines.append(f"gain {gain:g}: no sample sticks at any level")
+            continue
+        lines.append(f"gain {gain:g}: stick-slip in play from {sticking['level_pct'].min():g}% "
+                     f"({100 * sticking['stick_fraction'].iloc[0]:.1f}% of samples; "
+                     f"{100 * g['stick_fraction'].max():.1f}% at {g['level_pct'].max():g}%)")
+        if len(changed):
+            lines.append(f"gain {gain:g}: the stick/switch sequence differs from the nominal's from "
+                         f"{changed['level_pct'].min():g}% ({100 * changed['changed_fraction'].iloc[0]:.1f}% of "
+                         f"samples; {100 * g['changed_fraction'].max():.1f}% at {g['level_pct'].max():g}%): "
+                         "there the response is not differentiable in alpha (class in_play_changed, "
+                         "its errors above and in the table)")
     return lines
 
 
 def level_table(result: ValidityResult, gain: float) -> list[str]:
-    """A markdown table of the curves at one gain: relative trajectory error by order and
-    class, and the smooth class' overshoot and 5% settling RMS errors."""
+    """A markdown table of the curves at one gain: per level and stick-slip class (those
+    with samples), the relative trajectory error of both orders, their ratio, and the
+    RMS errors of overshoot and settling times (order 1 / order 2)."""
     t = result.table[result.table["gain"] == gain]
-
-    def v(x, order, cls, col):
-        r = x[(x["order"] == order) & (x["stick_slip"] == cls)]
-        return float(r[col].iloc[0]) if len(r) and r["n"].iloc[0] > 0 else math.nan
 
     def f(x, spec):
         return "-" if not math.isfinite(x) else format(x, spec)
 
-    header = ("| level | stick-slip in play | traj. error / deviation, order 1: none / in play "
-              "| order 2: none / in play | order 2 / order 1 (none) | overshoot RMS error, pct points, o1 / o2 (none) "
-              "| 5% settling RMS error, s, o1 / o2 (none) | 2% settling RMS error, s, o1 / o2 (none) |")
-    lines = [header, "|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| level | stick-slip | n | traj. error / deviation, order 1 | order 2 | order 2 / order 1 "
+             "| overshoot RMS error, pct points, o1 / o2 | 5% settling RMS error, s, o1 / o2 "
+             "| 2% settling RMS error, s, o1 / o2 |",
+             "|---:|:---|---:|---:|---:|---:|---:|---:|---:|"]
     for level, x in t.groupby("level_pct"):
-        ratio = v(x, 2, "none", "traj_rms_error_rad") / v(x, 1, "none", "traj_rms_error_rad")
-        lines.append(
-            f"| {level:g}% | {100 * v(x, 1, 'all', 'stick_fraction'):.0f}% "
-            f"| {f(v(x, 1, 'none', 'traj_rel_error'), '.3f')} / {f(v(x, 1, 'in_play', 'traj_rel_error'), '.3f')} "
-            f"| {f(v(x, 2, 'none', 'traj_rel_error'), '.4f')} / {f(v(x, 2, 'in_play', 'traj_rel_error'), '.3f')} "
-            f"| {f(ratio, '.3f')} "
-            f"| {f(v(x, 1, 'none', 'overshoot_rms_error_pct'), '.1e')} / "
-            f"{f(v(x, 2, 'none', 'overshoot_rms_error_pct'), '.1e')} "
-            f"| {f(v(x, 1, 'none', 'settling_time_5pct_rms_error_s'), '.1e')} / "
-            f"{f(v(x, 2, 'none', 'settling_time_5pct_rms_error_s'), '.1e')} "
-            f"| {f(v(x, 1, 'none', 'settling_time_2pct_rms_error_s'), '.1e')} / "
-            f"{f(v(x, 2, 'none', 'settling_time_2pct_rms_error_s'), '.1e')} |")
+        for cls in REPORTED_CLASSES[:-1]:
+            r1 = x[(x["order"] == 1) & (x["stick_slip"] == cls)]
+            r2 = x[(x["order"] == 2) & (x["stick_slip"] == cls)]
+            if not len(r1) or r1["n"].iloc[0] == 0:
+                continue
+            o1, o2 = r1.iloc[0], r2.iloc[0]
+            cells = [f"{level:g}%", cls, str(int(o1["n"])), f(o1["traj_rel_error"], ".3f"),
+                     f(o2["traj_rel_error"], ".4f"), f(o2["traj_rms_error_rad"] / o1["traj_rms_error_rad"], ".3f")]
+            for col in ("overshoot_rms_error_pct", "settling_time_5pct_rms_error_s", "settling_time_2pct_rms_error_s"):
+                cells.append(f"{f(o1[col], '.1e')} / {f(o2[col], '.1e')}")
+            lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
@@ -236,20 +253,22 @@ def plot(result: ValidityResult, path: Path) -> None:
     panels = [("traj_rel_error", "trajectory error / deviation", True),
               ("overshoot_rms_error_pct", "overshoot RMS error (pct points)", True),
               ("settling_time_5pct_rms_error_s", "5% settling RMS error (s)", True),
-              ("stick_fraction", "fraction with stick-slip in play", False)]
+              ("stick_fraction", "fraction: stick-slip in play (black), sequence changed (red)", False)]
     fig, axes = plt.subplots(len(gains), len(panels), figsize=(4.2 * len(panels), 3.4 * len(gains)), squeeze=False)
-    colors = {"none": "tab:blue", "in_play": "tab:red", "all": "0.4"}
+    colors = {"none": "tab:blue", "in_play_same": "tab:green", "in_play_changed": "tab:red", "all": "0.4"}
     for gi, gain in enumerate(gains):
         g = t[t["gain"] == gain]
         for pi, (col, label, log) in enumerate(panels):
             ax = axes[gi, pi]
-            for cls in STICK_CLASSES:
+            for cls in colors:
                 for order, style in ((1, "-o"), (2, "--s")):
                     s = g[(g["stick_slip"] == cls) & (g["order"] == order)].sort_values("level_pct")
                     if col == "stick_fraction":
                         if cls != "all" or order != 1:
                             continue
                         ax.plot(s["level_pct"], s[col], "-o", color="k", ms=3)
+                        ax.plot(s["level_pct"], s["changed_fraction"], "-o", color="tab:red", ms=3)
+                        ax.set_ylim(-0.03, 1.03)
                         continue
                     y = s[col].to_numpy(dtype=float)
                     if log:

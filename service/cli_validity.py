@@ -43,6 +43,25 @@ def parse_gains(raw: str | None) -> list[float] | None:
     return gains
 
 
+def parse_set(items: list[str]) -> dict[str, float]:
+    from engine.params import PARAMETER_NAMES
+
+    allowed = ", ".join(p for p in PARAMETER_NAMES if p != "K_s")
+    out = {}
+    for item in items:
+        name, sep, raw = item.partition("=")
+        name = name.strip()
+        if not sep:
+            raise InputError("--set", f"expected NAME=VALUE, got {item!r}", "NAME=VALUE")
+        if name not in PARAMETER_NAMES or name == "K_s":
+            raise InputError("--set", f"unknown parameter {name!r} (K_s is set by --gains)", allowed)
+        try:
+            out[name] = float(raw)
+        except ValueError:
+            raise InputError(name, f"not a number: {raw!r}", "a number") from None
+    return out
+
+
 def cmd_validity(args: argparse.Namespace) -> int:
     from engine.params import SENSITIVITY_PARAMS
     from jobs.validity import level_table, summary_lines, validity_report, write_report
@@ -67,7 +86,7 @@ def cmd_validity(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise InputError("out", f"{out} exists and is not a directory", "a directory")
     result = validity_report(levels, args.samples, gains=gains, seed=args.seed, t_end_s=args.t_end,
-                             params=params, threshold=args.threshold)
+                             params=params, threshold=args.threshold, nominal=parse_set(args.set))
     paths = write_report(result, out)
     if not args.quiet:
         for line in summary_lines(result):
@@ -91,6 +110,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--params", default="K_V,T_C,T_DL", help="dispersed and differentiated parameters")
     p.add_argument("--threshold", type=float, default=0.10,
                    help="relative trajectory error at which the first order is no longer trusted (default: 0.10)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="replace a nominal parameter of the preset (repeatable), e.g. T_S=0: nothing sticks at nominal")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--t-end", type=float, default=150.0, dest="t_end", help="horizon, s (default: %(default)s)")
     p.add_argument("--out", default="validity", help="output directory (default: %(default)s)")

@@ -60,16 +60,30 @@ def test_trajectory_error_shrinks_like_d2_and_d3(case):
 
 
 def test_overshoot_error_shrinks_with_both_orders(case):
-    # the peak is a reversal (a located event), so overshoot is smooth in alpha too
+    # the peak is a reversal (a located event), so overshoot is smooth in alpha too; the
+    # RMS over several directions, as one direction's remainder may change sign
     p, gain, basis = case
+    directions = np.random.default_rng(5).uniform(-1.0, 1.0, size=(16, 3))
+    levels = LEVELS[:3]
+
+    def simulated_at(rel):
+        d = rel * directions
+        samples = {a: getattr(p, a) * (1 + d[:, i]) for i, a in enumerate(ALPHAS)}
+        return d, engine.simulate(samples | {"T_S": np.zeros(len(d))}, gain=gain, t_end_s=80.0)
+
+    # the directions along which no level sticks (checked on every simulated sample below)
+    smooth = np.logical_and.reduce([simulated_at(rel)[1]["stick_count"].to_numpy() == 0 for rel in levels])
+    assert smooth.sum() >= 4
+    directions = directions[smooth]
     errors = {1: [], 2: []}
-    for rel in LEVELS[:3]:
-        metrics, _ = simulated(p, gain, rel)
-        deltas = {a: [rel * u] for a, u in zip(ALPHAS, DIRECTION)}
+    for rel in levels:
+        d, metrics = simulated_at(rel)
+        assert (metrics["stick_count"] == 0).all()
         for order in (1, 2):
-            pred = predict(deltas, basis=basis, order=order, relative=True).iloc[0]
-            errors[order].append(abs(pred["overshoot_pct"] - metrics["overshoot_pct"]))
-    assert 1.7 <= slope(LEVELS[:3], errors[1]) <= 2.3, errors[1]
+            pred = predict({a: d[:, i] for i, a in enumerate(ALPHAS)}, basis=basis, order=order, relative=True)
+            e = pred["overshoot_pct"].to_numpy() - metrics["overshoot_pct"].to_numpy()
+            errors[order].append(np.sqrt(np.mean(e * e)))
+    assert 1.7 <= slope(levels, errors[1]) <= 2.3, errors[1]
     assert errors[2][0] < errors[1][0] / 5, errors
     assert max(errors[2]) < 2e-3
 
@@ -94,7 +108,7 @@ def test_zero_delta_metrics_match_the_simulated_nominal(case):
         # Hermite on the steps against the engine's online metrics (which locate the
         # reversal at the peak as an event)
         assert abs(pred["overshoot_pct"] - sim["overshoot_pct"]) < 2e-5
-        assert abs(pred["peak_time_s"] - sim["peak_time_s"]) < 5e-3
+        assert abs(pred["peak_time_s"] - sim["peak_time_s"]) < 0.01  # a fifth of a step
         assert abs(pred["rise_time_s"] - sim["rise_time_s"]) < 1e-4
         for m in ("settling_time_2pct_s", "settling_time_5pct_s"):
             assert abs(pred[m] - sim[m]) < 1e-3 or (math.isnan(pred[m]) and math.isnan(sim[m]))

@@ -6,13 +6,15 @@ import pytest
 from pydantic import ValidationError
 
 from engine.predict import PREDICTED_METRICS
-from jobs.prediction import basis_for, column
+from jobs.prediction import STICK_CLASSES, basis_for, column
 from jobs.run import run_campaign
 from jobs.spec import CampaignSpec
 
 SPEC = {
-    "name": "predicted", "seed": 5, "n_samples": 14, "t_end_s": 60.0, "gains": [0.0, 50.0],
-    "dispersions": {p: {"kind": "uniform", "pct": 25} for p in ("K_V", "T_C", "T_DL")},
+    "name": "predicted", "seed": 5, "n_samples": 14, "t_end_s": 100.0, "gains": [0.0, 50.0],
+    # T_S = 7 in-lbf (fixed): the nominal does not stick, 3 of the 14 samples do
+    "dispersions": {p: {"kind": "uniform", "pct": 25} for p in ("K_V", "T_C", "T_DL")} | {"T_S": {"kind": "fixed",
+                                                                                              "value": 7.0}},
     "prediction": {"orders": [1, 2]},
 }
 
@@ -44,7 +46,7 @@ def test_predicted_columns_sit_beside_the_simulated_ones(campaign):
 def test_prediction_error_rows_match_a_recomputation_from_runs(campaign):
     _, runs, summary = campaign
     pe = summary[summary["table"] == "prediction_error"]
-    assert len(pe) == 2 * 2 * len(PREDICTED_METRICS) * 3  # gains x orders x metrics x stick classes
+    assert len(pe) == 2 * 2 * len(PREDICTED_METRICS) * len(STICK_CLASSES)  # gains x orders x metrics x classes
     for (gain, order, metric), _ in pe.groupby(["gain", "order", "metric"]):
         at = runs[runs["gain"] == gain]
         e = (at[column(metric, int(order))] - at[metric]).to_numpy()
@@ -52,10 +54,12 @@ def test_prediction_error_rows_match_a_recomputation_from_runs(campaign):
         row = pe[(pe["gain"] == gain) & (pe["order"] == order) & (pe["metric"] == metric)].set_index("stick_slip")
         assert row.loc["all", "n"] == len(at)
         assert row.loc["all", "n_nan"] == (~ok).sum()
+        assert ok.sum() >= len(at) // 2, metric
         assert row.loc["all", "rms_error"] == pytest.approx(np.sqrt(np.mean(e[ok] ** 2)), rel=1e-12)
         assert row.loc["all", "max_abs_error"] == pytest.approx(np.abs(e[ok]).max(), rel=1e-12)
         # stick-slip samples are shown in their own class, never dropped
         assert row.loc["none", "n"] + row.loc["in_play", "n"] == len(at)
+        assert row.loc["in_play_same", "n"] + row.loc["in_play_changed", "n"] == row.loc["in_play", "n"]
         assert row.loc["none", "n"] == (at["stick_count"] == 0).sum()
     sticky = pe[(pe["stick_slip"] == "in_play") & (pe["metric"] == "settling_time_5pct_s")]
     assert (sticky["n"] > 0).all()

@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from jobs.validity import COLUMNS, crossing_level, validity_report
+from jobs.validity import COLUMNS, crossing_level, level_table, summary_lines, validity_report
 from service.cli import main
 
 LEVELS = (5.0, 10.0, 25.0)
@@ -15,7 +15,13 @@ SAMPLES = 40
 
 
 @pytest.fixture(scope="module")
-def report():
+def smooth():
+    """T_S = 0: the holding limit is T_C and the nominal never sticks."""
+    return validity_report(LEVELS, SAMPLES, gains=[0.0], t_end_s=100.0, nominal={"T_S": 0.0})
+
+
+@pytest.fixture(scope="module")
+def preset():
     return validity_report(LEVELS, SAMPLES, gains=[0.0], t_end_s=100.0)
 
 
@@ -23,20 +29,22 @@ def rows(t, cls, order):
     return t[(t["stick_slip"] == cls) & (t["order"] == order)].set_index("level_pct")
 
 
-def test_no_sample_is_dropped(report):
-    t = report.table
+@pytest.mark.parametrize("which", ["smooth", "preset"])
+def test_no_sample_is_dropped(which, request):
+    t = request.getfixturevalue(which).table
     assert list(t.columns) == COLUMNS
     for _, g in t.groupby(["level_pct", "order"]):
         n = g.set_index("stick_slip")["n"]
         assert n["all"] == SAMPLES == n["none"] + n["in_play"]
+        assert n["in_play"] == n["in_play_same"] + n["in_play_changed"]
 
 
-def test_second_order_is_five_times_better_at_25pct_where_nothing_sticks(report):
-    t = report.table
+def test_second_order_is_five_times_better_at_25pct_where_nothing_sticks(smooth):
+    t = smooth.table
     o1, o2 = rows(t, "none", 1), rows(t, "none", 2)
     assert o1.loc[25.0, "n"] >= 10
     assert o2.loc[25.0, "traj_rms_error_rad"] <= o1.loc[25.0, "traj_rms_error_rad"] / 5
-    ratio = report.findings["per_gain"][0.0]["none"]["order2_over_order1_at_25pct"]
+    ratio = smooth.findings["per_gain"][0.0]["none"]["order2_over_order1_at_25pct"]
     assert ratio == pytest.approx(o2.loc[25.0, "traj_rms_error_rad"] / o1.loc[25.0, "traj_rms_error_rad"])
     # below any sticking the errors scale like d^2 and d^3 (levels 5 and 10: a factor 2 in d)
     assert (o1.loc[5.0, "n"], o1.loc[10.0, "n"]) == (SAMPLES, SAMPLES)
@@ -44,13 +52,20 @@ def test_second_order_is_five_times_better_at_25pct_where_nothing_sticks(report)
     assert 7.0 < o2.loc[10.0, "traj_rms_error_rad"] / o2.loc[5.0, "traj_rms_error_rad"] < 9.0
 
 
-def test_stick_slip_is_shown_and_breaks_the_second_order(report):
-    t = report.table
-    stuck1, stuck2 = rows(t, "in_play", 1), rows(t, "in_play", 2)
-    assert stuck1.loc[25.0, "n"] > 0 and stuck1.loc[25.0, "stick_fraction"] > 0
-    # where a sample sticks and the nominal does not, the Taylor series does not converge
-    assert stuck2.loc[25.0, "traj_rms_error_rad"] > stuck1.loc[25.0, "traj_rms_error_rad"] / 5
-    assert stuck2.loc[25.0, "traj_rms_error_rad"] > 5 * rows(t, "none", 2).loc[25.0, "traj_rms_error_rad"]
+def test_stick_slip_is_classified_and_shown(smooth, preset):
+    # where a sample sticks and the nominal does not, its event sequence changed
+    t = smooth.table
+    changed = rows(t, "in_play_changed", 1)
+    assert changed.loc[25.0, "n"] > 0 and changed.loc[25.0, "changed_fraction"] > 0
+    assert changed.loc[5.0, "n"] == 0
+    assert np.isfinite(changed.loc[25.0, "traj_rms_error_rad"])
+    assert any("not differentiable" in line for line in summary_lines(smooth))
+    assert any("| 25% | in_play_changed |" in line for line in level_table(smooth, 0.0))
+    # the preset's nominal sticks: every sample has stick-slip in play, none is hidden
+    p = preset.table
+    stuck = rows(p, "in_play", 1)
+    assert (stuck["n"] == SAMPLES).all() and (stuck["stick_fraction"] == 1.0).all()
+    assert any("stick-slip in play from 5%" in line for line in summary_lines(preset))
 
 
 def test_crossing_level_interpolates_between_levels():
@@ -63,7 +78,7 @@ def test_crossing_level_interpolates_between_levels():
 def test_cli_writes_table_figure_and_findings(tmp_path, capsys):
     out = tmp_path / "v"
     rc = main(["validity", "--levels", "10,25", "--samples", "12", "--gains", "0", "--t-end", "100",
-               "--out", str(out)])
+               "--set", "T_S=0", "--out", str(out)])
     assert rc == 0
     text = capsys.readouterr().out
     assert "first-order relative trajectory error passes 10%" in text
@@ -72,7 +87,7 @@ def test_cli_writes_table_figure_and_findings(tmp_path, capsys):
     assert sorted(table["level_pct"].unique()) == [10.0, 25.0]
     assert (out / "validity.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     findings = json.loads((out / "validity.json").read_text())
-    assert set(findings["per_gain"]["0.0"]) == {"none", "in_play", "all"}
+    assert set(findings["per_gain"]["0.0"]) == {"none", "in_play", "in_play_same", "in_play_changed", "all"}
 
 
 @pytest.mark.parametrize("argv, field", [
@@ -85,6 +100,10 @@ def test_cli_writes_table_figure_and_findings(tmp_path, capsys):
     (["--threshold", "2"], "threshold"),
     (["--gains", "0,nan"], "gains"),
     (["--seed", "-1"], "seed"),
+    (["--set", "K_s=3"], "--set"),
+    (["--set", "T_S"], "--set"),
+    (["--set", "T_S=abc"], "T_S"),
+    (["--set", "T_S=-1"], "T_S"),
     (["--t-end", "0"], "t-end"),
 ])
 def test_cli_bad_input_exits_2_naming_the_field(tmp_path, capsys, argv, field):
