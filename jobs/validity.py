@@ -222,10 +222,10 @@ def level_table(result: ValidityResult, gain: float) -> list[str]:
     def f(x, spec):
         return "-" if not math.isfinite(x) else format(x, spec)
 
-    lines = ["| level | stick-slip | n | traj. error / deviation, order 1 | order 2 | order 2 / order 1 "
-             "| overshoot RMS error, pct points, o1 / o2 | 5% settling RMS error, s, o1 / o2 "
-             "| 2% settling RMS error, s, o1 / o2 |",
-             "|---:|:---|---:|---:|---:|---:|---:|---:|---:|"]
+    header = ("| level | stick-slip | n | traj. error / deviation, order 1 | order 2 | order 2 / order 1 "
+              "| overshoot RMS error, pct points, o1 / o2 | 5% settling RMS error, s, o1 / o2 "
+              "| 2% settling RMS error, s, o1 / o2 |")
+    lines = [header, "|---:|:---|---:|---:|---:|---:|---:|---:|---:|"]
     for level, x in t.groupby("level_pct"):
         for cls in REPORTED_CLASSES[:-1]:
             r1 = x[(x["order"] == 1) & (x["stick_slip"] == cls)]
