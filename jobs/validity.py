@@ -253,7 +253,7 @@ def plot(result: ValidityResult, path: Path) -> None:
     panels = [("traj_rel_error", "trajectory error / deviation", True),
               ("overshoot_rms_error_pct", "overshoot RMS error (pct points)", True),
               ("settling_time_5pct_rms_error_s", "5% settling RMS error (s)", True),
-              ("stick_fraction", "fraction: stick-slip in play (black), sequence changed (red)", False)]
+              ("stick_fraction", "stick-slip in play (black), changed (red)", False)]
     fig, axes = plt.subplots(len(gains), len(panels), figsize=(4.2 * len(panels), 3.4 * len(gains)), squeeze=False)
     colors = {"none": "tab:blue", "in_play_same": "tab:green", "in_play_changed": "tab:red", "all": "0.4"}
     for gi, gain in enumerate(gains):
