@@ -77,14 +77,20 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def cli_rate(spec: CampaignSpec, chunk: int, out: Path) -> tuple[float, bytes]:
-    """Samples per second of run_campaign in this process; the runs.parquet bytes."""
-    t0 = time.perf_counter()
+def cli_rate(spec: CampaignSpec, chunk: int, out: Path) -> tuple[float, bytes, float]:
+    """Samples per second of run_campaign in this process; the runs.parquet bytes; CPU seconds."""
+    t0, c0 = time.perf_counter(), time.process_time()
     result = run_campaign(spec, out, chunk=chunk)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     runs = (out / "runs.parquet").read_bytes()
     shutil.rmtree(out)
-    return result.n_samples / seconds, runs
+    return result.n_samples / seconds, runs, cpu
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid``, all threads (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def start_server(data: Path, port: int, chunk: int) -> subprocess.Popen:
@@ -138,6 +144,7 @@ class Load:
         self.requests = 0
         self.submits = 0
         self.seconds = 0.0
+        self.cpu_s = 0.0
 
     def fail(self, kind: str) -> None:
         self.failures[kind] = self.failures.get(kind, 0) + 1
@@ -147,9 +154,9 @@ async def run_load(url: str, target: str, clients: int, think: float, figures: L
                    duration: float | None = None, min_duration: float = 0.0) -> None:
     """Clients until ``duration`` s have passed, or (duration None) until job ``target``
     is finished and at least ``min_duration`` s have passed."""
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    limits = httpx.Limits(max_connections=max(clients, 1), max_keepalive_connections=max(clients, 1))
     stop = asyncio.Event()
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     async with httpx.AsyncClient(base_url=url, limits=limits, timeout=30) as http:
 
         async def watch() -> None:
@@ -194,6 +201,7 @@ async def run_load(url: str, target: str, clients: int, think: float, figures: L
 
         await asyncio.gather(watch(), *(client(k) for k in range(clients)))
     figures.seconds += time.perf_counter() - t_start
+    figures.cpu_s += time.process_time() - c_start
 
 
 def pct(values: list[float], q: float) -> float:
@@ -237,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
         url = f"http://127.0.0.1:{port}"
         idle, loaded = Load(), Load()
         cli_rates, service_rates, ratios = [], [], []
+        cli_cpu, server_cpu = [], []
         try:
             with httpx.Client(base_url=url, timeout=30) as client:
                 warm = client.post(EXECUTE, json={**SMALL, "name": "warm-up"}).json()["jobID"]
@@ -244,22 +253,26 @@ def main(argv: list[str] | None = None) -> int:
                 if args.reference > 0:
                     asyncio.run(run_load(url, warm, args.clients, args.think, idle, submit=False,
                                          duration=args.reference))
-                rate, cli_runs = cli_rate(spec, chunk, tmp / "cli")
+                rate, cli_runs, cpu = cli_rate(spec, chunk, tmp / "cli")
                 cli_rates.append(rate)
+                cli_cpu.append(cpu)
                 for r in range(args.rounds):
                     left = max(0.0, args.min_load - loaded.seconds) / (args.rounds - r)
+                    cpu0 = process_cpu_s(proc.pid)
                     job_id = client.post(EXECUTE, json=spec_doc).json()["jobID"]
                     asyncio.run(run_load(url, job_id, args.clients, args.think, loaded, submit=True,
                                          min_duration=left))
                     job = wait_job(client, job_id)
+                    server_cpu.append(process_cpu_s(proc.pid) - cpu0)
                     dismiss_waiting(client)
                     started = datetime.fromisoformat(job["started"]).timestamp()
                     finished = datetime.fromisoformat(job["finished"]).timestamp()
                     service_rates.append(job["samples_done"] / (finished - started))
                     same = client.get(f"/jobs/{job_id}/results/runs.parquet").content == cli_runs
                     ok = ok and same and job["status"] == "successful"
-                    rate, _ = cli_rate(spec, chunk, tmp / "cli")
+                    rate, _, cpu = cli_rate(spec, chunk, tmp / "cli")
                     cli_rates.append(rate)
+                    cli_cpu.append(cpu)
                     ratios.append(service_rates[-1] / ((cli_rates[-2] + cli_rates[-1]) / 2))
                     print(f"  round {r + 1}: CLI {cli_rates[-2]:6.1f}, service {service_rates[-1]:6.1f}, CLI "
                           f"{cli_rates[-1]:6.1f} samples/s -> ratio {ratios[-1]:.3f}; "
@@ -278,6 +291,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  GET /jobs/{{id}}, idle server, same clients: {latency_line(idle)}")
         print(f"  throughput through the service / CLI, median of {len(ratios)} rounds: "
               f"{statistics.median(ratios):.3f} (rounds: {', '.join(f'{x:.3f}' for x in ratios)})")
+        if server_cpu:
+            print(f"  CPU seconds per round: the campaign in the CLI {statistics.mean(cli_cpu):.1f}; the server "
+                  f"(campaign and requests) {statistics.mean(server_cpu):.1f}; the clients "
+                  f"{loaded.cpu_s / len(server_cpu):.1f}")
         print("  targets: p99 <= 50 ms, 0 failed, ratio >= 0.90")
         print(f"  load average at the end: {loadavg()}")
     return 0 if ok else 1
