@@ -167,7 +167,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     # expiry: a server closing an idle connection just as the client reuses it fails
     # that request (the keep-alive race)
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                timeout_keep_alive=KEEP_ALIVE_S, timeout_graceful_shutdown=15)
+                access_log=args.log_level in ("info", "debug"), timeout_keep_alive=KEEP_ALIVE_S,
+                timeout_graceful_shutdown=15)
     return 0
 
 
