@@ -3,17 +3,23 @@
 Run it with ``gimbal-mc serve`` or ``uvicorn --factory service.app:create_app`` (which
 reads every setting from ``GIMBAL_MC_*`` variables).
 
-What keeps the API responsive while a campaign runs in the same process: the worker
-runs campaigns in its own thread, and the Numba kernels release the GIL (``nogil``),
-so the event loop only competes for the GIL between kernel calls; every route that
-touches SQLite or a file is a plain ``def`` (Starlette runs it in its thread pool), and
-the reads are single-row WAL snapshots that never wait for the worker's writes.
+What keeps the API responsive while a campaign runs: by default (``worker_process``)
+the Worker runs in a child process on the same SQLite file, so the campaign's Python
+code between kernel calls (drawing, pandas, Parquet) never holds this process's GIL;
+the queue is built for several processes, so this costs nothing in correctness. With
+``worker_process = False`` the Worker is a thread here, where the Numba kernels release
+the GIL (``nogil``) and the event loop competes for it only between kernel calls. The
+status poll reads SQLite on the event loop (a WAL snapshot never waits for a writer);
+the routes that write or read files are plain ``def`` (Starlette's thread pool).
 """
 
 from __future__ import annotations
 
 import hmac
 import logging
+import multiprocessing
+import os
+import signal
 import threading
 from contextlib import asynccontextmanager
 
@@ -132,6 +138,83 @@ def make_worker(queue: JobQueue, settings: Settings, runner=None):
                   chunk=settings.chunk_samples)
 
 
+def _die_with_parent(parent_pid: int) -> None:
+    """A worker must not outlive its server (after a kill -9 the restarted server's
+    worker takes the job over): SIGKILL on the parent's death where the kernel sends it
+    (Linux PR_SET_PDEATHSIG), and a watchdog on the parent pid every 0.2 s."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            threading.Event().wait(0.2)
+
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=watch, name="gimbal-mc parent watch", daemon=True).start()
+
+
+def _worker_process_main(settings_data: dict, wake, rate, parent_pid: int) -> None:
+    """The child process: a Worker on the server's data directory until SIGTERM, which
+    stops it cleanly (the job in flight goes back to the queue)."""
+    _die_with_parent(parent_pid)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the server's shutdown stops us
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s:     %(name)s: %(message)s")
+    settings = Settings(**settings_data)
+    queue = JobQueue(settings.data_dir, max_queued=settings.max_queued_jobs)
+    worker = make_worker(queue, settings)
+    worker.start()
+    try:
+        while not stop.is_set():
+            if wake.wait(0.25):
+                wake.clear()
+                worker.wake()
+            rate.value = worker.samples_per_second()
+    finally:
+        worker.stop()
+        queue.close()
+
+
+class WorkerProcess:
+    """A Worker in a child process (spawned: a fresh interpreter, no inherited threads or
+    locks), with the Worker interface the routes use: start, stop, wake, samples_per_second."""
+
+    def __init__(self, settings: Settings):
+        ctx = multiprocessing.get_context("spawn")
+        self._wake = ctx.Event()
+        self._rate = ctx.Value("d", 0.0, lock=False)
+        self._proc = ctx.Process(target=_worker_process_main, name="gimbal-mc worker", daemon=True,
+                                 args=(settings.model_dump(mode="json"), self._wake, self._rate, os.getpid()))
+
+    def start(self) -> None:
+        self._proc.start()
+
+    def stop(self, timeout: float = 20.0) -> None:
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout)
+        if self._proc.is_alive():  # stuck in a chunk: the next worker's stale recovery takes the job
+            self._proc.kill()
+            self._proc.join(5)
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def is_alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def samples_per_second(self) -> float:
+        return float(self._rate.value) if self._proc.is_alive() else 0.0
+
+
 def _openapi(app: FastAPI):
     """The generated schema plus the campaign spec's models, which the execution route
     reads from the raw body (to accept the OGC ``inputs`` wrapper) and so does not declare."""
@@ -166,7 +249,10 @@ def create_app(settings: Settings | None = None, *, start_worker: bool = True, r
         purger = Purger(queue, settings.result_retention_days * 86400.0, settings.purge_interval_s)
         purger.start()
         if start_worker:
-            app.state.worker = make_worker(queue, settings, runner)
+            if settings.worker_process and runner is None:
+                app.state.worker = WorkerProcess(settings)
+            else:
+                app.state.worker = make_worker(queue, settings, runner)
             app.state.worker.start()
         try:
             yield

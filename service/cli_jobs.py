@@ -154,6 +154,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
             runner = make_runner(settings.scheduler)
         except SchedulerError as exc:
             raise InputError("scheduler", str(exc).split(": ", 1)[-1]) from None
+        if settings.worker_process:  # the worker process connects on its own
+            runner.close()
+            runner = None
 
     # the worker's Python (between nogil kernel calls) and the event loop share the GIL;
     # a waiting thread gets it after at most this long (default 5 ms), and a request

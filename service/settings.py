@@ -55,6 +55,8 @@ class Settings(BaseSettings):
                           "of the job, 10..2000")
     purge_interval_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 3600.0
     queue_retry_after_s: Annotated[int, Field(ge=1)] = 30
+    worker_process: bool = Field(True, description="run the worker in a child process (no GIL shared with the "
+                                                   "API); False: a thread of the server process")
 
     def check_exposure(self) -> None:
         """Raise :class:`InsecureBind` when ``host`` is not loopback and no token is set."""

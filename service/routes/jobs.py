@@ -212,7 +212,8 @@ def report(request: Request, job_id: str):
 def health(request: Request):
     worker = request.app.state.worker
     counts = request.app.state.queue.counts()
-    return {"status": "ok", "worker": None if worker is None else "running",
+    alive = worker is not None and getattr(worker, "is_alive", lambda: True)()
+    return {"status": "ok", "worker": None if worker is None else ("running" if alive else "stopped"),
             "jobs": {s.value: counts.get(s, 0) for s in JobStatus}}
 
 

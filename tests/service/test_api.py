@@ -338,9 +338,10 @@ def test_result_paths_cannot_escape_the_data_directory(live_server, done_job):
 
 
 def test_bearer_token_queue_limit_and_retention(server_factory):
-    """One server with a token, room for one queued job and a retention of ~1 s."""
+    """One server with a token, room for one queued job and a retention of ~1 s; its
+    worker is a thread of the server process (the other servers' is a child process)."""
     server = server_factory(token="s3cret-token", max_queued_jobs=1, result_retention_days=1 / 86400,
-                            purge_interval_s=0.3, chunk_samples=200)
+                            purge_interval_s=0.3, chunk_samples=200, worker_process=False)
     import httpx
 
     assert httpx.get(server.url + "/health").status_code == 200  # the liveness probe stays open
