@@ -88,9 +88,20 @@ def cli_rate(spec: CampaignSpec, chunk: int, out: Path) -> tuple[float, bytes, f
 
 
 def process_cpu_s(pid: int) -> float:
-    """User + system CPU seconds of process ``pid``, all threads (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """User + system CPU seconds of process ``pid`` and its live descendants (the
+    server's worker process), all threads (Linux /proc)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    total = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            children = (task / "children").read_text().split()
+        except OSError:
+            continue
+        total += sum(process_cpu_s(int(c)) for c in children)
+    return total
 
 
 def start_server(data: Path, port: int, chunk: int) -> subprocess.Popen:
@@ -293,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{statistics.median(ratios):.3f} (rounds: {', '.join(f'{x:.3f}' for x in ratios)})")
         if server_cpu:
             print(f"  CPU seconds per round: the campaign in the CLI {statistics.mean(cli_cpu):.1f}; the server "
-                  f"(campaign and requests) {statistics.mean(server_cpu):.1f}; the clients "
+                  f"and its worker (campaign and requests) {statistics.mean(server_cpu):.1f}; the clients "
                   f"{loaded.cpu_s / len(server_cpu):.1f}")
         print("  targets: p99 <= 50 ms, 0 failed, ratio >= 0.90")
         print(f"  load average at the end: {loadavg()}")
