@@ -68,7 +68,10 @@ R_M_FIXED = 100.0  # ohm; only K_T/R_M and L_M/R_M are identifiable
 FIT_NAMES: tuple[str, ...] = ("K_T", "J_A", "K_BEMF", "L_M", "K_s_scale")
 #: log10 bounds of the continuous variables
 LOG10_BOUNDS: dict[str, tuple[float, float]] = {
-    "K_T": (-1.0, 3.0),      # in-lbf/A, i.e. K_T/R_M from 1e-3 to 10
+    # in-lbf/A, i.e. K_T/R_M from 1e-3 to 0.2 in-lbf/V: Coulomb friction takes at least
+    # T_C*R_M/K_T = 30 V of motor voltage, so friction is material, as the tables say it is.
+    # Above 0.2 lies a better-scoring but friction-blind optimum (docs/CALIBRATION.md).
+    "K_T": (-1.0, 1.30103),
     "J_A": (-1.0, 5.0),      # in-lbf-s^2
     "K_BEMF": (-2.0, 4.5),   # V-s/rad
     "L_M": (-3.0, 1.0),      # H, i.e. L_M/R_M from 10 us to 0.1 s

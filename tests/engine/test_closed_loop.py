@@ -16,7 +16,10 @@ STATES = {"I_M": "I_M_A", "beta": "beta_rad", "beta_dot": "beta_dot_rad_s", "T_D
 ALPHAS = ("K_V", "T_C", "T_DL")
 T_END = 40.0
 DT_OUT = 0.1
-CASES = {"nominal": {"T_S": 0.0}, "three_reversals": {"T_S": 0.0, "J_A": 8000.0}}
+# motor and inertia fixed here (the values these cases were designed on), so that a
+# recalibrated preset does not change what they exercise
+MOTOR = {"R_M": 100.0, "L_M": 0.1, "K_BEMF": 1.13, "K_T": 10.0, "J_A": 2500.0, "K_s": 50.0}
+CASES = {"nominal": {**MOTOR, "T_S": 0.0}, "three_reversals": {**MOTOR, "T_S": 0.0, "J_A": 8000.0}}
 
 
 def params(case):

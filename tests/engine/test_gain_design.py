@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
 
 import engine
 from engine.gain_design import STATE_NAMES, augmented_plant, lq_design
@@ -55,26 +54,29 @@ def test_plant_eigenvalues_are_the_analytic_motor_poles(preset):
 
 def test_sensitivity_states_are_the_derivative_wrt_K_V(preset):
     """P from the augmented model equals a central difference of the linear plant in K_V
-    under the same input history."""
-    p = preset
+    under the same (constant) input, both computed exactly by matrix exponentials."""
+    from scipy.linalg import expm
 
-    def u(t):
-        return 100.0 * np.sin(0.7 * t) + 50.0
+    p = preset
+    times = np.linspace(0.5, 20.0, 40)
 
     def plant_run(kv):
         A, B = augmented_plant(p.replace(K_V=kv))
-        sol = solve_ivp(lambda t, x: A @ x + B[:, 0] * u(t), (0, 20.0), np.zeros(6), method="Radau",
-                        rtol=1e-10, atol=1e-14, t_eval=np.linspace(0, 20, 41))
-        return sol.y
+        M = np.zeros((7, 7))
+        M[:6, :6] = A
+        M[:6, 6] = B[:, 0] * 100.0  # a 100 V step, carried as a constant seventh state
+        x0 = np.zeros(7)
+        x0[6] = 1.0
+        return np.stack([expm(M * t) @ x0 for t in times], axis=1)[:6]
 
-    h = 1e-3 * p.K_V
+    h = 1e-4 * p.K_V
     fd = (plant_run(p.K_V + h) - plant_run(p.K_V - h)) / (2 * h)
     y = plant_run(p.K_V)
     i_i, i_bd = STATE_NAMES.index("P_I"), STATE_NAMES.index("P_beta_dot")
     for state, sens in ((0, i_i), (2, i_bd)):
         peak = np.abs(fd[state]).max()
         assert peak > 0
-        assert np.max(np.abs(y[sens] - fd[state])) < 1e-3 * peak  # a wrong sign or 1/J_A is O(1)
+        assert np.max(np.abs(y[sens] - fd[state])) < 1e-4 * peak  # a wrong sign or 1/J_A is O(1)
 
 
 def test_bad_weight_names_the_field(preset):

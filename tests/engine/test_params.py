@@ -13,7 +13,10 @@ from engine.params import PARAMETER_NAMES, ParameterError, Parameters, load_pres
 def test_paper_preset_has_the_papers_values():
     p = load_preset("paper")
     assert (p.K_V, p.T_C, p.T_DL, p.T_S, p.sigma) == (81.4, 6.0, 24.0, 12.0, 900.0)
-    assert (p.Kp, p.Ki, p.Kd, p.K_s) == (7430.0, 250.0, 17530.0, 50.0)
+    assert (p.Kp, p.Ki, p.Kd) == (7430.0, 250.0, 17530.0)
+    # K_s is the effective gain: the paper's 50 times a fitted scale (docs/CALIBRATION.md)
+    prov = engine.preset_document("paper")["provenance"]
+    assert prov["paper_gain"] == 50.0 and abs(p.K_s) == pytest.approx(prov["K_s_scale"] * 50.0, rel=1e-12)
     assert p.n_D == 2.0
 
 

@@ -13,6 +13,7 @@ import pandas as pd
 import pytest
 
 from engine.metrics import METRIC_NAMES
+from engine.params import load_preset
 from service.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -29,7 +30,7 @@ def test_simulate_json_nominal_in_process(capsys):
     doc = json.loads(capsys.readouterr().out)
     assert set(METRIC_NAMES) <= doc.keys()
     assert doc["status"] == "ok"
-    assert doc["parameters"]["K_s"] == 50.0
+    assert doc["parameters"]["K_s"] == load_preset("paper").K_s
     assert doc["options"]["t_end_s"] == 150.0
     assert doc["options"]["v_limit_V"] is None  # infinity (no limit) is written as null
     assert 0 < doc["overshoot_pct"] < 100
@@ -48,7 +49,7 @@ def test_simulate_compare_json(capsys):
     assert main(["simulate", "--compare", "--json", "--t-end", "20"]) == 0
     runs = json.loads(capsys.readouterr().out)["compare"]
     assert [r["label"] for r in runs] == ["W/O", "W"]
-    assert [r["parameters"]["K_s"] for r in runs] == [0.0, 50.0]
+    assert [r["parameters"]["K_s"] for r in runs] == [0.0, load_preset("paper").K_s]
 
 
 def test_simulate_table(capsys):
