@@ -3,11 +3,14 @@ paper's two tables (shared/paper/READING.md lists the 20 numbers).
 
 What is fitted and why
 ----------------------
-* Continuous (log10 scale, differential evolution): ``K_T``, ``J_A``, ``K_BEMF``, ``L_M``
-  and ``K_s_scale``. ``R_M`` is held at :data:`R_M_FIXED`: the response depends on the
+* Continuous (log10 scale, differential evolution): ``K_T``, ``J_A``, ``K_BEMF`` and
+  ``K_s_scale``. ``R_M`` is held at :data:`R_M_FIXED`: the response depends on the
   motor only through ``K_T/R_M`` (torque per volt), ``L_M/R_M`` (electrical time constant)
   and ``K_BEMF`` (scale the current by ``R_M`` and the equations are unchanged), so a free
-  ``R_M`` would be an unidentifiable direction.
+  ``R_M`` would be an unidentifiable direction. ``L_M`` is held at :data:`L_M_FIXED`
+  (L_M/R_M = 1 ms): any electrical time constant far below the mechanics' gives the same
+  tables (the objective moves by 6e-6 between 20 us and 1 ms), and a free L_M drifts to
+  needlessly stiff values.
 * ``K_s_scale``: the effective sensitivity gain is ``K_s = K_s_scale * 50``. In the printed
   units the gain of 50 cannot matter: the plant-form filter d(beta_dot)/dK_V is a low-pass
   of ``-beta_dot/J_A`` whose DC gain is at most ``1/K_V`` and whose time constant is at most
@@ -65,7 +68,8 @@ TARGETS: tuple[tuple[str, str, str], ...] = tuple((c, f, m) for c in TABLE_CASES
 
 PAPER_GAIN = 50.0  # V-in-lbf-s^2/rad, the paper's sensitivity gain
 R_M_FIXED = 100.0  # ohm; only K_T/R_M and L_M/R_M are identifiable
-FIT_NAMES: tuple[str, ...] = ("K_T", "J_A", "K_BEMF", "L_M", "K_s_scale")
+L_M_FIXED = 0.1  # H; L_M/R_M = 1 ms, not identifiable from the tables
+FIT_NAMES: tuple[str, ...] = ("K_T", "J_A", "K_BEMF", "K_s_scale")
 #: log10 bounds of the continuous variables
 LOG10_BOUNDS: dict[str, tuple[float, float]] = {
     # in-lbf/A, i.e. K_T/R_M from 1e-3 to 0.2 in-lbf/V: Coulomb friction takes at least
@@ -74,7 +78,6 @@ LOG10_BOUNDS: dict[str, tuple[float, float]] = {
     "K_T": (-1.0, 1.30103),
     "J_A": (-1.0, 5.0),      # in-lbf-s^2
     "K_BEMF": (-2.0, 4.5),   # V-s/rad
-    "L_M": (-3.0, 1.0),      # H, i.e. L_M/R_M from 10 us to 0.1 s
     "K_s_scale": (-1.0, 7.0),
 }
 BANDS: tuple[int, ...] = (2, 5)
@@ -200,14 +203,15 @@ def target_weights(exclude: Sequence[tuple[str, str, str]] = ()) -> np.ndarray:
 # ------------------------------------------------------------------- decision vector
 
 def decode(x: np.ndarray) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
-    """Decision matrix (n, 7): log10 of FIT_NAMES, then band index, sign index.
+    """Decision matrix (n, 6): log10 of FIT_NAMES, then band index, sign index.
     Returns (candidate parameter frame, effective gains (n,), band_pct (n,))."""
     x = np.atleast_2d(x)
     p = {name: 10.0 ** x[:, j] for j, name in enumerate(FIT_NAMES)}
-    band = np.where(np.rint(x[:, 5]) >= 1, 5, 2)
-    sign = np.where(np.rint(x[:, 6]) >= 1, -1.0, 1.0)
+    k = len(FIT_NAMES)
+    band = np.where(np.rint(x[:, k]) >= 1, 5, 2)
+    sign = np.where(np.rint(x[:, k + 1]) >= 1, -1.0, 1.0)
     gains = sign * p.pop("K_s_scale") * PAPER_GAIN
-    frame = pd.DataFrame({**p, "R_M": np.full(len(x), R_M_FIXED)})
+    frame = pd.DataFrame({**p, "R_M": np.full(len(x), R_M_FIXED), "L_M": np.full(len(x), L_M_FIXED)})
     return frame, gains, band
 
 
@@ -261,7 +265,7 @@ def search(derivative: str, v_limit_V: float, *, seed: int, popsize: int = 12, m
             progress(f"  {derivative}/{v_limit_V:g} V: {count[0]} candidates, {time.perf_counter() - t0:.0f} s")
 
     res = differential_evolution(f, bounds(), seed=seed, popsize=popsize, maxiter=maxiter, tol=1e-6,
-                                 integrality=[False] * 5 + [True, True], vectorized=True,
+                                 integrality=[False] * len(FIT_NAMES) + [True, True], vectorized=True,
                                  updating="deferred", polish=False, init="sobol", callback=cb)
     frame, gains, band = decode(res.x)
     params = {k: float(frame[k].iloc[0]) for k in frame.columns}
@@ -285,6 +289,24 @@ def evaluate(parameters: Mapping[str, float], choice: Choice, *, base: Parameter
                         choice.band_pct, t_end_s)[0]
 
 
+#: Outer choices whose objectives differ by less than this fraction are tied: reruns with
+#: another population size move an optimum by about that much (2.040 and 2.055 for the
+#: same rate/none choice), so the optimizer cannot rank them.
+TIE_FRACTION = 0.01
+
+
+def choose(fits: Sequence[Fit]) -> Fit:
+    """The best fit; among those within TIE_FRACTION of it, the engine's default options
+    (derivative on rate, no voltage limit) win the tie, so that every other command, which
+    runs the default options, runs the calibrated model."""
+    best = min(fits, key=lambda f: f.objective)
+    for f in fits:
+        if (f.choice.derivative == "rate" and math.isinf(f.choice.v_limit_V)
+                and f.objective <= best.objective * (1.0 + TIE_FRACTION)):
+            return f
+    return best
+
+
 def calibrate(seed: int = 0, *, popsize: int = 12, maxiter: int = 40,
               derivatives: Sequence[str] = DERIVATIVES, v_limits_V: Sequence[float] = V_LIMITS_V,
               progress: Callable[[str], None] | None = None) -> CalibrationResult:
@@ -301,7 +323,7 @@ def calibrate(seed: int = 0, *, popsize: int = 12, maxiter: int = 40,
                 progress(f"{d}, v_limit {v:g} V: objective {fit.objective:.3f}, band {fit.choice.band_pct}%, "
                          f"sign {fit.choice.sign:+d}, K_s scale {fit.K_s_scale:.4g}, {fit.seconds:.0f} s")
             k += 1
-    best = min(fits, key=lambda f: f.objective)
+    best = choose(fits)
     return CalibrationResult(best=best, fits=fits, seed=seed,
                              settings={"popsize": popsize, "maxiter": maxiter, "derivatives": list(derivatives),
                                        "v_limits_V": [("none" if math.isinf(v) else v) for v in v_limits_V]})
@@ -353,8 +375,8 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
         "# The `paper` preset: Space Station Freedom beta gimbal, \"Space Station Freedom beta",
         "# gimbal control via sensitivity models\" (see shared/paper/).",
         "#",
-        "# Friction and PID gains are the paper's. R_M is fixed (only K_T/R_M and L_M/R_M are",
-        "# identifiable); L_M, K_BEMF, K_T, J_A, the effective sensitivity gain K_s and the",
+        "# Friction and PID gains are the paper's. R_M and L_M are fixed (only K_T/R_M and L_M/R_M",
+        "# matter, and L_M/R_M = 1 ms is not identifiable); K_BEMF, K_T, J_A, the effective gain K_s and the",
         "# discrete options below are FITTED to the paper's two tables by",
         f"# `{command}` (jobs/calibration.py, docs/CALIBRATION.md). Written by that command.",
         "",

@@ -51,14 +51,14 @@ def test_objective_and_acceptance_on_known_values():
 
 
 def test_decode_maps_band_and_sign():
-    x = np.array([[1.0, 2.0, 0.0, -2.0, 0.0, 0.0, 0.0],
-                  [1.0, 2.0, 0.0, -2.0, 1.0, 1.0, 1.0]])
+    x = np.array([[1.0, 2.0, 0.0, 0.0, 0.0, 0.0],
+                  [1.0, 2.0, 0.0, 1.0, 1.0, 1.0]])
     frame, gains, band = cal.decode(x)
     assert list(band) == [2, 5]
     np.testing.assert_allclose(gains, [cal.PAPER_GAIN, -10.0 * cal.PAPER_GAIN])
     np.testing.assert_allclose(frame["K_T"], 10.0)
     np.testing.assert_allclose(frame["J_A"], 100.0)
-    np.testing.assert_allclose(frame["L_M"], 0.01)
+    assert (frame["L_M"] == cal.L_M_FIXED).all()
     assert (frame["R_M"] == cal.R_M_FIXED).all()
 
 
@@ -102,3 +102,16 @@ def test_reduced_calibration_is_reproducible_and_self_consistent(tmp_path):
     residuals, objective = cal.preset_residuals(doc)
     np.testing.assert_allclose(residuals, [r["residual"] for r in doc["provenance"]["residuals"]], atol=1e-6)
     assert objective == pytest.approx(a.best.objective, rel=1e-9)
+
+
+def test_ties_go_to_the_engine_default_options():
+    def fit(d, v, obj):
+        return cal.Fit(choice=cal.Choice(derivative=d, v_limit_V=v), parameters={}, K_s_scale=1.0, objective=obj,
+                       values=np.zeros(len(cal.TARGETS)), evaluations=0, seconds=0.0)
+
+    tied = [fit("error", math.inf, 2.044), fit("rate", math.inf, 2.055), fit("rate", 3000.0, 2.0)]
+    assert cal.choose(tied).objective == 2.0  # 2.055 is not within 1% of 2.0
+    tied[2] = fit("rate", 3000.0, 2.6)
+    assert cal.choose(tied).choice.derivative == "rate" and math.isinf(cal.choose(tied).choice.v_limit_V)
+    clear = [fit("error", math.inf, 1.5), fit("rate", math.inf, 2.055)]
+    assert cal.choose(clear).choice.derivative == "error"
