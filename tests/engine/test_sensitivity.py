@@ -67,7 +67,8 @@ def test_eq3_is_the_jacobian_of_eq1(direction):
             xp[j] += h
             xm[j] -= h
             fd[:, j] = (f(xp, p) - f(xm, p)) / (2 * h)
-        np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-7)
+        # atol: the current row holds R_M/L_M = 1000, whose roundoff in the difference is ~4e-6
+        np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-5)
         for k, name in enumerate(("K_V", "T_C", "T_DL")):
             i = PARAMETER_NAMES.index(name)
             h = 1e-6 * p[i]
