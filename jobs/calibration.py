@@ -31,11 +31,10 @@ it. An unsettled run counts as settling at the horizon ``t_end_s``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -426,7 +425,7 @@ def preset_options(doc: Mapping | None = None) -> tuple[Choice, dict]:
     doc = engine.preset_document("paper") if doc is None else doc
     o = dict(doc.get("options", {}))
     v = o.get("v_limit_V", math.inf)
-    v = float(v) if not isinstance(v, str) else float(v)
+    v = float(v)  # TOML has no infinity literal for us: "inf" is stored as a string
     params = doc["parameters"]
     choice = Choice(band_pct=int(o.get("settling_band_pct", 2)), derivative=str(o.get("derivative", "rate")),
                     sign=1 if params.get("K_s", 0.0) >= 0 else -1, v_limit_V=v)

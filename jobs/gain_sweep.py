@@ -9,7 +9,7 @@ then a lower bound, stated in the output as ``n_unsettled``).
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pandas as pd

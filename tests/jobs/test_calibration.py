@@ -65,7 +65,7 @@ def test_decode_maps_band_and_sign():
 def test_only_K_T_over_R_M_and_L_M_over_R_M_matter():
     """The reason R_M is not fitted: scaling R_M, K_T and L_M together changes nothing."""
     p = engine.load_preset("paper")
-    choice, options = cal.preset_options()
+    _, options = cal.preset_options()
     rows = pd.DataFrame({"R_M": [p.R_M, 3.0 * p.R_M], "K_T": [p.K_T, 3.0 * p.K_T], "L_M": [p.L_M, 3.0 * p.L_M],
                          "T_C": [4.8, 4.8]})
     m = engine.simulate(rows, preset=p, t_end_s=100.0, **options)
@@ -88,7 +88,7 @@ def test_printed_gain_of_50_has_no_measurable_effect():
 
 
 def test_reduced_calibration_is_reproducible_and_self_consistent(tmp_path):
-    kw = dict(popsize=5, maxiter=1, derivatives=("rate",), v_limits_V=(math.inf,))
+    kw = {"popsize": 5, "maxiter": 1, "derivatives": ("rate",), "v_limits_V": (math.inf,)}
     a = cal.calibrate(7, **kw)
     b = cal.calibrate(7, **kw)
     assert a.best.objective == b.best.objective

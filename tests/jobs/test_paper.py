@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 
-import numpy as np
 import pandas as pd
 import pytest
 
@@ -48,7 +47,6 @@ def test_paper_command_reduced_size(tmp_path, capsys):
 
 
 def test_benefit_at_level_zero_is_the_nominal_difference():
-    p, options, band = paper.preset_setup()
     curve = paper.benefit_vs_level([0.0], samples=3)
     nominal = paper.paper_tables()
     model = nominal[(nominal["case"] == "nominal") & (nominal["source"] == "model")].set_index("feedback")
