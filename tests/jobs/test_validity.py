@@ -22,7 +22,10 @@ def smooth():
 
 @pytest.fixture(scope="module")
 def preset():
-    return validity_report(LEVELS, SAMPLES, gains=[0.0], t_end_s=100.0)
+    """The preset with a static friction that holds the gimbal once near the peak: the
+    nominal sticks, so every sample has stick-slip in play (the calibrated preset's own
+    W/O nominal never sticks)."""
+    return validity_report(LEVELS, SAMPLES, gains=[0.0], t_end_s=100.0, nominal={"T_S": 60.0})
 
 
 def rows(t, cls, order):
@@ -61,7 +64,7 @@ def test_stick_slip_is_classified_and_shown(smooth, preset):
     assert np.isfinite(changed.loc[25.0, "traj_rms_error_rad"])
     assert any("not differentiable" in line for line in summary_lines(smooth))
     assert any("| 25% | in_play_changed |" in line for line in level_table(smooth, 0.0))
-    # the preset's nominal sticks: every sample has stick-slip in play, none is hidden
+    # a nominal that sticks: every sample has stick-slip in play, none is hidden
     p = preset.table
     stuck = rows(p, "in_play", 1)
     assert (stuck["n"] == SAMPLES).all() and (stuck["stick_fraction"] == 1.0).all()
