@@ -370,7 +370,8 @@ class CampaignSpec(BaseModel):
     dispersions: dict[str, Dispersion] = Field(default_factory=dict)
     correlation: Correlation | None = None
     sampler: Literal["random", "lhs", "sobol", "saltelli"] = "random"
-    gains: list[Finite] = Field(default_factory=lambda: [0.0, 50.0], min_length=1)
+    #: default: [0, the preset's K_s] (W/O and W); filled in by validation
+    gains: list[Finite] | None = Field(default=None, min_length=1)
     requirements: list[RequirementField] = Field(default_factory=list)
     levels_pct: list[NonNegativePct] | None = Field(default=None, min_length=1, max_length=100)
     adaptive: Adaptive | None = None
@@ -388,7 +389,9 @@ class CampaignSpec(BaseModel):
 
     @field_validator("gains")
     @classmethod
-    def _gains(cls, v: list[float]) -> list[float]:
+    def _gains(cls, v: list[float] | None) -> list[float] | None:
+        if v is None:
+            return None
         if 0.0 not in v:
             raise _custom(
                 "gains_without_reference",
@@ -410,6 +413,9 @@ class CampaignSpec(BaseModel):
     @model_validator(mode="after")
     def _cross_checks(self) -> "CampaignSpec":
         errors: list[InitErrorDetails] = []
+        if self.gains is None:  # W/O and the preset's own gain (the calibrated effective K_s)
+            k_s = float(_nominal(self.preset)[GAIN_PARAMETER]) + 0.0
+            self.gains = [0.0] + ([k_s] if k_s != 0.0 else [])
 
         def err(_loc: tuple, _kind: str, _template: str, _input: Any, **ctx: Any) -> None:
             errors.append(InitErrorDetails(type=_custom(_kind, _template, **ctx), loc=_loc, input=_input))

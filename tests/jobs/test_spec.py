@@ -130,7 +130,8 @@ def test_file_errors(tmp_path):
 def test_examples_load(name, size):
     s = load_spec(EXAMPLES / f"{name}.toml")
     assert s.design_size() == size
-    assert s.gains == [0.0, 50.0]
+    # W/O and the paper preset's effective gain, rounded to three digits in the files
+    assert s.gains[0] == 0.0 and s.gains[1] == pytest.approx(engine.load_preset().K_s, rel=1e-3)
     if name != "paper-oat":
         pct = 25 if "25" in name else 50
         assert set(s.dispersions) == set(engine.FRICTION_NAMES)
@@ -144,7 +145,7 @@ def test_examples_load(name, size):
 
 def test_defaults_and_derived_values():
     s = CampaignSpec.from_mapping(base())
-    assert s.gains == [0.0, 50.0]
+    assert s.gains == [0.0, engine.load_preset().K_s]  # W/O and the preset's own gain
     assert s.preset == "paper" and s.t_end_s == 150.0 and s.sampler == "random"
     assert s.design == "sampled" and s.design_size() == 100 and s.max_size() == 100
     assert s.simulate_kwargs() == {"preset": "paper", "t_end_s": 150.0}
