@@ -163,6 +163,7 @@ def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resu
     if runner is None:
         runner = LocalRunner()
         engine.warmup()
+    _preload_post_processing()
     t0 = time.perf_counter()
     total = checkpoints(spec)[-1]
     done_samples = sum(b - a for a, b in done)
@@ -201,6 +202,26 @@ def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resu
     from jobs.report import build_report  # matplotlib is loaded only here
     build_report(out)
     return RunResult(out, stop_at, rows, ran, time.perf_counter() - t0)
+
+
+def _import_post_processing() -> None:
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.figure  # noqa: F401
+
+    import jobs.drivers  # noqa: F401  (scipy.stats)
+    import jobs.report  # noqa: F401
+    import jobs.stats  # noqa: F401
+
+
+def _preload_post_processing() -> None:
+    """Import the statistics and report modules (scipy.stats, matplotlib: about a second)
+    in a background thread while the chunks simulate: the kernels release the GIL, so the
+    imports cost the campaign a little CPU instead of a second of wall time at the end."""
+    import sys
+    import threading
+
+    if "matplotlib.figure" not in sys.modules:
+        threading.Thread(target=_import_post_processing, name="gimbal-mc preload", daemon=True).start()
 
 
 def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) -> None:
