@@ -18,6 +18,7 @@ from __future__ import annotations
 import hmac
 import logging
 import multiprocessing
+import contextlib
 import os
 import signal
 import threading
@@ -160,10 +161,18 @@ def _die_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="gimbal-mc parent watch", daemon=True).start()
 
 
+#: how much lower than the server the worker process runs (os.nice increment)
+WORKER_NICENESS = 10
+
+
 def _worker_process_main(settings_data: dict, wake, rate, parent_pid: int) -> None:
     """The child process: a Worker on the server's data directory until SIGTERM, which
     stops it cleanly (the job in flight goes back to the queue)."""
     _die_with_parent(parent_pid)
+    # the campaign's kernel threads fill every core: below the server's priority, a status
+    # request is answered as soon as it arrives instead of after the kernels' time slice
+    with contextlib.suppress(OSError):
+        os.nice(WORKER_NICENESS)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the server's shutdown stops us
