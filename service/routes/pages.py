@@ -95,7 +95,9 @@ def _base(request: Request) -> str:
 
 def _page(request: Request, template: str, status_code: int = 200, **values: str) -> HTMLResponse:
     base = _base(request)
-    body = _template(template).substitute(base=html.escape(base), **values)
+    # the bearer-token form is the same on every page: one partial, no $-placeholders of its own
+    token_form = _template("_token_form.html").template.rstrip("\n")
+    body = _template(template).substitute(base=html.escape(base), token_form=token_form, **values)
     return HTMLResponse(body, status_code=status_code, headers=HEADERS)
 
 
