@@ -72,18 +72,18 @@ def spec_json(spec: CampaignSpec) -> str:
 
 def simulate_chunk(spec: CampaignSpec, start: int, stop: int) -> pd.DataFrame:
     """Rows (sample, gain) for samples [start, stop): the drawn parameters, metrics, status."""
-    drawn = draw(spec, start, stop)
+    drawn = draw(spec, start, stop).reset_index(drop=True)
     params = drawn[spec.parameter_columns()]
     frames = []
     for gain in spec.gains:
-        metrics = engine.simulate(params.reset_index(drop=True), gain=gain, **spec.simulate_kwargs())
-        rows = drawn.reset_index(drop=True).copy()
+        metrics = engine.simulate(params, gain=gain, **spec.simulate_kwargs())
+        rows = drawn.copy()
         rows.insert(1, "gain", float(gain))
         metrics["status"] = metrics["status"].astype(str)
         metrics["stick_count"] = metrics["stick_count"].astype("float64")
         parts = [rows, metrics.reset_index(drop=True)]
         if spec.prediction is not None:
-            parts.append(prediction.predicted_metrics(spec, drawn.reset_index(drop=True), gain))
+            parts.append(prediction.predicted_metrics(spec, drawn, gain))
         frames.append(pd.concat(parts, axis=1))
     out = pd.concat(frames, ignore_index=True)
     return out.sort_values(["sample", "gain"], kind="stable").reset_index(drop=True)
