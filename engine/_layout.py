@@ -23,8 +23,8 @@ FILTER_STRIDE = 4
 ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL = range(3)
 
 # options vector (cfg) slots, built by integrate.pack_options
-CFG_STEP, CFG_VLIM, CFG_AW, CFG_Q, CFG_R, CFG_DIV = range(6)
-N_CFG = 6
+CFG_STEP, CFG_VLIM, CFG_AW, CFG_Q, CFG_R, CFG_DIV, CFG_BAND = range(7)
+N_CFG = 7
 
 # metric columns, in metrics.METRIC_NAMES order
 (M_OVERSHOOT, M_PEAK_TIME, M_RISE, M_TS2, M_TS5, M_SSE, M_IAE, M_ISE, M_ENERGY, M_COST,

@@ -480,6 +480,10 @@ def closed_loop_trajectory(p: Parameters, opts: SimOptions, *, dt_out_s: float, 
     from engine.params import PARAMETER_NAMES, ParameterError
     from engine.simulate import _filter_codes, pack_options
 
+    if opts.stick_band_rad_s != 0.0:
+        # the jump conditions at an in-band stick (beta_dot reset to 0) are not derived
+        raise ParameterError("stick_band_rad_s", f"closed-loop sensitivities need the exact Karnopp model, got "
+                             f"{opts.stick_band_rad_s}", "0 with sensitivity='closed_loop' or prediction")
     if not params:
         raise ParameterError("sensitivity_params", "empty", "a non-empty subset of " + ", ".join(SENSITIVITY_PARAMS))
     codes, fb_rel = _filter_codes(opts)

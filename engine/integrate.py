@@ -5,7 +5,7 @@ advanced on a fixed grid of step h = dt_s by ROS34PW2, whose stage matrix
 (I - gamma*h*A)^-1 is built once per sample and mode from the closed loop's linear
 part A: the stiff electrical pole -R_M/L_M and its 1/L_M coupling to the controller
 are treated implicitly, so h is set by the mechanics, not by L_M/R_M. When a step crosses a switching surface
-(beta_dot = 0 while slipping; |K_T*I_M - T_D| = T_S_eff while stuck) the crossing is
+(beta_dot = 0, or the velocity band's stick test, while slipping; |K_T*I_M - T_D| = T_S_eff while stuck) the crossing is
 located by Illinois regula falsi on the integrator's own step map, the step is split
 there, the mode changes, and the rest of the step is taken in the new mode: the grid
 stays aligned and no switching instant is rounded to it.
@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from engine._jit import borrow, inline, njit, pjit, prange
-from engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
+from engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
                             INV_T_DL, N_EXTENDED, N_PARAMS, T_DL)
@@ -353,16 +353,28 @@ def step_mode(y, p, s, cfg, fb):
 
 
 @inline
-def switching_margin(y, p, s):
-    """>= 0 inside the current mode, < 0 (stuck) or <= 0 (slipping) once it must switch."""
+def switching_margin(y, p, s, band):
+    """>= 0 inside the current mode, < 0 (stuck) or <= 0 (slipping) once it must switch.
+
+    Slipping, the surface is s*beta_dot = band: the rate reaching zero (band = 0: reversal
+    or stick) or, with an armed velocity band (:func:`armed_band`), falling into it.
+    """
     if s != 0.0:
-        return s * y[BETA_DOT]
+        return s * y[BETA_DOT] - band
     return holding_limit(p) - abs(holding_torque(y, p))
 
 
 @inline
-def switched(y, p, s):
-    g = switching_margin(y, p, s)
+def armed_band(y, s, band):
+    """The velocity band that applies to a step starting at y: the band while slipping
+    faster than it, else 0. Only a rate falling INTO the band is tested, so a breakaway,
+    which starts at rest inside the band, is not stuck again on its way out."""
+    return band if (band > 0.0 and s != 0.0 and s * y[BETA_DOT] > band) else 0.0
+
+
+@inline
+def switched(y, p, s, band):
+    g = switching_margin(y, p, s, band)
     return g <= 0.0 if s != 0.0 else g < 0.0
 
 
@@ -399,16 +411,17 @@ def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minvs, mwork, wor
     Illinois regula falsi on g(step(u, t)); leaves the state at the returned step in out,
     taken on the switched side of the surface so the event cannot be found twice.
     """
+    band = armed_band(u, s, cfg[CFG_BAND])
     lo = 0.0
-    g_lo = switching_margin(u, p, s)
+    g_lo = switching_margin(u, p, s, band)
     hi = h
     side = 0
     scale = max(abs(g_lo), abs(g_hi))
     for _ in range(80):
         t = illinois_point(lo, hi, g_lo, g_hi)
         partial_step(u, t, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
-        g = switching_margin(out, p, s)
-        lo, hi, g_lo, g_hi, side = illinois_update(t, g, switched(out, p, s), lo, hi, g_lo, g_hi, side)
+        g = switching_margin(out, p, s, band)
+        lo, hi, g_lo, g_hi, side = illinois_update(t, g, switched(out, p, s, band), lo, hi, g_lo, g_hi, side)
         if illinois_converged(g, scale, lo, hi, h):
             break
     if hi != t:
@@ -450,6 +463,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     r = cfg[CFG_STEP]
     q = cfg[CFG_Q]
     rw = cfg[CFG_R]
+    band = cfg[CFG_BAND]
     s = 0.0
     n_torque = holding_torque(y, p)
     if abs(n_torque) > holding_limit(p):
@@ -469,18 +483,19 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
         while h_left > 0.0:
             mode = step_mode(y, p, s, cfg, fb)
+            band_now = armed_band(y, s, band)
             h_try, on_grid = step_plan(grade_h, grade_i, h_left, dt)
             mi = mode
             if not on_grid:
                 invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
                 mi = PARTIAL
             ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
-            event = switched(y_new, p, s)
+            event = switched(y_new, p, s, band_now)
             if not event:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, h_left, grade_h, grade_i)
             else:
-                h = locate_switch(y, h_try, switching_margin(y_new, p, s), p, s, cfg, fb, filters, nf,
+                h = locate_switch(y, h_try, switching_margin(y_new, p, s, band_now), p, s, cfg, fb, filters, nf,
                                   jacs[mode], minvs, mwork, work, ys, f, buf, y_new)
                 h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
             v_new = applied_voltage(y_new, p, cfg, fb)
@@ -490,6 +505,8 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             v_prev = v_new
             for j in range(ny):
                 y[j] = y_new[j]
+            if event and band_now > 0.0 and abs(holding_torque(y, p)) > holding_limit(p):
+                event = False  # into the band but not held: slip on to beta_dot = 0
             if event:
                 events += 1
                 if s != 0.0:

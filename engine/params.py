@@ -196,6 +196,9 @@ class SimOptions:
     r_weight: float = 1e-8
     max_events: int = 20000  # per sample; past it the sample stops with status "event_limit"
     divergence_rad: float = 1e3  # |beta| beyond this: status "diverged"
+    # Karnopp velocity band, rad/s: a slipping rate that falls into |beta_dot| <= band while
+    # |K_T*I_M - T_D| <= T_S_eff sticks there (beta_dot -> 0); 0 = the exact model (docs/MODEL.md)
+    stick_band_rad_s: float = 0.0
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -222,7 +225,7 @@ class SimOptions:
         for p in self.plant_sensitivities:
             if p not in SENSITIVITY_PARAMS:
                 raise ParameterError("plant_sensitivities", f"got {p!r}", ", ".join(SENSITIVITY_PARAMS))
-        for name in ("q_weight", "r_weight"):
+        for name in ("q_weight", "r_weight", "stick_band_rad_s"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ParameterError(name, f"must be finite and >= 0, got {v!r}", ">= 0")

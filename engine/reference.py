@@ -29,6 +29,11 @@ interpolant). The integration then restarts from the event state.
   the sign ``s``). At it ``beta_dot`` is set to 0 exactly and the net torque
   ``N = K_T*I_M - T_D`` decides: ``|N| <= max(T_S, T_C)`` -> **stick** (s = 0), otherwise
   **reverse** (s = sgn N, which is -s whenever the event is genuine).
+* Slipping with a velocity band ``b > 0`` (``stick_band_rad_s``): the event
+  ``s*beta_dot - b`` crossing downward while armed (the rate has been above the band since
+  the last reversal, breakaway or band event), upward while not (it arms the band). At a
+  downward crossing, ``|N| <= T_S_eff`` -> **stick** with ``beta_dot`` set to 0; otherwise
+  the band disarms and slipping goes on to ``beta_dot = 0``.
 * Stuck: events ``N - T_S_eff`` and ``-N - T_S_eff`` crossing upward (two smooth functions
   rather than the kinked ``|N| - T_S_eff``, so ``T_S_eff = 0`` works and the event names
   the direction). At either: **breakaway** with ``s = sgn N`` and ``beta_dot = 0``.
@@ -170,6 +175,7 @@ class _Model:
         self.fb_param = options.feedback_param
         self.fb_state = STATE_NAMES.index(options.feedback_state)
         self.T_eff = max(params.T_S, params.T_C)
+        self.band = float(options.stick_band_rad_s)  # Karnopp velocity band, rad/s (0: exact)
         n = 5 + (4 if self.has_P else 0)
         self.q_iae, self.q_ise, self.q_en = n, n + 1, n + 2
         self.n_state = n + 3
@@ -297,12 +303,16 @@ def _event(fun: Callable, direction: float, tag: str) -> Callable:
     return fun
 
 
-def _segment_events(model: _Model, s: int, sign_e: float, sat: int, div: float) -> list[Callable]:
+def _segment_events(model: _Model, s: int, sign_e: float, sat: int, div: float, armed: bool) -> list[Callable]:
     p = model.p
     KT, T_eff, r, vlim = p.K_T, model.T_eff, model.r, model.vlim
     evs: list[Callable] = []
     if s != 0:
         evs.append(_event(lambda t, y: y[_W], -float(s), "w0"))
+        band = model.band
+        if band > 0.0:  # armed above the band: the rate falling into it; else rising out of it
+            evs.append(_event(lambda t, y: s * y[_W] - band, -1.0, "band") if armed
+                       else _event(lambda t, y: s * y[_W] - band, 1.0, "rearm"))
         if s == sign_e:  # moving towards the target: beta = r can be crossed (at most once)
             evs.append(_event(lambda t, y: y[_B] - r, float(s), "ecross"))
         evs.append(_event(lambda t, y: y[_B] - div, 1.0, "diverged"))
@@ -378,6 +388,7 @@ def reference_run(
     y = model.initial_state()
     t = 0.0
     s = 0  # stuck at rest
+    armed = False  # the velocity band's stick test: armed once slipping faster than the band
     sign_e = _sgn(r)
     vc0 = model.v_cmd(y)
     sat = 0 if (not model.limited or abs(vc0) < model.vlim) else int(_sgn(vc0))
@@ -414,7 +425,7 @@ def reference_run(
                     status = "event_limit"
                     break
                 continue
-        evs = _segment_events(model, s, sign_e, sat, div)
+        evs = _segment_events(model, s, sign_e, sat, div, armed)
         res = solve_ivp(model.rhs(s), (t, t_end), y, method=method, rtol=rtol, atol=atol_vec,
                         max_step=max_step, dense_output=True, events=evs)
         nfev += int(res.nfev)
@@ -444,6 +455,7 @@ def reference_run(
             break
         if "w0" in fired:
             y[_W] = 0.0
+            armed = False
             N = model.net_torque(y)
             if abs(N) <= T_eff:
                 s = 0
@@ -453,10 +465,19 @@ def reference_run(
                 events.append((t, "reverse"))
             else:  # spurious: the rate cannot leave the sign s with N pushing along s;
                 spurious += 1  # continue slipping in the same direction from beta_dot = 0
+        if "rearm" in fired:
+            armed = True
+        if "band" in fired and s != 0:
+            armed = False  # not held: slip on towards beta_dot = 0
+            if abs(model.net_torque(y)) <= T_eff:
+                y[_W] = 0.0
+                s = 0
+                events.append((t, "stick"))
         if "break+" in fired or "break-" in fired:
             N = model.net_torque(y)
             s = int(_sgn(N)) if N != 0 else (1 if "break+" in fired else -1)
             y[_W] = 0.0
+            armed = False
             events.append((t, "breakaway"))
         if "ecross" in fired:
             sign_e = -sign_e

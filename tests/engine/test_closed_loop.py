@@ -114,3 +114,13 @@ def test_values_equal_the_fast_engine_with_a_short_last_step():
     fast = trajectory(p, sensitivity=None, **kw)
     np.testing.assert_allclose(cl[list(STATES.values())].to_numpy(), fast[list(STATES.values())].to_numpy(),
                                rtol=1e-9, atol=1e-10)
+
+
+def test_a_velocity_band_is_refused_by_name():
+    """The jump conditions of an in-band stick (beta_dot reset to 0) are not derived, so
+    exact closed-loop sensitivities refuse a band instead of returning wrong derivatives."""
+    from engine.params import ParameterError
+
+    with pytest.raises(ParameterError) as err:
+        engine.trajectory(engine.load_preset(), t_end_s=5.0, sensitivity="closed_loop", stick_band_rad_s=1e-4)
+    assert err.value.field == "stick_band_rad_s"

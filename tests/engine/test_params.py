@@ -61,6 +61,7 @@ def test_missing_columns_take_the_preset_and_order_is_kept():
 @pytest.mark.parametrize("option, value", [
     ("t_end_s", -1.0), ("dt_s", 0.0), ("derivative", "both"), ("feedback_param", "J_A"),
     ("feedback_state", "z"), ("v_limit_V", -3.0), ("max_events", 0), ("q_weight", -1.0), ("bogus", 1),
+    ("stick_band_rad_s", -1e-3), ("stick_band_rad_s", float("nan")),
 ])
 def test_bad_options_name_the_field(option, value):
     with pytest.raises(ParameterError) as err:

@@ -94,3 +94,41 @@ def test_stick_slip_hunting_without_chatter():
     assert fast.event_count == len(ref.events)
     assert abs(fast.time_stuck_s - ref.metrics["time_stuck_s"]) < 0.05
     assert abs(fast.overshoot_pct - ref.metrics["overshoot_pct"]) < 0.1
+
+
+@pytest.mark.parametrize("band", [1e-4, 1e-3])
+def test_velocity_band_agrees_with_the_reference(band):
+    """The Karnopp velocity band (a rate falling into |beta_dot| <= band while held sticks)
+    in both models: the same events, the same response. While stuck near the target the
+    integrator winds up slowly, so a breakaway instant is ill-conditioned (a state error
+    of 1e-7 moves it by ms); the angle is compared to 5e-4 rad, 2.5% of the 2% band."""
+    samples = friction_samples(seed=7, n=6)
+    base = load_preset()
+    for gain in (0.0, base.K_s):
+        fast = engine.simulate(samples, gain=gain, t_end_s=T_END, stick_band_rad_s=band)
+        assert (fast.status == "ok").all()
+        opts = make_options(t_end_s=T_END, stick_band_rad_s=band)
+        sticks = 0
+        for i, (_, row) in enumerate(samples.iterrows()):
+            p = base.replace(K_s=gain, **{k: float(v) for k, v in row.items()})
+            ref = reference_run(p, opts)
+            traj = engine.trajectory(p, t_end_s=T_END, dt_out_s=1.0, stick_band_rad_s=band)
+            beta_ref = ref.state_at(traj.t_s.to_numpy())["beta_rad"]
+            np.testing.assert_allclose(traj.beta_rad.to_numpy(), beta_ref, rtol=0, atol=5e-4)
+            f = fast.iloc[i]
+            assert abs(f.overshoot_pct - ref.metrics["overshoot_pct"]) < 0.01
+            assert abs(f.settling_time_5pct_s - ref.metrics["settling_time_5pct_s"]) < 0.2
+            sticks += ref.metrics["stick_count"]
+            assert f.stick_count == ref.metrics["stick_count"]
+            assert f.event_count == len(ref.events)
+            assert abs(f.time_stuck_s - ref.metrics["time_stuck_s"]) < 0.1
+        assert sticks >= 1  # the band is exercised
+
+
+def test_velocity_band_sticks_before_the_rate_reaches_zero():
+    """Without a band the nominal W/O run never sticks (it reverses once and creeps in);
+    with one it sticks while still moving slowly, short of where the exact model goes."""
+    exact = engine.simulate({"K_s": [0.0]}, t_end_s=T_END).iloc[0]
+    banded = engine.simulate({"K_s": [0.0]}, t_end_s=T_END, stick_band_rad_s=1e-3).iloc[0]
+    assert exact.stick_count == 0 and banded.stick_count >= 1
+    assert banded.time_stuck_s > 1.0
