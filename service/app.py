@@ -20,6 +20,7 @@ import logging
 import multiprocessing
 import contextlib
 import os
+import re
 import signal
 import threading
 from contextlib import asynccontextmanager
@@ -32,6 +33,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from jobs.queue import JobQueue
 from jobs.spec import CampaignSpec
 from service.routes import Problem, install_problem_handlers, problem_response
+from service.routes.jobs import status_json
 from service.routes.processes import _prefers_html
 from service.settings import Settings
 
@@ -97,6 +99,39 @@ class BodyLimit:
             return message
 
         await self.app(scope, limited, send)
+
+
+#: ``GET /jobs/{id}`` with an id of the queue's alphabet (routes.jobs.JOB_ID)
+STATUS_PATH = re.compile(r"^/jobs/([A-Za-z0-9_-]{1,64})$")
+
+
+class JobStatusFastPath:
+    """``GET /jobs/{id}`` of a known job, answered before FastAPI's routing.
+
+    It is the polling hot path (50 clients polling twice a second are 100 requests/s, on
+    the cores the campaign runs on), and FastAPI's routing, dependency solving and inner
+    middleware cost more than the query and the encoding themselves: 0.16-0.24 ms per
+    request in the app through the router against 0.07 ms here; under uvicorn 0.7-0.8 ms
+    of server CPU per request against 0.43 ms (measured on the 2-core machine). The body
+    is the route's own (``routes.jobs.status_json``); everything else, an unknown id (the
+    route's 404 problem) included, goes on to the app."""
+
+    def __init__(self, app: ASGIApp, queue: JobQueue):
+        self.app = app
+        self.queue = queue
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "GET":
+            match = STATUS_PATH.match(scope["path"])
+            if match is not None:
+                body = status_json(self.queue, match.group(1))
+                if body is not None:
+                    await send({"type": "http.response.start", "status": 200,
+                                "headers": [(b"content-length", str(len(body)).encode("latin-1")),
+                                            (b"content-type", b"application/json")]})
+                    await send({"type": "http.response.body", "body": body})
+                    return
+        await self.app(scope, receive, send)
 
 
 class Purger:
@@ -291,6 +326,8 @@ def create_app(settings: Settings | None = None, *, start_worker: bool = True, r
     else:
         app.include_router(pages.router)
     app.openapi = lambda: _openapi(app)
+    # added first, so innermost: behind the bearer token check like every route
+    app.add_middleware(JobStatusFastPath, queue=queue)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     if settings.token:
         app.add_middleware(BearerAuth, token=settings.token)

@@ -8,6 +8,7 @@ ever joined to a file system path, so a download cannot leave the data directory
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import stat as stat_mod
@@ -15,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.responses import FileResponse, PlainTextResponse, Response
 
 from jobs.queue import Job, JobStatus
 from service.routes import OGC_EXCEPTION, Problem
@@ -62,6 +63,16 @@ def job_status(job: Job) -> dict[str, Any]:
             "updated": _iso(job.updated), "links": job_links(job)}
 
 
+def status_json(queue, job_id: str) -> bytes | None:
+    """The body of ``GET /jobs/{job_id}`` (what JSONResponse would encode), or None for
+    an unknown or malformed id. Shared by the route and by service.app.JobStatusFastPath."""
+    job = queue.get(job_id) if JOB_ID.match(job_id) else None
+    if job is None:
+        return None
+    return json.dumps(job_status(job), ensure_ascii=False, allow_nan=False, indent=None,
+                      separators=(",", ":")).encode("utf-8")
+
+
 def _get_job(request: Request, job_id: str) -> Job:
     job = request.app.state.queue.get(job_id) if JOB_ID.match(job_id) else None
     if job is None:
@@ -95,8 +106,13 @@ def list_jobs(request: Request, status: JobStatus | None = Query(None, descripti
 async def get_job(request: Request, job_id: str):
     # the polling hot path runs on the event loop: one indexed WAL read (tens of
     # microseconds, never waiting for a writer) costs less than the two GIL hand-offs
-    # of a thread-pool round trip while a campaign's Python code holds the GIL
-    return JSONResponse(job_status(_get_job(request, job_id)))
+    # of a thread-pool round trip while a campaign's Python code holds the GIL. A found
+    # job is normally answered before routing, by service.app.JobStatusFastPath; this
+    # route answers the rest (404s) and documents the endpoint
+    body = status_json(request.app.state.queue, job_id)
+    if body is None:
+        raise Problem(404, f"no job {job_id!r}", title="No such job", type_=OGC_EXCEPTION + "no-such-job")
+    return Response(body, media_type="application/json")
 
 
 @router.delete("/jobs/{job_id}", summary="Dismiss a queued or running job (finished chunks are kept)")

@@ -268,6 +268,19 @@ def test_ogc_inputs_wrapper_and_idempotency_key(client):
     assert other.status_code == 201 and other.json()["jobID"] != first.json()["jobID"]
 
 
+def test_job_status_is_the_listed_document(client, done_job):
+    """GET /jobs/{id} is answered ahead of the router (service.app.JobStatusFastPath):
+    the same document as the job list's entry, as JSON; a query string is ignored and
+    another method is still the router's 405."""
+    job_id = done_job[0]["jobID"]
+    r = client.get(f"/jobs/{job_id}", params={"unused": "1"})
+    assert r.status_code == 200 and r.headers["content-type"] == "application/json"
+    assert int(r.headers["content-length"]) == len(r.content)
+    listed = [j for j in client.get("/jobs", params={"limit": 1000}).json()["jobs"] if j["jobID"] == job_id]
+    assert r.json() == listed[0]
+    assert client.put(f"/jobs/{job_id}").status_code == 405
+
+
 def test_unknown_job_is_404(client):
     for path in ("/jobs/AAAAAAAAAAAAAAAAAAAAAA", "/jobs/AAAAAAAAAAAAAAAAAAAAAA/results",
                  "/jobs/AAAAAAAAAAAAAAAAAAAAAA/results/runs.parquet", "/jobs/AAAAAAAAAAAAAAAAAAAAAA/report"):
@@ -359,6 +372,9 @@ def test_bearer_token_queue_limit_and_retention(server_factory):
         # queue limit: one job runs, one waits, the next is refused with Retry-After
         running = c.post(EXECUTE, json=LONG_SPEC).json()["jobID"]
         wait_for(c, running, lambda j: j["status"] == "running")
+        # a job that exists is no exception to the token (its status is answered before routing)
+        r = httpx.get(f"{server.url}/jobs/{running}")
+        assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json"
         queued = c.post(EXECUTE, json={**LONG_SPEC, "name": "second"}).json()["jobID"]
         doc = problem(c.post(EXECUTE, json={**LONG_SPEC, "name": "third"}), 429)
         assert "max_queued = 1" in doc["detail"]
