@@ -17,11 +17,11 @@ What is fitted and why
   ``J_A/K_V``; the fed-back voltage is at most ``50*move/J_A``, which is 0.06 V for any
   ``J_A`` slow enough (>= ~800) to hold it over the 30 s the tables talk about, against
   ~150 V of PID voltage at the edge of the 2% band. docs/CALIBRATION.md has the numbers.
-* Discrete choices: settling band (2% or 5%) and sign of the sensitivity term are integer
-  variables of the same search; derivative placement (rate or error) and the voltage limit
-  (none or one of :data:`V_LIMITS_V`) are options of a whole batch and are searched as an
-  outer loop. The stick-slip velocity band is a documented non-choice: the engine's Karnopp
-  model has a zero-width band with located events.
+* Discrete choices: settling band (2% or 5%), sign of the sensitivity term and the
+  Karnopp stick-slip velocity band (one of :data:`STICK_BANDS_RAD_S`, 0 = the exact
+  model) are integer variables of the same search; a population is simulated in one batch
+  call per distinct velocity band. Derivative placement (rate or error) and the voltage
+  limit (none or one of :data:`V_LIMITS_V`) are searched as an outer loop.
 
 Objective: the 20 residuals (model - paper), each divided by its acceptance tolerance
 (1.5 percentage points of overshoot, 3.5 s of settling), through the soft-L1 loss
@@ -80,6 +80,9 @@ LOG10_BOUNDS: dict[str, tuple[float, float]] = {
     "K_s_scale": (-1.0, 7.0),
 }
 BANDS: tuple[int, ...] = (2, 5)
+#: Karnopp velocity bands searched, rad/s: the exact model (0) and a log grid up to 1e-2,
+#: which is 10% of the peak rate of a 1 rad step in the paper's ~10 s rise
+STICK_BANDS_RAD_S: tuple[float, ...] = (0.0, 1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2)
 DERIVATIVES: tuple[str, ...] = ("rate", "error")
 V_LIMITS_V: tuple[float, ...] = (math.inf, 3000.0)
 T_END_S = 150.0
@@ -93,13 +96,16 @@ class Choice:
     derivative: str = "rate"
     sign: int = 1  # sign of K_s in V_cmd = ... - K_s*S
     v_limit_V: float = math.inf
+    stick_band_rad_s: float = 0.0
 
     def options(self) -> dict:
-        return {"derivative": self.derivative, "v_limit_V": self.v_limit_V}
+        return {"derivative": self.derivative, "v_limit_V": self.v_limit_V,
+                "stick_band_rad_s": self.stick_band_rad_s}
 
     def as_dict(self) -> dict:
         return {"band_pct": self.band_pct, "derivative": self.derivative, "sign": self.sign,
-                "v_limit_V": "none" if math.isinf(self.v_limit_V) else self.v_limit_V}
+                "v_limit_V": "none" if math.isinf(self.v_limit_V) else self.v_limit_V,
+                "stick_band_rad_s": self.stick_band_rad_s}
 
 
 def settling_column(band_pct: int) -> str:
@@ -121,14 +127,33 @@ def case_frame(candidates: pd.DataFrame, base: Parameters, case: str, gains: np.
 
 def case_metrics(candidates: pd.DataFrame, gains_w: np.ndarray, choice_options: Mapping, *,
                  cases: Sequence[str] = TABLE_CASES, base: Parameters | None = None,
-                 t_end_s: float = T_END_S) -> dict[tuple[str, str], pd.DataFrame]:
-    """Metrics of every (case, feedback) for n candidates, in ONE batch call.
+                 t_end_s: float = T_END_S, stick_bands: np.ndarray | None = None
+                 ) -> dict[tuple[str, str], pd.DataFrame]:
+    """Metrics of every (case, feedback) for n candidates, in ONE batch call per distinct
+    velocity band.
 
     ``candidates``: n rows of parameter symbols; ``gains_w``: (n,) effective K_s of the W
-    runs (W/O runs use 0). Returns {(case, "W" or "W/O"): metrics frame of n rows}.
+    runs (W/O runs use 0); ``stick_bands``: (n,) velocity band of each candidate, rad/s
+    (None: ``choice_options``' own, one call). Returns {(case, "W" or "W/O"): metrics
+    frame of n rows}.
     """
     base = load_preset("paper") if base is None else base
     n = len(candidates)
+    if stick_bands is not None:
+        stick_bands = np.broadcast_to(np.asarray(stick_bands, dtype=float), (n,))
+        parts: dict[tuple[str, str], list[pd.DataFrame]] = {}
+        order = []
+        for band in np.unique(stick_bands):
+            rows = np.flatnonzero(stick_bands == band)
+            order.append(rows)
+            got = case_metrics(candidates.iloc[rows], np.asarray(gains_w)[rows],
+                               {**dict(choice_options), "stick_band_rad_s": float(band)}, cases=cases, base=base,
+                               t_end_s=t_end_s)
+            for key, frame in got.items():
+                parts.setdefault(key, []).append(frame)
+        back = np.argsort(np.concatenate(order), kind="stable")
+        return {key: pd.concat(frames, ignore_index=True).iloc[back].reset_index(drop=True)
+                for key, frames in parts.items()}
     zero = np.zeros(n)
     frames, keys = [], []
     for case in cases:
@@ -201,34 +226,46 @@ def target_weights(exclude: Sequence[tuple[str, str, str]] = ()) -> np.ndarray:
 
 # ------------------------------------------------------------------- decision vector
 
-def decode(x: np.ndarray) -> tuple[pd.DataFrame, np.ndarray, np.ndarray]:
-    """Decision matrix (n, 6): log10 of FIT_NAMES, then band index, sign index.
-    Returns (candidate parameter frame, effective gains (n,), band_pct (n,))."""
+def decode(x: np.ndarray, stick_bands: Sequence[float] = STICK_BANDS_RAD_S
+           ) -> tuple[pd.DataFrame, np.ndarray, np.ndarray, np.ndarray]:
+    """Decision matrix (n, 7): log10 of FIT_NAMES, then settling-band index, sign index,
+    velocity-band index into ``stick_bands`` (n, 6 when there is only one band to choose).
+    Returns (candidate parameter frame, effective gains (n,), band_pct (n,),
+    stick_band_rad_s (n,))."""
     x = np.atleast_2d(x)
     p = {name: 10.0 ** x[:, j] for j, name in enumerate(FIT_NAMES)}
     k = len(FIT_NAMES)
     band = np.where(np.rint(x[:, k]) >= 1, 5, 2)
     sign = np.where(np.rint(x[:, k + 1]) >= 1, -1.0, 1.0)
+    idx = (np.clip(np.rint(x[:, k + 2]).astype(int), 0, len(stick_bands) - 1) if x.shape[1] > k + 2
+           else np.zeros(len(x), dtype=int))
+    stick = np.asarray(stick_bands, dtype=float)[idx]
     gains = sign * p.pop("K_s_scale") * PAPER_GAIN
     frame = pd.DataFrame({**p, "R_M": np.full(len(x), R_M_FIXED), "L_M": np.full(len(x), L_M_FIXED)})
-    return frame, gains, band
+    return frame, gains, band, stick
 
 
-def bounds() -> list[tuple[float, float]]:
-    return [LOG10_BOUNDS[n] for n in FIT_NAMES] + [(0, 1), (0, 1)]
+def bounds(stick_bands: Sequence[float] = STICK_BANDS_RAD_S) -> list[tuple[float, float]]:
+    extra = [(0, len(stick_bands) - 1)] if len(stick_bands) > 1 else []
+    return [LOG10_BOUNDS[n] for n in FIT_NAMES] + [(0, 1), (0, 1)] + extra
 
 
 @dataclass
 class Fit:
-    """The best candidate of one outer (derivative, voltage limit) search."""
+    """The best candidate of one outer (derivative, voltage limit, exact or banded) search."""
 
     choice: Choice
     parameters: dict[str, float]
     K_s_scale: float
-    objective: float
+    objective: float  # objective_of_values, whichever objective the search minimized
     values: np.ndarray  # (20,) model values in TARGETS order
     evaluations: int
     seconds: float
+    violation: float = math.nan  # acceptance_violation: 0 when every acceptance criterion is met
+
+    @property
+    def criteria_met(self) -> int:
+        return sum(acceptance(self.values).values())
 
 
 @dataclass
@@ -241,11 +278,19 @@ class CalibrationResult:
 
 def search(derivative: str, v_limit_V: float, *, seed: int, popsize: int = 12, maxiter: int = 40,
            base: Parameters | None = None, progress: Callable[[str], None] | None = None,
-           exclude: Sequence[tuple[str, str, str]] = ()) -> Fit:
-    """Differential evolution over the continuous variables, band and sign for one
-    (derivative, voltage limit); the whole population is evaluated in one batch."""
+           exclude: Sequence[tuple[str, str, str]] = (), stick_bands: Sequence[float] = (0.0,),
+           objective: str = "residuals") -> Fit:
+    """Differential evolution over the continuous variables, settling band, sign and
+    velocity band (one of ``stick_bands``) for one (derivative, voltage limit); the whole
+    population is evaluated in one batch call per distinct velocity band.
+
+    ``objective``: "residuals" (:func:`objective_of_values`) or "acceptance"
+    (:func:`acceptance_violation` first, the residuals' objective as the tie-break)."""
     from scipy.optimize import differential_evolution
 
+    if objective not in OBJECTIVES:
+        raise engine.ParameterError("objective", f"got {objective!r}", " or ".join(OBJECTIVES))
+    stick_bands = tuple(float(b) for b in stick_bands)
     base = load_preset("paper") if base is None else base
     opts = {"derivative": derivative, "v_limit_V": v_limit_V}
     weights = target_weights(exclude)
@@ -254,26 +299,33 @@ def search(derivative: str, v_limit_V: float, *, seed: int, popsize: int = 12, m
 
     def f(xt: np.ndarray) -> np.ndarray:
         x = xt.T
-        frame, gains, band = decode(x)
-        vals = model_values(case_metrics(frame, gains, opts, base=base), band)
+        frame, gains, band, stick = decode(x, stick_bands)
+        vals = model_values(case_metrics(frame, gains, opts, base=base, stick_bands=stick), band)
         count[0] += len(x)
-        return objective_of_values(vals, weights)
+        return score(vals)
+
+    def score(vals: np.ndarray) -> np.ndarray:
+        loss = objective_of_values(vals, weights)
+        return loss if objective == "residuals" else ACCEPTANCE_WEIGHT * acceptance_violation(vals) + loss
 
     def cb(xk, convergence=None):
         if progress is not None:
             progress(f"  {derivative}/{v_limit_V:g} V: {count[0]} candidates, {time.perf_counter() - t0:.0f} s")
 
-    res = differential_evolution(f, bounds(), seed=seed, popsize=popsize, maxiter=maxiter, tol=1e-6,
-                                 integrality=[False] * len(FIT_NAMES) + [True, True], vectorized=True,
+    dims = bounds(stick_bands)
+    res = differential_evolution(f, dims, seed=seed, popsize=popsize, maxiter=maxiter, tol=1e-6,
+                                 integrality=[False] * len(FIT_NAMES) + [True] * (len(dims) - len(FIT_NAMES)),
+                                 vectorized=True,
                                  updating="deferred", polish=False, init="sobol", callback=cb)
-    frame, gains, band = decode(res.x)
+    frame, gains, band, stick = decode(res.x, stick_bands)
     params = {k: float(frame[k].iloc[0]) for k in frame.columns}
     choice = Choice(band_pct=int(band[0]), derivative=derivative, sign=int(np.sign(gains[0])),
-                    v_limit_V=v_limit_V)
+                    v_limit_V=v_limit_V, stick_band_rad_s=float(stick[0]))
     params["K_s"] = float(gains[0])
     vals = evaluate(params, choice, base=base)
     return Fit(choice=choice, parameters=params, K_s_scale=abs(float(gains[0])) / PAPER_GAIN,
-               objective=float(objective_of_values(vals, weights)), values=vals, evaluations=count[0],
+               objective=float(objective_of_values(vals, weights)),
+               violation=float(acceptance_violation(vals[None, :])[0]), values=vals, evaluations=count[0],
                seconds=time.perf_counter() - t0)
 
 
@@ -295,9 +347,20 @@ TIE_FRACTION = 0.01
 
 
 def choose(fits: Sequence[Fit]) -> Fit:
-    """The best fit; among those within TIE_FRACTION of it, the engine's default options
-    (derivative on rate, no voltage limit) win the tie, so that every other command, which
-    runs the default options, runs the calibrated model."""
+    """The fit to publish.
+
+    1. Only fits that meet the most acceptance criteria compete.
+    2. Among them, a velocity band (stick_band_rad_s > 0) is adopted only if no fit of the
+       exact model is left: exact closed-loop sensitivities, and so ``engine.predict`` and
+       ``gimbal-mc validity``, need the exact model, so a band has to earn its place by
+       meeting more of the paper than the exact model can.
+    3. The best objective; among those within TIE_FRACTION of it, the engine's default
+       options (derivative on rate, no voltage limit) win the tie, so that every other
+       command, which runs the default options, runs the calibrated model."""
+    most = max(f.criteria_met for f in fits)
+    fits = [f for f in fits if f.criteria_met == most]
+    exact = [f for f in fits if f.choice.stick_band_rad_s == 0.0]
+    fits = exact or fits
     best = min(fits, key=lambda f: f.objective)
     for f in fits:
         if (f.choice.derivative == "rate" and math.isinf(f.choice.v_limit_V)
@@ -306,26 +369,49 @@ def choose(fits: Sequence[Fit]) -> Fit:
     return best
 
 
+#: the two stick-slip models searched as outer choices: the exact model, and a velocity
+#: band chosen by the search from STICK_BANDS_RAD_S[1:]
+STICK_MODELS: dict[str, tuple[float, ...]] = {"exact": (0.0,), "band": STICK_BANDS_RAD_S[1:]}
+
+
 def calibrate(seed: int = 0, *, popsize: int = 12, maxiter: int = 40,
               derivatives: Sequence[str] = DERIVATIVES, v_limits_V: Sequence[float] = V_LIMITS_V,
+              stick_models: Sequence[str] = tuple(STICK_MODELS), objective: str = "residuals",
               progress: Callable[[str], None] | None = None) -> CalibrationResult:
-    """Outer loop over (derivative, voltage limit), inner differential evolution seeded
-    with ``seed + k`` for the k-th outer combination; the best objective wins."""
+    """Outer loop over (stick-slip model, derivative, voltage limit), inner differential
+    evolution seeded with ``seed + k`` for the k-th outer combination (the exact model's
+    combinations first, so their seeds do not depend on whether bands are searched);
+    :func:`choose` picks the fit to publish."""
+    for m in stick_models:
+        if m not in STICK_MODELS:
+            raise engine.ParameterError("stick_models", f"got {m!r}", " or ".join(STICK_MODELS))
     base = load_preset("paper")
     fits = []
     k = 0
-    for d in derivatives:
-        for v in v_limits_V:
-            fit = search(d, float(v), seed=seed + k, popsize=popsize, maxiter=maxiter, base=base, progress=progress)
-            fits.append(fit)
-            if progress is not None:
-                progress(f"{d}, v_limit {v:g} V: objective {fit.objective:.3f}, band {fit.choice.band_pct}%, "
-                         f"sign {fit.choice.sign:+d}, K_s scale {fit.K_s_scale:.4g}, {fit.seconds:.0f} s")
-            k += 1
+    for m in stick_models:
+        for d in derivatives:
+            for v in v_limits_V:
+                fit = search(d, float(v), seed=seed + k, popsize=popsize, maxiter=maxiter, base=base,
+                             progress=progress, stick_bands=STICK_MODELS[m], objective=objective)
+                fits.append(fit)
+                if progress is not None:
+                    progress(f"{m}, {d}, v_limit {v:g} V: objective {fit.objective:.3f}, acceptance violation "
+                             f"{fit.violation:.3f} ({fit.criteria_met} of 4 met), band {fit.choice.band_pct}%, "
+                             f"stick band {fit.choice.stick_band_rad_s:g} rad/s, sign {fit.choice.sign:+d}, "
+                             f"K_s scale {fit.K_s_scale:.4g}, {fit.seconds:.0f} s")
+                k += 1
     best = choose(fits)
     return CalibrationResult(best=best, fits=fits, seed=seed,
                              settings={"popsize": popsize, "maxiter": maxiter, "derivatives": list(derivatives),
-                                       "v_limits_V": [("none" if math.isinf(v) else v) for v in v_limits_V]})
+                                       "v_limits_V": [("none" if math.isinf(v) else v) for v in v_limits_V],
+                                       "stick_models": list(stick_models), "objective": objective})
+
+
+def fit_key(fit: Fit) -> str:
+    """A fit's outer choice as a name: ``{derivative}_{limit}``, plus ``_band`` for a banded model."""
+    c = fit.choice
+    key = f"{c.derivative}_{'none' if math.isinf(c.v_limit_V) else int(c.v_limit_V)}"
+    return key if c.stick_band_rad_s == 0.0 else key + "_band"
 
 
 # ---------------------------------------------------------------------- the preset file
@@ -347,6 +433,32 @@ def acceptance(values: np.ndarray) -> dict[str, bool]:
     out["W overshoot <= W/O + 1 pp"] = all(
         v[(c, "W", "overshoot_pct")] <= v[(c, "W/O", "overshoot_pct")] + 1.0 for c in TABLE_CASES)
     return out
+
+
+OBJECTIVES: tuple[str, ...] = ("residuals", "acceptance")
+#: weight of the acceptance violation over the residuals' objective in objective="acceptance"
+ACCEPTANCE_WEIGHT = 10.0
+
+
+def acceptance_violation(values: np.ndarray) -> np.ndarray:
+    """How far (n, 20) model values are from meeting :func:`acceptance`, shape (n,): the
+    sum of hinge losses, each in units of its tolerance (1.5 pp, 3.5 s); 0 when all four
+    criteria are met (W < W/O is met at W = W/O here)."""
+    values = np.atleast_2d(values)
+    v = {t: values[:, i] for i, t in enumerate(TARGETS)}
+    os_tol, ts_tol = TOLERANCE["overshoot_pct"], TOLERANCE["settling_time_s"]
+    total = np.zeros(len(values))
+    for f in FEEDBACK:
+        paper_os, paper_ts = PAPER_TABLE[("nominal", f)]
+        total += np.maximum(0.0, np.abs(v[("nominal", f, "overshoot_pct")] - paper_os) - 1.5) / os_tol
+        total += np.maximum(0.0, np.abs(v[("nominal", f, "settling_time_s")] - paper_ts) - 3.5) / ts_tol
+    for c in TABLE_CASES:
+        w, wo = v[(c, "W", "settling_time_s")], v[(c, "W/O", "settling_time_s")]
+        total += (np.maximum(0.0, np.abs(w - wo) - 2.0) if c == "T_C+20%" else np.maximum(0.0, w - wo)) / ts_tol
+        total += np.maximum(0.0, v[(c, "W", "overshoot_pct")] - v[(c, "W/O", "overshoot_pct")] - 1.0) / os_tol
+    total += np.maximum(0.0, 1.5 * v[("T_C-20%", "W", "settling_time_s")]
+                        - v[("T_C-20%", "W/O", "settling_time_s")]) / ts_tol
+    return total
 
 
 def _toml_value(v) -> str:
@@ -385,6 +497,8 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
         f"seed = {result.seed}",
         'objective = "mean over the 20 table numbers of 2*(sqrt(1 + r^2) - 1), r = (model - paper) / tolerance; tolerance 1.5 pp overshoot, 3.5 s settling; unsettled = settling at t_end_s"',
         f"objective_value = {fit.objective!r}",
+        f"searched_for = {_toml_value(result.settings.get('objective', 'residuals'))}",
+        f"acceptance_violation = {fit.violation!r}",
         f"rms_normalized = {float(rms_of_values(fit.values))!r}",
         f"t_end_s = {T_END_S!r}",
         f"popsize = {result.settings.get('popsize')}",
@@ -401,8 +515,13 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
         lines.append(f"{_toml_value(k)} = {_toml_value(bool(ok))}")
     lines += ["", "[provenance.searched]"]
     for f in result.fits:
-        key = f"{f.choice.derivative}_{'none' if math.isinf(f.choice.v_limit_V) else int(f.choice.v_limit_V)}"
-        lines.append(f"{key} = {f.objective!r}")
+        lines.append(f"{fit_key(f)} = {f.objective!r}")
+    lines += ["", "# per outer choice: the velocity band it chose (rad/s), its acceptance violation",
+              "# (0 = all four criteria met) and how many of the four criteria it meets",
+              "[provenance.searched_detail]"]
+    for f in result.fits:
+        lines.append(f"{fit_key(f)} = {{ stick_band_rad_s = {f.choice.stick_band_rad_s!r}, "
+                     f"violation = {f.violation!r}, criteria_met = {f.criteria_met} }}")
     lines += ["", "# one row per number of the paper's tables: paper value, model value, model - paper"]
     for (case, fb, metric), model, paper in zip(TARGETS, fit.values, paper_values()):
         lines += ["[[provenance.residuals]]",
@@ -413,6 +532,7 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
               f"settling_band_pct = {fit.choice.band_pct}",
               f"derivative = {_toml_value(fit.choice.derivative)}",
               f"v_limit_V = {_toml_value(float(fit.choice.v_limit_V))}",
+              f"stick_band_rad_s = {float(fit.choice.stick_band_rad_s)!r}",
               "", "[parameters]"]
     units = {s.symbol: s.unit for s in engine.params.PARAMETER_SPECS}
     for name in engine.PARAMETER_NAMES:
@@ -428,7 +548,8 @@ def preset_options(doc: Mapping | None = None) -> tuple[Choice, dict]:
     v = float(v)  # TOML has no infinity literal for us: "inf" is stored as a string
     params = doc["parameters"]
     choice = Choice(band_pct=int(o.get("settling_band_pct", 2)), derivative=str(o.get("derivative", "rate")),
-                    sign=1 if params.get("K_s", 0.0) >= 0 else -1, v_limit_V=v)
+                    sign=1 if params.get("K_s", 0.0) >= 0 else -1, v_limit_V=v,
+                    stick_band_rad_s=float(o.get("stick_band_rad_s", 0.0)))
     return choice, choice.options()
 
 

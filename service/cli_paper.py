@@ -49,9 +49,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if not (math.isfinite(v) and v > 0):
             raise InputError("v-limit", f"got {raw!r}", "'none' or a voltage > 0")
         v_limits.append(v)
+    stick_models = tuple(dict.fromkeys(args.stick_model or cal.STICK_MODELS))
     result = cal.calibrate(args.seed, popsize=args.popsize, maxiter=args.maxiter, derivatives=derivatives,
-                           v_limits_V=v_limits, progress=_progress(args.quiet))
+                           v_limits_V=v_limits, stick_models=stick_models, objective=args.objective,
+                           progress=_progress(args.quiet))
     command = f"gimbal-mc calibrate --seed {args.seed} --popsize {args.popsize} --maxiter {args.maxiter}"
+    if args.objective != "residuals":
+        command += f" --objective {args.objective}"
+    if args.stick_model:
+        command += "".join(f" --stick-model {m}" for m in stick_models)
     text = cal.preset_text(result, command=command)
     out = Path(args.out) if args.out else Path(cal.__file__).resolve().parents[1] / "engine" / "presets" / "paper.toml"
     out.write_text(text)
@@ -64,6 +70,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         return 0
     print(cal.result_table(best.values).to_string(index=False, float_format=lambda v: f"{v:.2f}"))
     print(f"objective (mean soft-L1 of residual/tolerance) {best.objective:.4f}; "
+          f"acceptance violation {best.violation:.4f}; "
           f"RMS of residual/tolerance {float(cal.rms_of_values(best.values)):.4f}; choice {best.choice.as_dict()}; "
           f"K_s scale {best.K_s_scale:.4g}")
     for k, ok in cal.acceptance(best.values).items():
@@ -173,6 +180,12 @@ def register(sub) -> None:
                      help="derivative placements to search (repeatable; default both)")
     cal.add_argument("--v-limit", action="append", metavar="V",
                      help="voltage limits to search: 'none' or volts (repeatable; default none and 3000)")
+    cal.add_argument("--stick-model", action="append", choices=("exact", "band"),
+                     help="stick-slip models to search: the exact Karnopp model and/or a velocity band "
+                          "(repeatable; default both)")
+    cal.add_argument("--objective", choices=("residuals", "acceptance"), default="residuals",
+                     help="residuals: the 20 table numbers (default); acceptance: the issue's four acceptance "
+                          "criteria first, the residuals as tie-break")
     cal.add_argument("--quiet", action="store_true", help="no progress lines")
     cal.add_argument("--json", action="store_true", help="print JSON")
     cal.set_defaults(func=cmd_calibrate)

@@ -53,8 +53,11 @@ def test_objective_and_acceptance_on_known_values():
 def test_decode_maps_band_and_sign():
     x = np.array([[1.0, 2.0, 0.0, 0.0, 0.0, 0.0],
                   [1.0, 2.0, 0.0, 1.0, 1.0, 1.0]])
-    frame, gains, band = cal.decode(x)
+    frame, gains, band, stick = cal.decode(x)
     assert list(band) == [2, 5]
+    assert list(stick) == [0.0, 0.0]  # no velocity-band column: the only (first) choice
+    _, _, _, stick = cal.decode(np.column_stack([x, [0.0, 3.0]]))
+    assert list(stick) == [0.0, cal.STICK_BANDS_RAD_S[3]]
     np.testing.assert_allclose(gains, [cal.PAPER_GAIN, -10.0 * cal.PAPER_GAIN])
     np.testing.assert_allclose(frame["K_T"], 10.0)
     np.testing.assert_allclose(frame["J_A"], 100.0)
@@ -93,12 +96,17 @@ def test_reduced_calibration_is_reproducible_and_self_consistent(tmp_path):
     b = cal.calibrate(7, **kw)
     assert a.best.objective == b.best.objective
     assert a.best.parameters == b.best.parameters
+    assert [cal.fit_key(f) for f in a.fits] == ["rate_none", "rate_none_band"]
+    assert a.fits[0].choice.stick_band_rad_s == 0.0 and a.fits[1].choice.stick_band_rad_s > 0.0
     assert np.isfinite(a.best.objective) and a.best.evaluations > 0
     text = cal.preset_text(a, command="test")
     doc = tomllib.loads(text)
     assert doc["provenance"]["seed"] == 7
     assert len(doc["provenance"]["residuals"]) == len(cal.TARGETS)
     engine.Parameters.from_mapping(doc["parameters"])  # a valid parameter set
+    assert doc["options"]["stick_band_rad_s"] == a.best.choice.stick_band_rad_s
+    assert doc["provenance"]["acceptance_violation"] == pytest.approx(
+        float(cal.acceptance_violation(a.best.values)[0]))
     residuals, objective = cal.preset_residuals(doc)
     np.testing.assert_allclose(residuals, [r["residual"] for r in doc["provenance"]["residuals"]], atol=1e-6)
     assert objective == pytest.approx(a.best.objective, rel=1e-9)
@@ -115,3 +123,39 @@ def test_ties_go_to_the_engine_default_options():
     assert cal.choose(tied).choice.derivative == "rate" and math.isinf(cal.choose(tied).choice.v_limit_V)
     clear = [fit("error", math.inf, 1.5), fit("rate", math.inf, 2.055)]
     assert cal.choose(clear).choice.derivative == "error"
+
+
+def test_acceptance_violation_is_zero_exactly_when_every_criterion_is_met():
+    paper = cal.paper_values()
+    assert float(cal.acceptance_violation(paper)[0]) == 0.0
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        v = paper + rng.normal(0.0, 3.0, paper.shape)
+        met = all(cal.acceptance(v).values())
+        assert (float(cal.acceptance_violation(v)[0]) == 0.0) == met
+    worse = paper.copy()
+    worse[cal.TARGETS.index(("nominal", "W", "overshoot_pct"))] -= 1.5 + 0.75  # half a tolerance beyond
+    assert float(cal.acceptance_violation(worse)[0]) == pytest.approx(0.5)
+
+
+def test_a_velocity_band_must_meet_more_of_the_paper_than_the_exact_model():
+    """The exact model wins unless a banded fit meets more acceptance criteria: the band
+    costs the exact closed-loop sensitivities (prediction, validity)."""
+    paper = cal.paper_values()
+    one_miss = paper.copy()
+    one_miss[cal.TARGETS.index(("T_C-20%", "W/O", "settling_time_s"))] = 30.0
+
+    def fit(band, obj, values):
+        return cal.Fit(choice=cal.Choice(stick_band_rad_s=band), parameters={}, K_s_scale=1.0, objective=obj,
+                       values=values, evaluations=0, seconds=0.0)
+
+    exact, banded = fit(0.0, 2.0, one_miss), fit(3e-3, 1.0, one_miss)
+    assert cal.choose([exact, banded]) is exact  # same criteria met: better objective is not enough
+    banded = fit(3e-3, 3.0, paper)
+    assert cal.choose([exact, banded]) is banded  # meets all four
+
+
+def test_search_refuses_an_unknown_objective():
+    with pytest.raises(engine.ParameterError) as err:
+        cal.search("rate", math.inf, seed=0, objective="rms")
+    assert err.value.field == "objective"
