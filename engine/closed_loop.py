@@ -10,7 +10,8 @@ that the W matrix stays at its nominal value (a W-method keeps its order with an
 matrix, so this is the derivative of an equally accurate discretisation; the
 difference is of the order of the integration error).
 
-Where the right-hand side switches (reversal, sticking, breakaway) the event time
+Where the right-hand side switches (reversal, sticking, breakaway, sticking inside a
+velocity band, whose reset sets beta_dot and all its derivatives to 0) the event time
 itself depends on alpha. There the jets are carried across with the second-order jump
 conditions: with delta the (zero-valued) shift of the event time solved from
 g(y + F- delta + 1/2 dF-/dt delta^2) = 0,
@@ -29,14 +30,14 @@ import numpy as np
 import pandas as pd
 
 from engine._jit import njit
-from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_STEP, CFG_VLIM, FILTER_STRIDE,
+from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_STEP, CFG_VLIM, FILTER_STRIDE,
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
 from engine.control import initial_current
 from engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
-                              mode_after_switch, sign, step_mode, step_plan)
+                              armed_band, mode_after_switch, sign, step_mode, step_plan)
 from engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from engine.plant import dahl_shape, dahl_shape_slope
 
@@ -226,16 +227,16 @@ def jet_step(u, h, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, p
 # ------------------------------------------------------------------ switching
 
 @njit
-def _margin(y, p, s):
+def _margin(y, p, s, band):
     """Value-level switching margin, as engine.integrate.switching_margin on jets."""
     if s != 0.0:
-        return s * y[BETA_DOT, 0]
+        return s * y[BETA_DOT, 0] - band
     return max(p[T_S], p[T_C]) - abs(p[K_T] * y[I_M, 0] - y[T_D, 0])
 
 
 @njit
-def _switched(y, p, s):
-    g = _margin(y, p, s)
+def _switched(y, p, s, band):
+    g = _margin(y, p, s, band)
     return g <= 0.0 if s != 0.0 else g < 0.0
 
 
@@ -343,9 +344,10 @@ def jet_partial_step(u, h, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filter
 
 
 @njit
-def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jac, minv, mwork, g_hi, out):
+def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jac, minv, mwork, g_hi, band,
+            out):
     lo = 0.0
-    g_lo = _margin(u, p, s)
+    g_lo = _margin(u, p, s, band)
     hi = h
     side = 0
     scale = max(abs(g_lo), abs(g_hi))
@@ -353,8 +355,8 @@ def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work
     for _ in range(80):
         t = illinois_point(lo, hi, g_lo, g_hi)
         jet_partial_step(u, t, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
-        g = _margin(out, p, s)
-        lo, hi, g_lo, g_hi, side = illinois_update(t, g, _switched(out, p, s), lo, hi, g_lo, g_hi, side)
+        g = _margin(out, p, s, band)
+        lo, hi, g_lo, g_hi, side = illinois_update(t, g, _switched(out, p, s, band), lo, hi, g_lo, g_hi, side)
         if illinois_converged(g, scale, lo, hi, h):
             break
     if hi != t:
@@ -428,6 +430,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
             for j in range(ny):
                 vals[j] = y[j, 0]
             mode = step_mode(vals, p, s, cfg, fb)
+            band_now = armed_band(vals, s, cfg[CFG_BAND])
             h_try, on_grid = step_plan(grade_h, grade_i, h_left, dt)
             if on_grid:
                 jet_step(y, dt, minvs[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
@@ -436,16 +439,18 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
                 jet_step(y, h_try, minv_part, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
                          work, y_new)
-            event = _switched(y_new, p, s)
+            event = _switched(y_new, p, s, band_now)
             if not event:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, h_left, grade_h, grade_i)
             else:
                 h = _locate(y, h_try, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jacs[mode],
-                            minv_part, mwork, _margin(y_new, p, s), y_new)
+                            minv_part, mwork, _margin(y_new, p, s, band_now), band_now, y_new)
                 h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
             t += h
             y[:, :] = y_new
+            if event and band_now > 0.0 and abs(p[K_T] * y[I_M, 0] - y[T_D, 0]) > max(p[T_S], p[T_C]):
+                event = False  # into the band but not held: no switch, the flow goes on
             if event:
                 events += 1
                 n_t = p[K_T] * y[I_M, 0] - y[T_D, 0]
@@ -480,10 +485,6 @@ def closed_loop_trajectory(p: Parameters, opts: SimOptions, *, dt_out_s: float, 
     from engine.params import PARAMETER_NAMES, ParameterError
     from engine.simulate import _filter_codes, pack_options
 
-    if opts.stick_band_rad_s != 0.0:
-        # the jump conditions at an in-band stick (beta_dot reset to 0) are not derived
-        raise ParameterError("stick_band_rad_s", f"closed-loop sensitivities need the exact Karnopp model, got "
-                             f"{opts.stick_band_rad_s}", "0 with sensitivity='closed_loop' or prediction")
     if not params:
         raise ParameterError("sensitivity_params", "empty", "a non-empty subset of " + ", ".join(SENSITIVITY_PARAMS))
     codes, fb_rel = _filter_codes(opts)

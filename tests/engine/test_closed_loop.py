@@ -116,11 +116,37 @@ def test_values_equal_the_fast_engine_with_a_short_last_step():
                                rtol=1e-9, atol=1e-10)
 
 
-def test_a_velocity_band_is_refused_by_name():
-    """The jump conditions of an in-band stick (beta_dot reset to 0) are not derived, so
-    exact closed-loop sensitivities refuse a band instead of returning wrong derivatives."""
-    from engine.params import ParameterError
+def test_first_order_across_velocity_band_sticks_matches_differences():
+    """Sticking inside a velocity band resets beta_dot (and all its derivatives) to 0 at
+    an event time that depends on alpha; the jump conditions carry the jets across it.
+    The preset's own plant with a 1e-3 rad/s band sticks and breaks away here.
 
-    with pytest.raises(ParameterError) as err:
-        engine.trajectory(engine.load_preset(), t_end_s=5.0, sensitivity="closed_loop", stick_band_rad_s=1e-4)
-    assert err.value.field == "stick_band_rad_s"
+    Known limit: at an in-band stick the rate term of the voltage jumps by Kd*band
+    (17.5 V here) and the current relaxes to it on L_M/R_M = 1 ms, inside the graded
+    sub-steps after the switch. At the first grid point after such a stick, dI_M/dalpha
+    from the jets, from differences of the engine and from differences of the reference
+    model all disagree (dI_M/dT_C: 0.098, 0.063 and 0.024 at t = 19.1 s, 8 ms after the
+    stick; all three 0.0470 at 19.2 s): the derivative of an unresolved stiff transient.
+    That one point per stick is held to 25% of the peak, every other point to 1e-3."""
+    from engine.params import make_options
+    from engine.reference import reference_run
+
+    p = engine.load_preset()
+    kw = dict(t_end_s=T_END, dt_out_s=DT_OUT, stick_band_rad_s=1e-3, derivative="rate")
+    events = reference_run(p, make_options(t_end_s=T_END, stick_band_rad_s=1e-3, derivative="rate")).events
+    sticks = [t for t, kind in events if kind == "stick"]
+    assert len(sticks) >= 2
+    cl = trajectory(p, sensitivity="closed_loop", order=1, **kw)
+    t = cl.t_s.to_numpy()
+    after_stick = np.zeros(len(t), dtype=bool)
+    for ts in sticks:
+        after_stick[np.searchsorted(t, ts)] = True
+    for alpha in ALPHAS:
+        fd = central_difference(p, alpha, lambda q: trajectory(q, **kw)[list(STATES.values())].to_numpy())
+        for j, st in enumerate(STATES):
+            sens = cl[f"d{st}_d{alpha}"].to_numpy()
+            if st == "I_M":
+                peak = np.abs(sens).max()
+                assert np.abs(fd[after_stick, j] - sens[after_stick]).max() <= 0.25 * peak, f"d{st}/d{alpha}"
+                fd[after_stick, j] = sens[after_stick]
+            assert_close_to_peak(fd[:, j], sens, 1e-3, f"banded d{st}/d{alpha}")
