@@ -168,6 +168,25 @@ def parameter_table(samples: Any, base: Parameters) -> np.ndarray:
 
 DERIVATIVE_MODES = ("rate", "error")
 PLANT_STATES_FOR_FEEDBACK = STATE_NAMES
+#: the model choices the paper leaves open, as calibrated into the `paper` preset
+MODEL_OPTION_NAMES = ("derivative", "v_limit_V", "stick_band_rad_s")
+
+
+def calibrated_model_options() -> dict[str, Any]:
+    """The `paper` preset's ``[options]`` model choices (derivative placement, voltage
+    limit, velocity band), written by ``gimbal-mc calibrate``. They are SimOptions'
+    defaults, so every command runs the calibrated model unless told otherwise."""
+    text = resources.files("engine.presets").joinpath("paper.toml").read_text()
+    o = tomllib.loads(text).get("options", {})
+    return {"derivative": str(o.get("derivative", "rate")),
+            "v_limit_V": float(o.get("v_limit_V", math.inf)),  # TOML has no inf literal: stored as "inf"
+            "stick_band_rad_s": float(o.get("stick_band_rad_s", 0.0))}
+
+
+_CALIBRATED = calibrated_model_options()
+#: the model with none of the calibrated choices: derivative on rate, no voltage limit, the
+#: exact Karnopp stick-slip (zero-width band); pass as ``**EXACT_MODEL_OPTIONS``
+EXACT_MODEL_OPTIONS: dict[str, Any] = {"derivative": "rate", "v_limit_V": math.inf, "stick_band_rad_s": 0.0}
 
 
 @dataclass(frozen=True)
@@ -181,13 +200,16 @@ class SimOptions:
     ``K_s*S`` is the state-feedback convention u = -K x; after a positive move
     S is negative (about -move/J_A), so a positive K_s adds a positive, slowly
     fading bias that helps the integrator through Coulomb friction.
+
+    ``derivative``, ``v_limit_V`` and ``stick_band_rad_s`` default to the calibrated
+    `paper` preset's choices (:func:`calibrated_model_options`).
     """
 
     t_end_s: float = 150.0
     dt_s: float = 0.05
     step_rad: float = 1.0
-    derivative: str = "rate"  # "rate": -Kd*beta_dot; "error": Kd*de/dt (ideal: an impulse at t=0)
-    v_limit_V: float = math.inf  # voltage limit; inf = none (the paper states none)
+    derivative: str = _CALIBRATED["derivative"]  # "rate": -Kd*beta_dot; "error": Kd*de/dt (an impulse at t=0)
+    v_limit_V: float = _CALIBRATED["v_limit_V"]  # voltage limit; inf = none (the paper states none)
     anti_windup_time_s: float = 1.0  # back-calculation tracking time constant, used only when limited
     feedback_param: str = "K_V"
     feedback_state: str = "beta_dot"
@@ -198,7 +220,7 @@ class SimOptions:
     divergence_rad: float = 1e3  # |beta| beyond this: status "diverged"
     # Karnopp velocity band, rad/s: a slipping rate that falls into |beta_dot| <= band while
     # |K_T*I_M - T_D| <= T_S_eff sticks there (beta_dot -> 0); 0 = the exact model (docs/MODEL.md)
-    stick_band_rad_s: float = 0.0
+    stick_band_rad_s: float = _CALIBRATED["stick_band_rad_s"]
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:

@@ -354,9 +354,11 @@ def choose(fits: Sequence[Fit]) -> Fit:
        exact model is left: exact closed-loop sensitivities, and so ``engine.predict`` and
        ``gimbal-mc validity``, need the exact model, so a band has to earn its place by
        meeting more of the paper than the exact model can.
-    3. The best objective; among those within TIE_FRACTION of it, the engine's default
-       options (derivative on rate, no voltage limit) win the tie, so that every other
-       command, which runs the default options, runs the calibrated model."""
+    3. The best objective; among those within TIE_FRACTION of it, the simpler controller
+       (derivative on rate, no voltage limit) wins the tie.
+
+    The published choice becomes the preset's ``[options]``, which are SimOptions'
+    defaults (engine.params.calibrated_model_options): every command runs it."""
     most = max(f.criteria_met for f in fits)
     fits = [f for f in fits if f.criteria_met == most]
     exact = [f for f in fits if f.choice.stick_band_rad_s == 0.0]

@@ -11,6 +11,7 @@ import pytest
 
 import engine
 from engine import trajectory
+from engine.params import EXACT_MODEL_OPTIONS
 
 STATES = {"I_M": "I_M_A", "beta": "beta_rad", "beta_dot": "beta_dot_rad_s", "T_D": "T_D_inlbf"}
 ALPHAS = ("K_V", "T_C", "T_DL")
@@ -22,12 +23,17 @@ MOTOR = {"R_M": 100.0, "L_M": 0.1, "K_BEMF": 1.13, "K_T": 10.0, "J_A": 2500.0, "
 CASES = {"nominal": {**MOTOR, "T_S": 0.0}, "three_reversals": {**MOTOR, "T_S": 0.0, "J_A": 8000.0}}
 
 
+# the motor of an earlier calibration of the paper preset, with its effective gain
+BANDED_PLANT = {"R_M": 100.0, "L_M": 0.1, "K_BEMF": 0.014236142469981882, "K_T": 10.917507025491997,
+                "J_A": 2480.3729615503853, "K_s": -268972.9406949727}
+
+
 def params(case):
     return engine.load_preset().replace(**CASES[case])
 
 
 def run(p, **kw):
-    return trajectory(p, gain=50.0, t_end_s=T_END, dt_out_s=DT_OUT, **kw)
+    return trajectory(p, gain=50.0, t_end_s=T_END, dt_out_s=DT_OUT, **{**EXACT_MODEL_OPTIONS, **kw})
 
 
 @pytest.fixture(scope="module", params=list(CASES))
@@ -39,7 +45,7 @@ def case(request):
 
 def test_cases_reverse_but_never_stick(case):
     name, p, _ = case
-    m = engine.simulate({k: [v] for k, v in p.as_dict().items()}, t_end_s=T_END)
+    m = engine.simulate({k: [v] for k, v in p.as_dict().items()}, t_end_s=T_END, **EXACT_MODEL_OPTIONS)
     assert m.stick_count.iloc[0] == 0
     assert m.event_count.iloc[0] >= (4 if name == "three_reversals" else 2)  # breakaway + reversals
 
@@ -119,7 +125,8 @@ def test_values_equal_the_fast_engine_with_a_short_last_step():
 def test_first_order_across_velocity_band_sticks_matches_differences():
     """Sticking inside a velocity band resets beta_dot (and all its derivatives) to 0 at
     an event time that depends on alpha; the jump conditions carry the jets across it.
-    The preset's own plant with a 1e-3 rad/s band sticks and breaks away here.
+    BANDED_PLANT (the motor of an earlier calibration) with a 1e-3 rad/s band sticks and
+    breaks away here.
 
     Known limit: at an in-band stick the rate term of the voltage jumps by Kd*band
     (17.5 V here) and the current relaxes to it on L_M/R_M = 1 ms, inside the graded
@@ -131,7 +138,7 @@ def test_first_order_across_velocity_band_sticks_matches_differences():
     from engine.params import make_options
     from engine.reference import reference_run
 
-    p = engine.load_preset()
+    p = engine.load_preset().replace(**BANDED_PLANT)
     kw = dict(t_end_s=T_END, dt_out_s=DT_OUT, stick_band_rad_s=1e-3, derivative="rate")
     events = reference_run(p, make_options(t_end_s=T_END, stick_band_rad_s=1e-3, derivative="rate")).events
     sticks = [t for t, kind in events if kind == "stick"]

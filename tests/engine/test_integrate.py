@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 
 import engine
-from engine.params import FRICTION_NAMES, load_preset, make_options
+from engine.params import EXACT_MODEL_OPTIONS, FRICTION_NAMES, load_preset, make_options
 from engine.reference import reference_run
 
 
@@ -48,9 +48,9 @@ def test_a_failing_sample_is_a_status_and_the_batch_goes_on():
 
 
 def test_unsettled_is_reported_not_invented():
-    short = engine.simulate(None, gain=0.0, t_end_s=10.0).iloc[0]
+    short = engine.simulate(None, gain=0.0, t_end_s=2.0).iloc[0]  # still rising
     assert short.status == "unsettled" and np.isnan(short.settling_time_5pct_s)
-    mid = engine.simulate(None, gain=0.0, t_end_s=50.0).iloc[0]
+    mid = engine.simulate(None, gain=0.0, t_end_s=20.0).iloc[0]
     assert mid.status == "unsettled_2pct"
     assert np.isnan(mid.settling_time_2pct_s) and mid.settling_time_5pct_s < 50.0
 
@@ -63,12 +63,17 @@ def test_unsettled_is_reported_not_invented():
     {"feedback_param": "T_C", "feedback_state": "beta"},
 ])
 def test_control_options_agree_with_the_reference(options):
+    """Each option on top of the exact model (derivative on rate, no limit, no band)."""
+    options = {**EXACT_MODEL_OPTIONS, **options}
     p = load_preset()
     fast = engine.simulate(None, gain=50.0, t_end_s=80.0, **options).iloc[0]
     ref = reference_run(p.replace(K_s=50.0), make_options(t_end_s=80.0, **options))
     assert abs(fast.overshoot_pct - ref.metrics["overshoot_pct"]) < 0.1
     assert fast.stick_count == ref.metrics["stick_count"]
-    assert abs(fast.peak_voltage_V - ref.metrics["peak_voltage_V"]) <= 1e-3 * ref.metrics["peak_voltage_V"] + 1.0
+    # derivative on error: the peak comes within a millisecond of the t = 0 impulse, where
+    # the graded sub-steps sample it; 0.4% is the measured error there (docs/MODEL.md)
+    rel = 5e-3 if options["derivative"] == "error" else 1e-3
+    assert abs(fast.peak_voltage_V - ref.metrics["peak_voltage_V"]) <= rel * ref.metrics["peak_voltage_V"] + 1.0
 
 
 def test_voltage_limit_is_respected_and_changes_the_response():

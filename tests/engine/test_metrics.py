@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import engine
-from engine.params import load_preset
+from engine.params import EXACT_MODEL_OPTIONS, load_preset
 
 DT = 0.05
 CASES = {
@@ -45,8 +45,9 @@ def test_integral_metrics_against_quadrature_of_a_fine_trajectory():
     Simpson's rule on a trajectory ten times finer (same model)."""
     from scipy.integrate import simpson
 
-    fine = engine.trajectory(gain=50.0, t_end_s=150.0, dt_out_s=0.005, dt_s=0.005, sensitivity=None)
-    m = engine.simulate(None, gain=50.0, t_end_s=150.0, q_weight=2.0, r_weight=1e-7).iloc[0]
+    fine = engine.trajectory(gain=50.0, t_end_s=150.0, dt_out_s=0.005, dt_s=0.005, sensitivity=None,
+                             **EXACT_MODEL_OPTIONS)
+    m = engine.simulate(None, gain=50.0, t_end_s=150.0, q_weight=2.0, r_weight=1e-7, **EXACT_MODEL_OPTIONS).iloc[0]
     e = 1.0 - fine.beta_rad.to_numpy()
     v = fine.V_M_V.to_numpy()
     t = fine.t_s.to_numpy()

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import engine
+from engine.params import EXACT_MODEL_OPTIONS as EXACT
 from engine.predict import PREDICTED_METRICS, predict, predict_trajectories, prediction_basis
 
 ALPHAS = ("K_V", "T_C", "T_DL")
@@ -18,14 +19,23 @@ DIRECTION = np.array([1.0, -0.7, 0.5])  # relative deltas per unit of d
 LEVELS = (0.16, 0.08, 0.04, 0.02)
 
 
+# the motor of an earlier calibration and the exact model, on which these cases (and the
+# scan grid) were designed; the calibrated preset rises three times faster
+EARLIER_PLANT = {"K_BEMF": 0.014236142469981882, "K_T": 10.917507025491997, "J_A": 2480.3729615503853}
+
+
+def earlier_plant():
+    return engine.load_preset().replace(**EARLIER_PLANT)
+
+
 def no_stick_params():
-    return engine.load_preset().replace(T_S=0.0)
+    return earlier_plant().replace(T_S=0.0)
 
 
 @pytest.fixture(scope="module", params=[0.0, 50.0], ids=["W/O", "K_s=50"])
 def case(request):
     p = no_stick_params()
-    basis = prediction_basis(p, gain=request.param, t_end_s=80.0, dt_out_s=0.25)
+    basis = prediction_basis(p, gain=request.param, t_end_s=80.0, dt_out_s=0.25, **EXACT)
     return p, request.param, basis
 
 
@@ -35,7 +45,8 @@ def dispersed(p, rel):
 
 def simulated(p, gain, rel, t_end_s=80.0):
     samples = {**dispersed(p, rel), "T_S": [0.0]}
-    metrics, traj = engine.simulate_with_trajectories(samples, record=[0], gain=gain, t_end_s=t_end_s, dt_out_s=0.25)
+    metrics, traj = engine.simulate_with_trajectories(samples, preset=p, record=[0], gain=gain, t_end_s=t_end_s,
+                                                      dt_out_s=0.25, **EXACT)
     return metrics.iloc[0], traj["beta_rad"].to_numpy()
 
 
@@ -69,7 +80,7 @@ def test_overshoot_error_shrinks_with_both_orders(case):
     def simulated_at(rel):
         d = rel * directions
         samples = {a: getattr(p, a) * (1 + d[:, i]) for i, a in enumerate(ALPHAS)}
-        return d, engine.simulate(samples | {"T_S": np.zeros(len(d))}, gain=gain, t_end_s=80.0)
+        return d, engine.simulate(samples | {"T_S": np.zeros(len(d))}, preset=p, gain=gain, t_end_s=80.0, **EXACT)
 
     # the directions along which no level sticks (checked on every simulated sample below)
     smooth = np.logical_and.reduce([simulated_at(rel)[1]["stick_count"].to_numpy() == 0 for rel in levels])
@@ -96,7 +107,7 @@ def test_zero_delta_is_the_nominal_run_exactly(case):
         assert np.array_equal(pred[1], basis.beta[:, 0])
     # the jets' value part is the fast engine's trajectory
     _, traj = engine.simulate_with_trajectories({k: [v] for k, v in p.as_dict().items()}, record=[0], gain=gain,
-                                                t_end_s=80.0, dt_out_s=0.25)
+                                                t_end_s=80.0, dt_out_s=0.25, **EXACT)
     assert np.abs(traj["beta_rad"].to_numpy() - basis.beta[:, 0]).max() < 1e-12
 
 
@@ -140,9 +151,9 @@ def numpy_metrics(t, beta, r):
 
 
 def test_kernel_metrics_match_a_numpy_reading_on_a_fine_grid():
-    p = engine.load_preset()
-    coarse = prediction_basis(p, gain=0.0)
-    fine = prediction_basis(p, gain=0.0, dt_out_s=0.05)
+    p = earlier_plant()
+    coarse = prediction_basis(p, gain=0.0, **EXACT)
+    fine = prediction_basis(p, gain=0.0, dt_out_s=0.05, **EXACT)
     rng = np.random.default_rng(3)
     deltas = {a: rng.uniform(-0.3, 0.3, 40) for a in ALPHAS}
     pred = predict(deltas, basis=coarse, relative=True)
@@ -159,12 +170,12 @@ def test_kernel_metrics_match_a_numpy_reading_on_a_fine_grid():
 
 
 def test_the_scan_grid_changes_no_metric():
-    p = engine.load_preset()
+    p = earlier_plant()
     rng = np.random.default_rng(11)
     deltas = {a: rng.uniform(-0.5, 0.5, 3000) for a in ALPHAS}
-    every_step = predict(deltas, basis=prediction_basis(p, gain=0.0, dt_out_s=0.05), relative=True)
+    every_step = predict(deltas, basis=prediction_basis(p, gain=0.0, dt_out_s=0.05, **EXACT), relative=True)
     for dt in (0.25, 1.0, 2.0):
-        coarse = predict(deltas, basis=prediction_basis(p, gain=0.0, dt_out_s=dt), relative=True)
+        coarse = predict(deltas, basis=prediction_basis(p, gain=0.0, dt_out_s=dt, **EXACT), relative=True)
         assert np.allclose(coarse.to_numpy(), every_step.to_numpy(), rtol=0, atol=1e-9, equal_nan=True), dt
 
 

@@ -16,7 +16,13 @@ SPEC = {
     "dispersions": {p: {"kind": "uniform", "pct": 25} for p in ("K_V", "T_C", "T_DL")} | {"T_S": {"kind": "fixed",
                                                                                               "value": 7.0}},
     "prediction": {"orders": [1, 2]},
+    # the exact model on the motor of an earlier calibration, on which the counts above
+    # were designed (the calibrated preset's velocity band sticks every sample)
+    "options": {"derivative": "rate", "stick_band_rad_s": 0.0},
 }
+SPEC["dispersions"] |= {"K_BEMF": {"kind": "fixed", "value": 0.014236142469981882},
+                        "K_T": {"kind": "fixed", "value": 10.917507025491997},
+                        "J_A": {"kind": "fixed", "value": 2480.3729615503853}}
 
 
 def spec(**changes):

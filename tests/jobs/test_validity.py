@@ -12,12 +12,16 @@ from service.cli import main
 
 LEVELS = (5.0, 10.0, 25.0)
 SAMPLES = 40
+# the exact model on the motor of an earlier calibration, on which these figures were
+# designed; the calibrated preset's model (a velocity band) is exercised by the CLI test
+EARLIER = {"K_BEMF": 0.014236142469981882, "K_T": 10.917507025491997, "J_A": 2480.3729615503853}
+EXACT = {"derivative": "rate", "stick_band_rad_s": 0.0}
 
 
 @pytest.fixture(scope="module")
 def smooth():
     """T_S = 0: the holding limit is T_C and the nominal never sticks."""
-    return validity_report(LEVELS, SAMPLES, gains=[0.0], t_end_s=100.0, nominal={"T_S": 0.0})
+    return validity_report(LEVELS, SAMPLES, gains=[0.0], t_end_s=100.0, nominal={"T_S": 0.0, **EARLIER}, **EXACT)
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +29,7 @@ def preset():
     """The preset with a static friction that holds the gimbal once near the peak: the
     nominal sticks, so every sample has stick-slip in play (the calibrated preset's own
     W/O nominal never sticks)."""
-    return validity_report(LEVELS, SAMPLES, gains=[0.0], t_end_s=100.0, nominal={"T_S": 60.0})
+    return validity_report(LEVELS, SAMPLES, gains=[0.0], t_end_s=100.0, nominal={"T_S": 60.0, **EARLIER}, **EXACT)
 
 
 def rows(t, cls, order):
