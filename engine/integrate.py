@@ -473,7 +473,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     recording = rec.shape[0] > 0
     if recording:
         _record(rec, 0, 0.0, y, v_prev, nf)
-    events = 0
+    events = 1 if s != 0.0 else 0  # a breakaway at t = 0 (the derivative impulse) is an event too
     status = -1
     t = 0.0
     grade_h = 0.0  # > 0: the segment being taken in graded sub-steps after a switch

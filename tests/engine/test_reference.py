@@ -153,7 +153,9 @@ def test_the_calibrated_model_agrees_with_the_reference_on_the_paper_cases():
         for gain in (base.K_s, 0.0):
             p = base.replace(K_s=gain, **{k: getattr(base, k) * m for k, m in changes.items()})
             fast = engine.simulate(None, preset=p, t_end_s=150.0).iloc[0]
-            ref = reference_run(p, opts).metrics
+            run = reference_run(p, opts)
+            ref = run.metrics
+            assert fast.event_count == len(run.events)  # the t = 0 breakaway of the impulse included
             assert abs(fast.overshoot_pct - ref["overshoot_pct"]) < 0.01
             for col in ("settling_time_2pct_s", "settling_time_5pct_s"):
                 assert abs(fast[col] - ref[col]) < 0.05, col
