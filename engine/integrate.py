@@ -405,13 +405,12 @@ def illinois_converged(g, scale, lo, hi, h):
 
 
 @borrow
-def locate_switch(u, h, g_hi, p, s, cfg, fb, filters, nf, jac, minvs, mwork, work, ys, f, buf, out):
+def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwork, work, ys, f, buf, out):
     """Step size in (0, h] at which the step map from u crosses the switching surface.
 
     Illinois regula falsi on g(step(u, t)); leaves the state at the returned step in out,
     taken on the switched side of the surface so the event cannot be found twice.
     """
-    band = armed_band(u, s, cfg[CFG_BAND])
     lo = 0.0
     g_lo = switching_margin(u, p, s, band)
     hi = h
@@ -495,8 +494,8 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, h_left, grade_h, grade_i)
             else:
-                h = locate_switch(y, h_try, switching_margin(y_new, p, s, band_now), p, s, cfg, fb, filters, nf,
-                                  jacs[mode], minvs, mwork, work, ys, f, buf, y_new)
+                h = locate_switch(y, h_try, switching_margin(y_new, p, s, band_now), p, s, band_now, cfg, fb,
+                                  filters, nf, jacs[mode], minvs, mwork, work, ys, f, buf, y_new)
                 h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
             v_new = applied_voltage(y_new, p, cfg, fb)
             metrics_update(acc, t, h, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,

@@ -164,23 +164,39 @@ def parameter_table(samples: Any, base: Parameters) -> np.ndarray:
     return table
 
 
+# --------------------------------------------------------------------------- preset files
+
+PRESETS = ("paper",)
+
+
+def preset_document(name: str) -> dict[str, Any]:
+    """The preset's TOML document (parameters and provenance), from package data."""
+    if name not in PRESETS:
+        raise ParameterError("preset", f"unknown preset {name!r}", ", ".join(PRESETS))
+    text = resources.files("engine.presets").joinpath(f"{name}.toml").read_text()
+    return tomllib.loads(text)
+
+
 # --------------------------------------------------------------------------- options
 
 DERIVATIVE_MODES = ("rate", "error")
 PLANT_STATES_FOR_FEEDBACK = STATE_NAMES
-#: the model choices the paper leaves open, as calibrated into the `paper` preset
-MODEL_OPTION_NAMES = ("derivative", "v_limit_V", "stick_band_rad_s")
 
 
-def calibrated_model_options() -> dict[str, Any]:
-    """The `paper` preset's ``[options]`` model choices (derivative placement, voltage
-    limit, velocity band), written by ``gimbal-mc calibrate``. They are SimOptions'
-    defaults, so every command runs the calibrated model unless told otherwise."""
-    text = resources.files("engine.presets").joinpath("paper.toml").read_text()
-    o = tomllib.loads(text).get("options", {})
+def model_options(doc: Mapping[str, Any]) -> dict[str, Any]:
+    """The model choices of a preset document's ``[options]`` table (derivative
+    placement, voltage limit, velocity band), as SimOptions keyword arguments; a choice
+    the table leaves out is the exact model's (EXACT_MODEL_OPTIONS)."""
+    o = doc.get("options", {})
     return {"derivative": str(o.get("derivative", "rate")),
             "v_limit_V": float(o.get("v_limit_V", math.inf)),  # TOML has no inf literal: stored as "inf"
             "stick_band_rad_s": float(o.get("stick_band_rad_s", 0.0))}
+
+
+def calibrated_model_options() -> dict[str, Any]:
+    """The `paper` preset's model choices, written by ``gimbal-mc calibrate``. They are
+    SimOptions' defaults, so every command runs the calibrated model unless told otherwise."""
+    return model_options(preset_document("paper"))
 
 
 _CALIBRATED = calibrated_model_options()
@@ -277,17 +293,6 @@ def make_options(**options: Any) -> SimOptions:
 
 
 # --------------------------------------------------------------------------- presets
-
-PRESETS = ("paper",)
-
-
-def preset_document(name: str) -> dict[str, Any]:
-    """The preset's TOML document (parameters and provenance), from package data."""
-    if name not in PRESETS:
-        raise ParameterError("preset", f"unknown preset {name!r}", ", ".join(PRESETS))
-    text = resources.files("engine.presets").joinpath(f"{name}.toml").read_text()
-    return tomllib.loads(text)
-
 
 def load_preset(name: str = "paper") -> Parameters:
     return Parameters.from_mapping(preset_document(name)["parameters"])

@@ -468,7 +468,7 @@ def reference_run(
         if "rearm" in fired:
             armed = True
         if "band" in fired and s != 0:
-            armed = False  # not held: slip on towards beta_dot = 0
+            armed = False  # held: stuck; not held: slip on towards beta_dot = 0
             if abs(model.net_torque(y)) <= T_eff:
                 y[_W] = 0.0
                 s = 0

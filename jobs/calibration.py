@@ -545,13 +545,9 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
 def preset_options(doc: Mapping | None = None) -> tuple[Choice, dict]:
     """(Choice, SimOptions kwargs) of the preset document's [options] table."""
     doc = engine.preset_document("paper") if doc is None else doc
-    o = dict(doc.get("options", {}))
-    v = o.get("v_limit_V", math.inf)
-    v = float(v)  # TOML has no infinity literal for us: "inf" is stored as a string
     params = doc["parameters"]
-    choice = Choice(band_pct=int(o.get("settling_band_pct", 2)), derivative=str(o.get("derivative", "rate")),
-                    sign=1 if params.get("K_s", 0.0) >= 0 else -1, v_limit_V=v,
-                    stick_band_rad_s=float(o.get("stick_band_rad_s", 0.0)))
+    choice = Choice(band_pct=int(doc.get("options", {}).get("settling_band_pct", 2)),
+                    sign=1 if params.get("K_s", 0.0) >= 0 else -1, **engine.params.model_options(doc))
     return choice, choice.options()
 
 
