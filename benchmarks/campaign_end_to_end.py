@@ -47,11 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cold", action="store_true", help="also time `gimbal-mc run` in a new process")
     args = parser.parse_args(argv)
 
-    import engine
-    from jobs import run, store
-    from jobs.report import build_report
-    from jobs.sampling import draw
-    from jobs.spec import load_spec
+    from gimbal_mc import engine
+    from gimbal_mc.jobs import run, store
+    from gimbal_mc.jobs.report import build_report
+    from gimbal_mc.jobs.sampling import draw
+    from gimbal_mc.jobs.spec import load_spec
 
     spec = load_spec(args.spec)
     engine.warmup()
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tempfile.mkdtemp(prefix="gimbal-mc-cold-"))
         try:
             t = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "service.cli", "run", args.spec, "--out", str(tmp / "out"),
+            subprocess.run([sys.executable, "-m", "gimbal_mc.service.cli", "run", args.spec, "--out", str(tmp / "out"),
                             "--chunk", str(args.chunk), "--quiet"], check=True, cwd=ROOT)
             cold = time.perf_counter() - t
             t = time.perf_counter()

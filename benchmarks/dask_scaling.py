@@ -30,9 +30,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from jobs.dask_runner import DaskRunner  # noqa: E402
-from jobs.run import run_campaign  # noqa: E402
-from jobs.spec import CampaignSpec  # noqa: E402
+from gimbal_mc.jobs.dask_runner import DaskRunner  # noqa: E402
+from gimbal_mc.jobs.run import run_campaign  # noqa: E402
+from gimbal_mc.jobs.spec import CampaignSpec  # noqa: E402
 
 
 def campaign(n_samples: int) -> CampaignSpec:
@@ -74,13 +74,13 @@ def one_run(runner: DaskRunner, spec: CampaignSpec, chunk: int, out: Path) -> di
 
 
 def _pool_init() -> None:
-    import engine
+    from gimbal_mc import engine
 
     engine.warmup()
 
 
 def _pool_chunk(job: tuple[CampaignSpec, int, int]):
-    from jobs.run import simulate_chunk
+    from gimbal_mc.jobs.run import simulate_chunk
 
     return simulate_chunk(*job)
 
@@ -88,7 +88,7 @@ def _pool_chunk(job: tuple[CampaignSpec, int, int]):
 def pool_run(pool, spec: CampaignSpec, chunk: int) -> float:
     """The machine's ceiling: the same chunks over plain worker processes (no Dask, no
     part files), samples per second."""
-    from jobs.run import plan_segments
+    from gimbal_mc.jobs.run import plan_segments
 
     jobs = [(spec, a, b) for a, b in plan_segments(spec, chunk)]
     t0 = time.perf_counter()

@@ -25,7 +25,7 @@ import pandas as pd
 
 
 def dispersed(n: int, pct: float, seed: int) -> pd.DataFrame:
-    import engine
+    from gimbal_mc import engine
 
     base = engine.load_preset()
     rng = np.random.default_rng(seed)
@@ -36,9 +36,9 @@ def run(samples: int, sim_samples: int, gain: float, pct: float, dt_out_s: float
         seed: int = 0) -> dict:
     import numba
 
-    import engine
-    from engine._jit import set_threads
-    from engine.predict import prediction_basis
+    from gimbal_mc import engine
+    from gimbal_mc.engine._jit import set_threads
+    from gimbal_mc.engine.predict import prediction_basis
 
     set_threads(threads)
     df = dispersed(max(samples, sim_samples), pct, seed)

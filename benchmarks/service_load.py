@@ -75,9 +75,9 @@ try:
 except ModuleNotFoundError:  # pragma: no cover - an optional dependency
     raise SystemExit("benchmarks/service_load.py needs aiohttp: pip install '.[bench]'") from None
 
-from jobs.run import run_campaign  # noqa: E402
-from jobs.spec import CampaignSpec  # noqa: E402
-from jobs.worker import default_chunk  # noqa: E402
+from gimbal_mc.jobs.run import run_campaign  # noqa: E402
+from gimbal_mc.jobs.spec import CampaignSpec  # noqa: E402
+from gimbal_mc.jobs.worker import default_chunk  # noqa: E402
 
 EXECUTE = "/processes/dispersion-campaign/execution"
 FINISHED = ("successful", "failed", "dismissed")
@@ -136,7 +136,7 @@ def process_cpu_s(pid: int, children: bool = True) -> float:
 def start_server(data: Path, port: int, chunk: int) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if not k.startswith("GIMBAL_MC_")}
     env.update(PYTHONPATH=str(ROOT), GIMBAL_MC_MAX_QUEUED_JOBS="1000000", GIMBAL_MC_CHUNK_SAMPLES=str(chunk))
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--data-dir",
+    proc = subprocess.Popen([sys.executable, "-m", "gimbal_mc.service.cli", "serve", "--port", str(port), "--data-dir",
                              str(data), "--log-level", "warning"], env=env, cwd=ROOT,
                             stdout=open(data.parent / "server.log", "wb"), stderr=subprocess.STDOUT)
     url = f"http://127.0.0.1:{port}"
@@ -312,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     ok = True
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        import engine
+        from gimbal_mc import engine
 
         engine.warmup()
         data = tmp / "data"

@@ -23,9 +23,8 @@ RUN groupadd --system --gid 10001 gimbal \
  && chown -R gimbal:gimbal /data /home/gimbal
 
 # The sources are installed from /src, which is then removed: the working directory
-# must not hold an engine/ of its own, or `python -c` (whose path starts with the
-# working directory) would compile the kernels of that copy while `gimbal-mc` and
-# `dask worker` import the installed one, and the cache warmed below would not be theirs.
+# holds only the installed gimbal_mc package afterwards, so the kernels warmed below are
+# the ones `gimbal-mc` and `dask worker` import (Numba's cache is keyed by source path).
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY engine ./engine
@@ -39,7 +38,7 @@ COPY examples ./examples
 
 USER gimbal
 # compile every Numba kernel a campaign needs into NUMBA_CACHE_DIR, at build time
-RUN python -c "import engine; engine.warmup()" \
+RUN python -c "from gimbal_mc import engine; engine.warmup()" \
  && test -n "$(ls -A "$NUMBA_CACHE_DIR")"
 
 # a named volume mounted here starts with this directory's owner (the non-root user)

@@ -6,11 +6,11 @@ sensitivities, see :func:`prediction_basis`), :class:`Parameters`,
 :func:`load_preset`, :class:`SimOptions`, :class:`ParameterError`.
 """
 
-from engine.metrics import METRIC_NAMES, STATUS_NAMES
-from engine.params import (FRICTION_NAMES, PARAMETER_NAMES, PRESETS, SENSITIVITY_PARAMS, ParameterError,
+from gimbal_mc.engine.metrics import METRIC_NAMES, STATUS_NAMES
+from gimbal_mc.engine.params import (FRICTION_NAMES, PARAMETER_NAMES, PRESETS, SENSITIVITY_PARAMS, ParameterError,
                            Parameters, SimOptions, load_preset, make_options, preset_document)
-from engine.simulate import simulate, simulate_with_trajectories, trajectory, warmup
-from engine.predict import PREDICTED_METRICS, predict, prediction_basis
+from gimbal_mc.engine.simulate import simulate, simulate_with_trajectories, trajectory, warmup
+from gimbal_mc.engine.predict import PREDICTED_METRICS, predict, prediction_basis
 
 __all__ = [
     "simulate", "simulate_with_trajectories", "trajectory", "warmup", "Parameters", "SimOptions", "ParameterError", "load_preset", "make_options",

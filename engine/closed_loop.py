@@ -29,17 +29,17 @@ import math
 import numpy as np
 import pandas as pd
 
-from engine._jit import njit
-from engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_STEP, CFG_VLIM, FILTER_STRIDE,
+from gimbal_mc.engine._jit import njit
+from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_STEP, CFG_VLIM, FILTER_STRIDE,
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
-from engine.control import initial_current
-from engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
+from gimbal_mc.engine.control import initial_current
+from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
                               armed_band, mode_after_switch, sign, step_mode, step_plan)
-from engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
-from engine.plant import dahl_shape, dahl_shape_slope
+from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
+from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
 
 N_TMP = 11  # slot 10: the applied voltage
 
@@ -482,8 +482,8 @@ def _record_jets(rec, row, t, y, vjet, kk):
 def closed_loop_trajectory(p: Parameters, opts: SimOptions, *, dt_out_s: float, params: tuple[str, ...],
                            order: int) -> pd.DataFrame:
     """Trajectory with exact closed-loop sensitivities (see engine.simulate.trajectory)."""
-    from engine.params import PARAMETER_NAMES, ParameterError
-    from engine.simulate import _filter_codes, pack_options
+    from gimbal_mc.engine.params import PARAMETER_NAMES, ParameterError
+    from gimbal_mc.engine.simulate import _filter_codes, pack_options
 
     if not params:
         raise ParameterError("sensitivity_params", "empty", "a non-empty subset of " + ", ".join(SENSITIVITY_PARAMS))

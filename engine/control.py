@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from engine._jit import borrow, inline
-from engine._layout import AW_GAIN, BETA, BETA_DOT, CFG_STEP, CFG_VLIM, K_S, KD, KI, KP, L_M, Z
+from gimbal_mc.engine._jit import borrow, inline
+from gimbal_mc.engine._layout import AW_GAIN, BETA, BETA_DOT, CFG_STEP, CFG_VLIM, K_S, KD, KI, KP, L_M, Z
 
 
 @inline

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from engine.params import ParameterError, Parameters
+from gimbal_mc.engine.params import ParameterError, Parameters
 
 STATE_NAMES: tuple[str, ...] = ("I_M", "beta", "beta_dot", "z", "P_I", "P_beta_dot")
 

@@ -20,15 +20,15 @@ import math
 
 import numpy as np
 
-from engine._jit import borrow, inline, njit, pjit, prange
-from engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
+from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
+from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
                             INV_T_DL, N_EXTENDED, N_PARAMS, T_DL)
-from engine.control import command_voltage, initial_current, integrator_rate, limit_voltage
-from engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
-from engine.plant import holding_limit, holding_torque, plant_rhs
-from engine.sensitivity import filter_rhs
+from gimbal_mc.engine.control import command_voltage, initial_current, integrator_rate, limit_voltage
+from gimbal_mc.engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
+from gimbal_mc.engine.plant import holding_limit, holding_torque, plant_rhs
+from gimbal_mc.engine.sensitivity import filter_rhs
 
 # trajectory record columns before the filter states
 REC_BASE = ("t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V")

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import math
 
-from engine._jit import borrow, inline
-from engine._layout import (M_COST, M_ENERGY, M_IAE, M_ISE, M_OVERSHOOT, M_PEAK_I, M_PEAK_TIME, M_PEAK_V,
+from gimbal_mc.engine._jit import borrow, inline
+from gimbal_mc.engine._layout import (M_COST, M_ENERGY, M_IAE, M_ISE, M_OVERSHOOT, M_PEAK_I, M_PEAK_TIME, M_PEAK_V,
                             M_RISE, M_SSE, M_STICKS, M_STUCK_TIME, M_TS2, M_TS5, ST_OK, ST_UNSETTLED,
                             ST_UNSETTLED_2PCT)
 

@@ -173,7 +173,7 @@ def preset_document(name: str) -> dict[str, Any]:
     """The preset's TOML document (parameters and provenance), from package data."""
     if name not in PRESETS:
         raise ParameterError("preset", f"unknown preset {name!r}", ", ".join(PRESETS))
-    text = resources.files("engine.presets").joinpath(f"{name}.toml").read_text()
+    text = resources.files("gimbal_mc.engine.presets").joinpath(f"{name}.toml").read_text()
     return tomllib.loads(text)
 
 

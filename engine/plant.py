@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 
-from engine._jit import inline
-from engine._layout import (BETA, BETA_DOT, I_M, INV_J_A, INV_L_M, INV_T_DL, K_BEMF, K_T, K_V, N_D, R_M, SIGMA, T_C,
+from gimbal_mc.engine._jit import inline
+from gimbal_mc.engine._layout import (BETA, BETA_DOT, I_M, INV_J_A, INV_L_M, INV_T_DL, K_BEMF, K_T, K_V, N_D, R_M, SIGMA, T_C,
                             T_D, T_S)
 
 

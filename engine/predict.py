@@ -38,9 +38,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from engine._jit import borrow, inline, njit, pjit, prange
-from engine.metrics import BANDS
-from engine.params import SENSITIVITY_PARAMS, ParameterError, Parameters, make_options
+from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
+from gimbal_mc.engine.metrics import BANDS
+from gimbal_mc.engine.params import SENSITIVITY_PARAMS, ParameterError, Parameters, make_options
 
 #: Metrics predicted from a trajectory (the subset of METRIC_NAMES that depends on beta alone).
 PREDICTED_METRICS = ("overshoot_pct", "peak_time_s", "rise_time_s", "settling_time_2pct_s",
@@ -110,7 +110,7 @@ def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, 
     Arguments as :func:`engine.trajectory`; ``dt_out_s``, the scan grid, defaults to
     GRID_STEPS x dt_s (a multiple of dt_s). The run itself is recorded on every step.
     """
-    from engine.simulate import resolve_parameters, simulate, trajectory
+    from gimbal_mc.engine.simulate import resolve_parameters, simulate, trajectory
 
     names = tuple(sensitivity_params)
     if not names or len(set(names)) != len(names) or any(a not in SENSITIVITY_PARAMS for a in names):

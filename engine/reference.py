@@ -78,7 +78,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq, minimize_scalar
 
-from engine.params import STATE_NAMES, Parameters, SimOptions
+from gimbal_mc.engine.params import STATE_NAMES, Parameters, SimOptions
 
 __all__ = [
     "ReferenceResult",

@@ -7,10 +7,10 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-from engine._layout import N_METRICS
-from engine.integrate import REC_BASE, run_batch
-from engine.metrics import METRIC_NAMES, STATUS_NAMES
-from engine.params import (PARAMETER_NAMES, SENSITIVITY_PARAMS, STATE_NAMES, ParameterError, Parameters,
+from gimbal_mc.engine._layout import N_METRICS
+from gimbal_mc.engine.integrate import REC_BASE, run_batch
+from gimbal_mc.engine.metrics import METRIC_NAMES, STATUS_NAMES
+from gimbal_mc.engine.params import (PARAMETER_NAMES, SENSITIVITY_PARAMS, STATE_NAMES, ParameterError, Parameters,
                            SimOptions, load_preset, make_options, parameter_table)
 
 
@@ -164,12 +164,12 @@ def trajectory(params: Parameters | Mapping[str, float] | None = None, *, preset
         raise ParameterError("order", f"got {order!r}", "1 or 2")
     opts = make_options(t_end_s=t_end_s, **options)
     if reference:
-        from engine.reference import reference_run
+        from gimbal_mc.engine.reference import reference_run
 
         res = reference_run(p, opts, t_out=_grid(opts, dt_out_s))
         return pd.DataFrame({"t_s": res.t_s, **{c: res.states[c] for c in REC_BASE[1:]}})
     if sensitivity == "closed_loop":
-        from engine.closed_loop import closed_loop_trajectory
+        from gimbal_mc.engine.closed_loop import closed_loop_trajectory
 
         return closed_loop_trajectory(p, opts, dt_out_s=dt_out_s, params=tuple(sensitivity_params), order=order)
     if sensitivity == "plant":

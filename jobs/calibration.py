@@ -39,8 +39,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-import engine
-from engine.params import Parameters, load_preset
+from gimbal_mc import engine
+from gimbal_mc.engine.params import Parameters, load_preset
 
 #: The paper's tables: (case, feedback) -> (overshoot_pct, settling_time_s).
 PAPER_TABLE: dict[tuple[str, str], tuple[float, float]] = {

@@ -23,8 +23,8 @@ from typing import Iterator
 
 import pandas as pd
 
-from jobs.run import LocalRunner, Runner, simulate_chunk
-from jobs.spec import CampaignSpec
+from gimbal_mc.jobs.run import LocalRunner, Runner, simulate_chunk
+from gimbal_mc.jobs.spec import CampaignSpec
 
 
 class SchedulerError(ValueError):
@@ -46,7 +46,7 @@ def _simulate(spec: CampaignSpec, start: int, stop: int, numba_threads: int | No
 
 
 def _warmup() -> None:
-    import engine
+    from gimbal_mc import engine
 
     engine.warmup()
 

@@ -22,7 +22,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from jobs.stats import gains, metric_columns, paired_wide
+from gimbal_mc.jobs.stats import gains, metric_columns, paired_wide
 
 BENEFIT_PREFIX = "benefit:"
 

@@ -14,8 +14,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import pandas as pd
 
-import engine
-from engine.params import FRICTION_NAMES, Parameters, load_preset
+from gimbal_mc import engine
+from gimbal_mc.engine.params import FRICTION_NAMES, Parameters, load_preset
 
 STATISTICS: tuple[str, ...] = ("p95_settling_time_s", "mean_settling_time_s", "mean_quadratic_cost")
 

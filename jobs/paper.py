@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-import engine
-from jobs import calibration as cal
-from jobs.gain_sweep import dispersed_samples, settling_values
-from jobs.stats import t_interval
+from gimbal_mc import engine
+from gimbal_mc.jobs import calibration as cal
+from gimbal_mc.jobs.gain_sweep import dispersed_samples, settling_values
+from gimbal_mc.jobs.stats import t_interval
 
 LEVELS_PCT: tuple[float, ...] = tuple(np.arange(0.0, 30.01, 2.5))
 PAPER_NOTES = {"T_DL": "paper: no improvement, no degradation", "T_S": "paper: no improvement, no degradation"}
@@ -92,7 +92,7 @@ def benefit_vs_level(levels_pct: Sequence[float] = LEVELS_PCT, samples: int = 40
 # ---------------------------------------------------------------------------- figures
 
 def tables_png(tables: pd.DataFrame) -> bytes:
-    from jobs.report import Figures
+    from gimbal_mc.jobs.report import Figures
 
     figs = Figures()
     with figs.context():
@@ -116,7 +116,7 @@ def tables_png(tables: pd.DataFrame) -> bytes:
 
 
 def benefit_png(curve: pd.DataFrame) -> bytes:
-    from jobs.report import Figures
+    from gimbal_mc.jobs.report import Figures
 
     figs = Figures()
     with figs.context():

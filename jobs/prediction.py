@@ -23,8 +23,8 @@ import numpy as np
 import pandas as pd
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from engine.params import SENSITIVITY_PARAMS
-from engine.predict import PREDICTED_METRICS, PredictionBasis, predict, prediction_basis
+from gimbal_mc.engine.params import SENSITIVITY_PARAMS
+from gimbal_mc.engine.predict import PREDICTED_METRICS, PredictionBasis, predict, prediction_basis
 
 #: Stick-slip classes of a sample: ``none`` (neither the nominal nor the sample sticks);
 #: ``in_play`` (one of them sticks), split into ``in_play_same`` (the sample sticks as

@@ -34,7 +34,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
 
-from jobs.spec import CampaignSpec
+from gimbal_mc.jobs.spec import CampaignSpec
 
 DB_NAME = "queue.sqlite3"
 JOBS_DIR = "jobs"
@@ -260,7 +260,7 @@ class JobQueue:
         :class:`QueueFull` when ``max_queued`` jobs are already waiting."""
         if not isinstance(spec, CampaignSpec):
             raise TypeError("submit takes a validated CampaignSpec (validate at the boundary)")
-        from jobs.run import checkpoints  # jobs.run loads the engine; only needed here
+        from gimbal_mc.jobs.run import checkpoints  # jobs.run loads the engine; only needed here
 
         body = json.dumps(spec.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
         total = checkpoints(spec)[-1]

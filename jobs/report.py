@@ -30,8 +30,8 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-from jobs import store
-from jobs.spec import CampaignSpec
+from gimbal_mc.jobs import store
+from gimbal_mc.jobs.spec import CampaignSpec
 
 REPORT = "report.html"
 TRAJECTORIES = "trajectories.parquet"
@@ -90,7 +90,7 @@ def load_trajectories(spec: CampaignSpec, out: Path, spec_text: str) -> pd.DataF
             table = None
         if table is not None and (table.schema.metadata or {}).get(b"gimbal_mc.spec") == spec_text.encode():
             return table.to_pandas()
-    from jobs.trajectories import trajectory_subset
+    from gimbal_mc.jobs.trajectories import trajectory_subset
 
     traj = trajectory_subset(spec, out, n=TRAJECTORY_SAMPLES, dt_out_s=TRAJECTORY_DT_S)
     meta = store.file_metadata(spec_text, spec.preset)
@@ -455,7 +455,7 @@ def _section(ident: str, title: str, body: str) -> str:
 
 
 def _runs_section(runs: pd.DataFrame, gains: Sequence[float]) -> str:
-    import engine
+    from gimbal_mc import engine
 
     rows = []
     for g in gains:

@@ -18,10 +18,10 @@ from typing import Callable, Iterator, Protocol
 
 import pandas as pd
 
-import engine
-from jobs import prediction, store
-from jobs.sampling import draw
-from jobs.spec import CampaignSpec
+from gimbal_mc import engine
+from gimbal_mc.jobs import prediction, store
+from gimbal_mc.jobs.sampling import draw
+from gimbal_mc.jobs.spec import CampaignSpec
 
 #: progress callback: (samples done, samples total, seconds elapsed)
 Progress = Callable[[int, int, float], None]
@@ -124,7 +124,7 @@ def plan_segments(spec: CampaignSpec, chunk: int) -> list[store.Segment]:
 def benefit_halfwidth(out: Path, spec: CampaignSpec, segments: list[store.Segment]) -> float:
     """Largest confidence half-width, over the non-zero gains, of the mean paired benefit
     (gain minus 0) of adaptive.metric, from the finished chunks; inf below 2 pairs."""
-    from jobs.stats import t_interval
+    from gimbal_mc.jobs.stats import t_interval
 
     adaptive = spec.adaptive
     cols = ["sample", "gain", adaptive.metric]
@@ -199,7 +199,7 @@ def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resu
     segments = [s for s in plan if s[1] <= stop_at]
     rows = store.merge_parts(out, segments, out / "runs.parquet", meta)
     write_statistics(spec, out, meta)
-    from jobs.report import build_report  # matplotlib is loaded only here
+    from gimbal_mc.jobs.report import build_report  # matplotlib is loaded only here
     build_report(out)
     return RunResult(out, stop_at, rows, ran, time.perf_counter() - t0)
 
@@ -208,9 +208,9 @@ def _import_post_processing() -> None:
     import matplotlib.backends.backend_agg  # noqa: F401
     import matplotlib.figure  # noqa: F401
 
-    import jobs.drivers  # noqa: F401  (scipy.stats)
-    import jobs.report  # noqa: F401
-    import jobs.stats  # noqa: F401
+    import gimbal_mc.jobs.drivers  # noqa: F401  (scipy.stats)
+    import gimbal_mc.jobs.report  # noqa: F401
+    import gimbal_mc.jobs.stats  # noqa: F401
 
 
 def _preload_post_processing() -> None:
@@ -228,7 +228,7 @@ def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) ->
     """summary.parquet and sensitivity.parquet from runs.parquet (jobs.stats, jobs.drivers)."""
     import pyarrow as pa
 
-    from jobs import drivers, stats
+    from gimbal_mc.jobs import drivers, stats
 
     runs = store.read_runs(out / "runs.parquet")
     requirements = [{"metric": r.metric, "op": r.op, "limit": r.limit} for r in spec.requirements]
@@ -253,7 +253,7 @@ def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) ->
     params = [c for c in spec.parameter_columns() if runs[c].nunique() > 1]
     sens = drivers.spearman_drivers(runs, params).assign(method="spearman")
     if spec.sampler == "saltelli":
-        from jobs.spec import SALTELLI_SECOND_ORDER
+        from gimbal_mc.jobs.spec import SALTELLI_SECOND_ORDER
 
         sobol = drivers.sobol_indices(runs, spec.saltelli_problem(), calc_second_order=SALTELLI_SECOND_ORDER,
                                       seed=spec.seed)

@@ -40,8 +40,8 @@ import numpy as np
 import pandas as pd
 from scipy import special
 
-from engine.params import PARAMETER_NAMES, SPEC_BY_NAME
-from jobs.spec import SALTELLI_SECOND_ORDER, CampaignSpec
+from gimbal_mc.engine.params import PARAMETER_NAMES, SPEC_BY_NAME
+from gimbal_mc.jobs.spec import SALTELLI_SECOND_ORDER, CampaignSpec
 
 #: Philox words reserved per sample for the random sampler (>= the number of parameters).
 WORDS_PER_SAMPLE = 16

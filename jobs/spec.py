@@ -74,10 +74,10 @@ from pydantic import (BaseModel, ConfigDict, Field, ValidationError, WithJsonSch
                       model_serializer, model_validator)
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from engine.metrics import METRIC_NAMES
-from engine.params import (PARAMETER_NAMES, PRESETS, SPEC_BY_NAME, ParameterError, ParameterSpec, SimOptions,
+from gimbal_mc.engine.metrics import METRIC_NAMES
+from gimbal_mc.engine.params import (PARAMETER_NAMES, PRESETS, SPEC_BY_NAME, ParameterError, ParameterSpec, SimOptions,
                            load_preset, make_options)
-from jobs.prediction import PredictionOption, check_spec as check_prediction
+from gimbal_mc.jobs.prediction import PredictionOption, check_spec as check_prediction
 
 #: Largest design (rows of the sample table) a campaign may have.
 MAX_SAMPLES = 10_000_000
@@ -693,7 +693,7 @@ class CampaignSpec(BaseModel):
 
     def saltelli_problem(self) -> dict[str, Any]:
         """SALib's problem dict (names and bounds of the uniform dispersions)."""
-        from jobs.sampling import uniform_bounds
+        from gimbal_mc.jobs.sampling import uniform_bounds
 
         names = list(self.dispersed_params())
         return {"num_vars": len(names), "names": names, "bounds": [list(uniform_bounds(self, p)) for p in names]}

@@ -49,7 +49,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-import engine
+from gimbal_mc import engine
 
 OPS: dict[str, Callable] = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt}
 FAILED_STATUSES = ("diverged", "nonfinite", "event_limit")

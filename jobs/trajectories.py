@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-import engine
-from jobs.sampling import draw
-from jobs.spec import CampaignSpec
+from gimbal_mc import engine
+from gimbal_mc.jobs.sampling import draw
+from gimbal_mc.jobs.spec import CampaignSpec
 
 #: Columns of :func:`trajectory_subset`.
 COLUMNS = ["gain", "sample", "t_s", "beta_rad"]

@@ -32,10 +32,10 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-import engine
-from engine.params import SENSITIVITY_PARAMS, load_preset
-from engine.predict import predict, predict_trajectories, prediction_basis
-from jobs.prediction import STICK_CLASSES, class_masks
+from gimbal_mc import engine
+from gimbal_mc.engine.params import SENSITIVITY_PARAMS, load_preset
+from gimbal_mc.engine.predict import predict, predict_trajectories, prediction_basis
+from gimbal_mc.jobs.prediction import STICK_CLASSES, class_masks
 
 DEFAULT_LEVELS = (5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 40.0, 50.0)
 TRAJECTORY_DT_S = 0.25

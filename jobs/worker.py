@@ -24,9 +24,9 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from jobs import run, store
-from jobs.queue import Job, JobQueue, JobStatus
-from jobs.spec import CampaignSpec
+from gimbal_mc.jobs import run, store
+from gimbal_mc.jobs.queue import Job, JobQueue, JobStatus
+from gimbal_mc.jobs.spec import CampaignSpec
 
 log = logging.getLogger(__name__)
 
@@ -233,7 +233,7 @@ class Worker:
     def _runner(self) -> run.Runner:
         if self.runner is not None:
             return self.runner
-        import engine
+        from gimbal_mc import engine
         import numba
 
         with _WARMUP:

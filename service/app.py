@@ -30,12 +30,12 @@ from fastapi.openapi.utils import get_openapi
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from jobs.queue import JobQueue
-from jobs.spec import CampaignSpec
-from service.routes import Problem, install_problem_handlers, problem_response
-from service.routes.jobs import status_json
-from service.routes.processes import _prefers_html
-from service.settings import Settings
+from gimbal_mc.jobs.queue import JobQueue
+from gimbal_mc.jobs.spec import CampaignSpec
+from gimbal_mc.service.routes import Problem, install_problem_handlers, problem_response
+from gimbal_mc.service.routes.jobs import status_json
+from gimbal_mc.service.routes.processes import _prefers_html
+from gimbal_mc.service.settings import Settings
 
 log = logging.getLogger("gimbal_mc.service")
 
@@ -162,11 +162,11 @@ class Purger:
 
 
 def make_worker(queue: JobQueue, settings: Settings, runner=None):
-    from jobs.worker import Worker
+    from gimbal_mc.jobs.worker import Worker
 
     # None: the worker's in-process default; distributed is imported only for a cluster
     if runner is None and settings.scheduler:
-        from jobs.dask_runner import make_runner
+        from gimbal_mc.jobs.dask_runner import make_runner
 
         runner = make_runner(settings.scheduler)
     return Worker(queue, runner=runner, max_running=settings.max_running_jobs,
@@ -279,8 +279,8 @@ def create_app(settings: Settings | None = None, *, start_worker: bool = True, r
     ``app.state`` holds ``settings``, ``queue`` and ``worker`` (None until started)."""
     from importlib import metadata
 
-    from service.routes import jobs as jobs_routes
-    from service.routes import processes
+    from gimbal_mc.service.routes import jobs as jobs_routes
+    from gimbal_mc.service.routes import processes
 
     settings = settings or Settings()
     # gimbal-mc serve checks this before listening; here it also covers `uvicorn --factory`
@@ -319,9 +319,9 @@ def create_app(settings: Settings | None = None, *, start_worker: bool = True, r
     app.include_router(processes.router)
     app.include_router(jobs_routes.router)
     try:
-        from service.routes import pages
+        from gimbal_mc.service.routes import pages
     except ModuleNotFoundError as exc:
-        if exc.name != "service.routes.pages":
+        if exc.name != "gimbal_mc.service.routes.pages":
             raise
     else:
         app.include_router(pages.router)

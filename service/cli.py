@@ -82,7 +82,7 @@ def _option_value(name: str, raw: str, default: Any) -> Any:
 
 def split_settings(settings: Sequence[str]) -> tuple[dict[str, float | str], dict[str, Any]]:
     """Route ``NAME=VALUE`` strings to (parameters, options). Later settings win."""
-    from engine.params import OPTION_NAMES, PARAMETER_NAMES, SimOptions
+    from gimbal_mc.engine.params import OPTION_NAMES, PARAMETER_NAMES, SimOptions
 
     defaults = {f.name: f.default for f in dataclasses.fields(SimOptions)}
     params: dict[str, float | str] = {}
@@ -104,7 +104,7 @@ def split_settings(settings: Sequence[str]) -> tuple[dict[str, float | str], dic
 
 def _resolve(args: argparse.Namespace):
     """(Parameters, SimOptions, option kwargs) from the preset, --set, --gain, --t-end, --dt."""
-    from engine.params import Parameters, load_preset, make_options
+    from gimbal_mc.engine.params import Parameters, load_preset, make_options
 
     params, options = split_settings(args.set or [])
     base = load_preset(args.preset)
@@ -123,11 +123,11 @@ def _resolve(args: argparse.Namespace):
 
 def _run_one(p, opts, kw: dict[str, Any], reference: bool) -> dict[str, Any]:
     """Metrics, status and event count of one run as a plain dict."""
-    import engine
-    from engine.metrics import METRIC_NAMES
+    from gimbal_mc import engine
+    from gimbal_mc.engine.metrics import METRIC_NAMES
 
     if reference:
-        from engine.reference import reference_run
+        from gimbal_mc.engine.reference import reference_run
 
         res = reference_run(p, opts)
         m = dict(res.metrics)
@@ -177,7 +177,7 @@ def _fmt(value: Any) -> str:
 # --------------------------------------------------------------------------- simulate
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from engine.metrics import METRIC_NAMES
+    from gimbal_mc.engine.metrics import METRIC_NAMES
 
     p, opts, kw = _resolve(args)
     engine_name = "reference" if args.reference else "fast"
@@ -225,13 +225,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _preset_value(preset: str, name: str) -> float:
-    from engine.params import load_preset
+    from gimbal_mc.engine.params import load_preset
 
     return getattr(load_preset(preset), name)
 
 
 def _write_trajectory(args: argparse.Namespace, p, opts, kw: dict[str, Any]) -> None:
-    import engine
+    from gimbal_mc import engine
 
     dt_out = args.dt_out
     if dt_out is None:
@@ -253,7 +253,7 @@ def bench_samples(n: int, seed: int, preset: str = "paper"):
     """``n`` samples uniform within +-25% of nominal on the five friction parameters."""
     import numpy as np
     import pandas as pd
-    from engine.params import FRICTION_NAMES, load_preset
+    from gimbal_mc.engine.params import FRICTION_NAMES, load_preset
 
     base = load_preset(preset)
     rng = np.random.default_rng(seed)
@@ -266,9 +266,9 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
     import numba
     import numpy as np
 
-    import engine
-    from engine._jit import set_threads
-    from engine.params import load_preset, make_options
+    from gimbal_mc import engine
+    from gimbal_mc.engine._jit import set_threads
+    from gimbal_mc.engine.params import load_preset, make_options
 
     if samples < 1:
         raise InputError("samples", f"got {samples}", ">= 1")
@@ -320,7 +320,7 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
     if baseline_samples == 0:
         return out
 
-    from engine.reference import reference_run
+    from gimbal_mc.engine.reference import reference_run
 
     opts = make_options(t_end_s=t_end_s)
     sub = df.iloc[:baseline_samples]
@@ -385,7 +385,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def _load_spec(path: str):
     from pydantic import ValidationError
 
-    from jobs.spec import SpecFileError, load_spec
+    from gimbal_mc.jobs.spec import SpecFileError, load_spec
 
     try:
         return load_spec(path)
@@ -399,7 +399,7 @@ def _load_spec(path: str):
 def cmd_run(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from jobs.run import CampaignError, run_campaign
+    from gimbal_mc.jobs.run import CampaignError, run_campaign
 
     spec = _load_spec(args.spec)
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -457,7 +457,7 @@ def cmd_summarize(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from jobs.report import build_report
+    from gimbal_mc.jobs.report import build_report
 
     out = Path(args.dir)
     for name in ("runs.parquet", "summary.parquet", "sensitivity.parquet", "spec.json"):
@@ -525,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: modules that add subcommands: each has ``register(subparsers)``; they raise InputError
 #: (exit 2) for bad input like the commands above
-COMMAND_MODULES = [name for name in ("service.cli_paper", "service.cli_validity", "service.cli_jobs")
+COMMAND_MODULES = [name for name in ("gimbal_mc.service.cli_paper", "gimbal_mc.service.cli_validity", "gimbal_mc.service.cli_jobs")
                    if importlib.util.find_spec(name) is not None]
 
 
@@ -535,7 +535,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: usage errors exit 2, --help exits 0
         return exc.code if isinstance(exc.code, int) else EXIT_USAGE
-    from engine.params import ParameterError
+    from gimbal_mc.engine.params import ParameterError
 
     try:
         return args.func(args)
@@ -543,15 +543,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"gimbal-mc: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except ModuleNotFoundError as exc:  # an optional engine part (reference, closed_loop) not in this build
-        if not (exc.name or "").startswith("engine."):
+        if not (exc.name or "").startswith("gimbal_mc.engine."):
             raise
         print(f"gimbal-mc: error: {exc.name} is not available in this build", file=sys.stderr)
         return 1
 
 
 if __name__ == "__main__":
-    # run as ``python -m service.cli``: use the importable module's main, so that the
+    # run as ``python -m gimbal_mc.service.cli``: use the importable module's main, so that the
     # InputError the command modules raise (service.cli.InputError) is the one caught
-    from service.cli import main as _main
+    from gimbal_mc.service.cli import main as _main
 
     raise SystemExit(_main())

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from service.cli import EXIT_USAGE, InputError, _fmt, _load_spec
+from gimbal_mc.service.cli import EXIT_USAGE, InputError, _fmt, _load_spec
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 #: what ``fetch`` downloads: URL path under /jobs/<id>/ -> file name in --out
@@ -127,7 +127,7 @@ class Client:
 def cmd_serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
-    from service.settings import InsecureBind, Settings
+    from gimbal_mc.service.settings import InsecureBind, Settings
 
     overrides = {k: v for k, v in {"host": args.host, "port": args.port, "data_dir": args.data_dir,
                                    "max_running_jobs": args.workers, "scheduler": args.scheduler}.items()
@@ -144,11 +144,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from service.app import create_app
+    from gimbal_mc.service.app import create_app
 
     runner = None
     if settings.scheduler:
-        from jobs.dask_runner import SchedulerError, make_runner
+        from gimbal_mc.jobs.dask_runner import SchedulerError, make_runner
 
         try:  # connect before listening: a wrong address is bad input, not a failed startup
             runner = make_runner(settings.scheduler)

@@ -12,7 +12,7 @@ import json
 import math
 from pathlib import Path
 
-from service.cli import InputError, _jsonable
+from gimbal_mc.service.cli import InputError, _jsonable
 
 
 def _positive_int(name: str, value: int, low: int = 1) -> int:
@@ -32,7 +32,7 @@ def _progress(quiet: bool):
 # ------------------------------------------------------------------------ calibrate
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from jobs import calibration as cal
+    from gimbal_mc.jobs import calibration as cal
 
     _positive_int("popsize", args.popsize, 5)
     _positive_int("maxiter", args.maxiter)
@@ -82,7 +82,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------- paper
 
 def cmd_paper(args: argparse.Namespace) -> int:
-    from jobs import paper
+    from gimbal_mc.jobs import paper
 
     _positive_int("samples", args.samples, 2)
     levels = paper.LEVELS_PCT
@@ -124,8 +124,8 @@ def _gain_grid(raw: str) -> list[float]:
 def cmd_gain_sweep(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from jobs.gain_sweep import gain_sweep
-    from jobs.paper import preset_setup
+    from gimbal_mc.jobs.gain_sweep import gain_sweep
+    from gimbal_mc.jobs.paper import preset_setup
 
     _positive_int("samples", args.samples)
     if not 0 <= args.level < 100:
@@ -149,8 +149,8 @@ def cmd_gain_sweep(args: argparse.Namespace) -> int:
 
 
 def cmd_gain_lq(args: argparse.Namespace) -> int:
-    from engine.gain_design import lq_design
-    from jobs.paper import preset_setup
+    from gimbal_mc.engine.gain_design import lq_design
+    from gimbal_mc.jobs.paper import preset_setup
 
     p, _, _ = preset_setup()
     d = lq_design(p, q_beta=args.q_beta, q_z=args.q_z, q_s=args.q_s, r=args.r)

@@ -7,7 +7,7 @@ import argparse
 import math
 from pathlib import Path
 
-from service.cli import InputError
+from gimbal_mc.service.cli import InputError
 
 MAX_SAMPLES = 100_000
 
@@ -44,7 +44,7 @@ def parse_gains(raw: str | None) -> list[float] | None:
 
 
 def parse_set(items: list[str]) -> dict[str, float]:
-    from engine.params import PARAMETER_NAMES
+    from gimbal_mc.engine.params import PARAMETER_NAMES
 
     allowed = ", ".join(p for p in PARAMETER_NAMES if p != "K_s")
     out = {}
@@ -63,8 +63,8 @@ def parse_set(items: list[str]) -> dict[str, float]:
 
 
 def cmd_validity(args: argparse.Namespace) -> int:
-    from engine.params import SENSITIVITY_PARAMS
-    from jobs.validity import level_table, summary_lines, validity_report, write_report
+    from gimbal_mc.engine.params import SENSITIVITY_PARAMS
+    from gimbal_mc.jobs.validity import level_table, summary_lines, validity_report, write_report
 
     levels = parse_levels(args.levels)
     gains = parse_gains(args.gains)

@@ -18,9 +18,9 @@ from typing import Any
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse, PlainTextResponse, Response
 
-from jobs.queue import Job, JobStatus
-from service.routes import OGC_EXCEPTION, Problem
-from service.routes.processes import PARQUET, PROCESS_ID, _link
+from gimbal_mc.jobs.queue import Job, JobStatus
+from gimbal_mc.service.routes import OGC_EXCEPTION, Problem
+from gimbal_mc.service.routes.processes import PARQUET, PROCESS_ID, _link
 
 router = APIRouter()
 
@@ -165,7 +165,7 @@ def results(request: Request, job_id: str):
 def summary_json(request: Request, job_id: str):
     import pandas as pd
 
-    from service.cli import _jsonable
+    from gimbal_mc.service.cli import _jsonable
 
     job = _get_job(request, job_id)
     _require_results(request, job)

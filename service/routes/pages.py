@@ -63,7 +63,7 @@ def example_specs() -> list[dict[str, Any]]:
     validated and converted to the REST body's JSON by :func:`jobs.spec.load_spec`. A file
     that does not validate is left out (and logged), so the dropdown offers only specs
     the server accepts."""
-    from jobs.spec import load_spec
+    from gimbal_mc.jobs.spec import load_spec
 
     for folder in EXAMPLE_DIRS:
         files = sorted(folder.glob("*.toml")) if folder.is_dir() else []

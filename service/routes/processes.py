@@ -18,8 +18,8 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import ValidationError
 
-from jobs.spec import CampaignSpec
-from service.routes import OGC_EXCEPTION, Problem, field_errors, summarize_errors
+from gimbal_mc.jobs.spec import CampaignSpec
+from gimbal_mc.service.routes import OGC_EXCEPTION, Problem, field_errors, summarize_errors
 
 PROCESS_ID = "dispersion-campaign"
 PROCESS_PATH = f"/processes/{PROCESS_ID}"
@@ -88,8 +88,8 @@ def _minimal_landing_html() -> HTMLResponse:
 @router.get("/", summary="Landing page (JSON, or HTML for a browser)")
 def landing(request: Request):
     if _prefers_html(request.headers.get("accept", "")):
-        if importlib.util.find_spec("service.routes.pages") is not None:
-            from service.routes import pages
+        if importlib.util.find_spec("gimbal_mc.service.routes.pages") is not None:
+            from gimbal_mc.service.routes import pages
 
             return pages.landing_html(request)
         return _minimal_landing_html()
@@ -178,8 +178,8 @@ async def execute(request: Request,
                   idempotency_key: str | None = Header(None, max_length=200,
                                                        description="same key, same job (200 on replay)"),
                   priority: int = Query(0, ge=-100, le=100, description="higher runs first; FIFO within one")):
-    from jobs.queue import QueueFull
-    from service.routes.jobs import job_status
+    from gimbal_mc.jobs.queue import QueueFull
+    from gimbal_mc.service.routes.jobs import job_status
 
     settings = request.app.state.settings
     spec = _parse_spec(await request.body())

@@ -27,8 +27,8 @@ import yaml
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
-from service.cli import build_parser
-from service.settings import ENV_PREFIX, Settings
+from gimbal_mc.service.cli import build_parser
+from gimbal_mc.service.settings import ENV_PREFIX, Settings
 
 ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = ROOT / "docker" / "compose.yaml"
@@ -220,7 +220,7 @@ def test_dockerfile_runs_as_a_non_root_user_that_owns_the_cache_and_data():
 
 
 def test_dockerfile_warms_the_numba_cache_as_that_user():
-    import engine
+    from gimbal_mc import engine
 
     steps = _instructions()
     words = [w for w, _ in steps]
@@ -318,9 +318,9 @@ def test_the_compose_commands_run_together_on_loopback(compose, tmp_path):
     import distributed
     import httpx
 
-    import engine
-    from jobs.run import run_campaign
-    from jobs.spec import CampaignSpec
+    from gimbal_mc import engine
+    from gimbal_mc.jobs.run import run_campaign
+    from gimbal_mc.jobs.spec import CampaignSpec
 
     engine.warmup()  # compile (or load) once here, so the three processes below load the cache
     sched_port, http_port = _free_port(), _free_port()
@@ -331,7 +331,7 @@ def test_the_compose_commands_run_together_on_loopback(compose, tmp_path):
     def argv(service: dict) -> list[str]:
         """The service's command with loopback addresses; the console scripts run by this Python."""
         cmd = [words.get(w, w.replace("dask-scheduler:8786", f"127.0.0.1:{sched_port}")) for w in _command(service)]
-        exe = {"gimbal-mc": [sys.executable, "-m", "service.cli"], "dask": [sys.executable, "-m", "dask"]}
+        exe = {"gimbal-mc": [sys.executable, "-m", "gimbal_mc.service.cli"], "dask": [sys.executable, "-m", "dask"]}
         return exe[cmd[0]] + cmd[1:]
 
     base_env = {k: v for k, v in os.environ.items() if not k.startswith(ENV_PREFIX)}

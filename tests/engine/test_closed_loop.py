@@ -9,9 +9,9 @@ sensitivity feedback on (K_s = 50), so the fed-back filter is differentiated too
 import numpy as np
 import pytest
 
-import engine
-from engine import trajectory
-from engine.params import EXACT_MODEL_OPTIONS
+from gimbal_mc import engine
+from gimbal_mc.engine import trajectory
+from gimbal_mc.engine.params import EXACT_MODEL_OPTIONS
 
 STATES = {"I_M": "I_M_A", "beta": "beta_rad", "beta_dot": "beta_dot_rad_s", "T_D": "T_D_inlbf"}
 ALPHAS = ("K_V", "T_C", "T_DL")
@@ -135,8 +135,8 @@ def test_first_order_across_velocity_band_sticks_matches_differences():
     model all disagree (dI_M/dT_C: 0.098, 0.063 and 0.024 at t = 19.1 s, 8 ms after the
     stick; all three 0.0470 at 19.2 s): the derivative of an unresolved stiff transient.
     That one point per stick is held to 25% of the peak, every other point to 1e-3."""
-    from engine.params import make_options
-    from engine.reference import reference_run
+    from gimbal_mc.engine.params import make_options
+    from gimbal_mc.engine.reference import reference_run
 
     p = engine.load_preset().replace(**BANDED_PLANT)
     kw = dict(t_end_s=T_END, dt_out_s=DT_OUT, stick_band_rad_s=1e-3, derivative="rate")

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import engine
-from engine.gain_design import STATE_NAMES, augmented_plant, lq_design
+from gimbal_mc import engine
+from gimbal_mc.engine.gain_design import STATE_NAMES, augmented_plant, lq_design
 
 
 @pytest.fixture(scope="module")

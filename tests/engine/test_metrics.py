@@ -11,8 +11,8 @@ import control
 import numpy as np
 import pytest
 
-import engine
-from engine.params import EXACT_MODEL_OPTIONS, load_preset
+from gimbal_mc import engine
+from gimbal_mc.engine.params import EXACT_MODEL_OPTIONS, load_preset
 
 DT = 0.05
 CASES = {

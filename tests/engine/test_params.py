@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import engine
-from engine.params import PARAMETER_NAMES, ParameterError, Parameters, load_preset, make_options, parameter_table
+from gimbal_mc import engine
+from gimbal_mc.engine.params import PARAMETER_NAMES, ParameterError, Parameters, load_preset, make_options, parameter_table
 
 
 def test_paper_preset_has_the_papers_values():

@@ -10,9 +10,9 @@ import math
 import numpy as np
 import pytest
 
-import engine
-from engine.params import EXACT_MODEL_OPTIONS as EXACT
-from engine.predict import PREDICTED_METRICS, predict, predict_trajectories, prediction_basis
+from gimbal_mc import engine
+from gimbal_mc.engine.params import EXACT_MODEL_OPTIONS as EXACT
+from gimbal_mc.engine.predict import PREDICTED_METRICS, predict, predict_trajectories, prediction_basis
 
 ALPHAS = ("K_V", "T_C", "T_DL")
 DIRECTION = np.array([1.0, -0.7, 0.5])  # relative deltas per unit of d

@@ -9,9 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import engine
-from engine.params import EXACT_MODEL_OPTIONS, FRICTION_NAMES, load_preset, make_options
-from engine.reference import reference_run
+from gimbal_mc import engine
+from gimbal_mc.engine.params import EXACT_MODEL_OPTIONS, FRICTION_NAMES, load_preset, make_options
+from gimbal_mc.engine.reference import reference_run
 
 T_END = 100.0
 N = 20

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from engine.params import load_preset, make_options
-from engine.reference import REFERENCE_METRIC_NAMES, reference_run
+from gimbal_mc.engine.params import load_preset, make_options
+from gimbal_mc.engine.reference import REFERENCE_METRIC_NAMES, reference_run
 
 
 def _frictionless(p):

@@ -4,11 +4,11 @@ Jacobian of eq. 1's moving-case right-hand side."""
 import numpy as np
 import pytest
 
-from engine._layout import N_CFG, N_PARAMS
-from engine.integrate import extend_parameters
-from engine.params import PARAMETER_NAMES, load_preset
-from engine.plant import plant_rhs
-from engine.sensitivity import plant_jacobian
+from gimbal_mc.engine._layout import N_CFG, N_PARAMS
+from gimbal_mc.engine.integrate import extend_parameters
+from gimbal_mc.engine.params import PARAMETER_NAMES, load_preset
+from gimbal_mc.engine.plant import plant_rhs
+from gimbal_mc.engine.sensitivity import plant_jacobian
 
 
 def printed_eq3(x, prm):

@@ -11,8 +11,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import engine
-from jobs import calibration as cal
+from gimbal_mc import engine
+from gimbal_mc.jobs import calibration as cal
 
 
 def test_preset_published_residuals_are_reproduced():

@@ -9,11 +9,11 @@ from collections import Counter
 import distributed
 import pytest
 
-from jobs.dask_runner import DaskRunner, SchedulerError, make_runner
-from jobs.queue import JobQueue, JobStatus
-from jobs.run import LocalRunner, run_campaign
-from jobs.spec import CampaignSpec
-from jobs.worker import Worker
+from gimbal_mc.jobs.dask_runner import DaskRunner, SchedulerError, make_runner
+from gimbal_mc.jobs.queue import JobQueue, JobStatus
+from gimbal_mc.jobs.run import LocalRunner, run_campaign
+from gimbal_mc.jobs.spec import CampaignSpec
+from gimbal_mc.jobs.worker import Worker
 
 SPEC = {
     "name": "dask", "seed": 21, "n_samples": 36, "t_end_s": 30.0, "gains": [0.0, 50.0],
@@ -60,9 +60,9 @@ def _numba_threads():
 
 
 def _kernel_signatures():
-    import engine.integrate
+    from gimbal_mc.engine import integrate
 
-    return len(engine.integrate.run_batch.signatures)
+    return len(integrate.run_batch.signatures)
 
 
 def _scheduler_tasks(dask_scheduler):

@@ -5,7 +5,7 @@ import pandas as pd
 import pytest
 from SALib.sample import sobol as sobol_sample  # no skip: SALib is required for these tests
 
-from jobs import drivers
+from gimbal_mc.jobs import drivers
 
 
 def synthetic_runs(n=2000, seed=0):
@@ -113,7 +113,7 @@ def test_sobol_nan_and_layout_errors():
 def test_fast_rank_path_equals_scipy_spearmanr():
     import scipy.stats as sps
 
-    from jobs import drivers as d
+    from gimbal_mc.jobs import drivers as d
 
     rng = np.random.default_rng(9)
     x = rng.uniform(size=500)

@@ -8,11 +8,11 @@ import math
 import pandas as pd
 import pytest
 
-import engine
-from jobs import calibration as cal
-from jobs import paper
-from jobs.gain_sweep import dispersed_samples, gain_sweep
-from service.cli import main
+from gimbal_mc import engine
+from gimbal_mc.jobs import calibration as cal
+from gimbal_mc.jobs import paper
+from gimbal_mc.jobs.gain_sweep import dispersed_samples, gain_sweep
+from gimbal_mc.service.cli import main
 
 
 def test_paper_command_reduced_size(tmp_path, capsys):

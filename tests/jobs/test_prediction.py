@@ -5,10 +5,10 @@ import pandas as pd
 import pytest
 from pydantic import ValidationError
 
-from engine.predict import PREDICTED_METRICS
-from jobs.prediction import STICK_CLASSES, basis_for, column
-from jobs.run import run_campaign
-from jobs.spec import CampaignSpec
+from gimbal_mc.engine.predict import PREDICTED_METRICS
+from gimbal_mc.jobs.prediction import STICK_CLASSES, basis_for, column
+from gimbal_mc.jobs.run import run_campaign
+from gimbal_mc.jobs.spec import CampaignSpec
 
 SPEC = {
     "name": "predicted", "seed": 5, "n_samples": 14, "t_end_s": 100.0, "gains": [0.0, 50.0],

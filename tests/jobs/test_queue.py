@@ -8,9 +8,9 @@ from datetime import timezone
 
 import pytest
 
-from jobs.queue import InvalidJobId, Job, JobQueue, JobStatus, QueueFull
-from jobs.run import run_campaign
-from jobs.spec import CampaignSpec
+from gimbal_mc.jobs.queue import InvalidJobId, Job, JobQueue, JobStatus, QueueFull
+from gimbal_mc.jobs.run import run_campaign
+from gimbal_mc.jobs.spec import CampaignSpec
 
 SPEC = {
     "name": "queued", "seed": 5, "n_samples": 24, "t_end_s": 30.0, "gains": [0.0, 50.0],
@@ -275,7 +275,7 @@ def test_job_is_a_frozen_record(queue):
 
 CLAIMER = """
 import sys, time
-from jobs.queue import JobQueue
+from gimbal_mc.jobs.queue import JobQueue
 q = JobQueue(sys.argv[1])
 start = float(sys.argv[3])
 while time.time() < start:

@@ -9,11 +9,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from jobs.report import build_report
-from jobs.run import run_campaign
-from jobs.spec import CampaignSpec, load_spec
-from jobs.trajectories import trajectory_subset
-from service.cli import main
+from gimbal_mc.jobs.report import build_report
+from gimbal_mc.jobs.run import run_campaign
+from gimbal_mc.jobs.spec import CampaignSpec, load_spec
+from gimbal_mc.jobs.trajectories import trajectory_subset
+from gimbal_mc.service.cli import main
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 SPEC = {

@@ -6,9 +6,9 @@ import numba
 import pyarrow.parquet as pq
 import pytest
 
-from jobs.run import CampaignError, run_campaign
-from jobs.spec import CampaignSpec
-from service.cli import main
+from gimbal_mc.jobs.run import CampaignError, run_campaign
+from gimbal_mc.jobs.spec import CampaignSpec
+from gimbal_mc.service.cli import main
 
 SPEC = {
     "name": "small", "seed": 11, "n_samples": 30, "t_end_s": 40.0, "gains": [0.0, 50.0],
@@ -196,7 +196,7 @@ def test_adaptive_stopping_with_several_gains_waits_for_the_widest_interval(tmp_
     import numpy as np
     import pandas as pd
 
-    from jobs.stats import t_interval
+    from gimbal_mc.jobs.stats import t_interval
 
     def halfwidths(runs, n):
         wide = runs[runs["sample"] < n].pivot(index="sample", columns="gain", values="settling_time_5pct_s")

@@ -7,10 +7,10 @@ import pandas as pd
 import pytest
 from scipy import stats
 
-import engine
-from engine.params import parameter_table
-from jobs.sampling import chunks, draw
-from jobs.spec import CampaignSpec
+from gimbal_mc import engine
+from gimbal_mc.engine.params import parameter_table
+from gimbal_mc.jobs.sampling import chunks, draw
+from gimbal_mc.jobs.spec import CampaignSpec
 
 NOM = engine.load_preset("paper").as_dict()
 FRICTION4 = ("K_V", "T_C", "T_DL", "T_S")

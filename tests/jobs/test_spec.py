@@ -8,8 +8,8 @@ import pytest
 import yaml
 from pydantic import ValidationError
 
-import engine
-from jobs.spec import CampaignSpec, Requirement, SpecFileError, load_spec
+from gimbal_mc import engine
+from gimbal_mc.jobs.spec import CampaignSpec, Requirement, SpecFileError, load_spec
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 FRICTION4 = ("K_V", "T_C", "T_DL", "T_S")

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from scipy import stats as sps
 
-from jobs import stats
+from gimbal_mc.jobs import stats
 
 
 def make_runs(n=200, seed=1, gains=(0.0, 50.0)):

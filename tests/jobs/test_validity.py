@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from jobs.validity import COLUMNS, crossing_level, level_table, summary_lines, validity_report
-from service.cli import main
+from gimbal_mc.jobs.validity import COLUMNS, crossing_level, level_table, summary_lines, validity_report
+from gimbal_mc.service.cli import main
 
 LEVELS = (5.0, 10.0, 25.0)
 SAMPLES = 40

@@ -8,11 +8,11 @@ import time
 import pyarrow.parquet as pq
 import pytest
 
-from jobs import store
-from jobs.queue import JobQueue, JobStatus
-from jobs.run import LocalRunner, run_campaign, simulate_chunk
-from jobs.spec import CampaignSpec
-from jobs.worker import Worker, default_chunk
+from gimbal_mc.jobs import store
+from gimbal_mc.jobs.queue import JobQueue, JobStatus
+from gimbal_mc.jobs.run import LocalRunner, run_campaign, simulate_chunk
+from gimbal_mc.jobs.spec import CampaignSpec
+from gimbal_mc.jobs.worker import Worker, default_chunk
 
 SPEC = {
     "name": "worked", "seed": 3, "n_samples": 24, "t_end_s": 30.0, "gains": [0.0, 50.0],
@@ -211,9 +211,9 @@ def test_worker_settings_are_checked(tmp_path):
 
 CHILD_WORKER = """
 import sys, time
-from jobs.queue import JobQueue
-from jobs.run import LocalRunner
-from jobs.worker import Worker
+from gimbal_mc.jobs.queue import JobQueue
+from gimbal_mc.jobs.run import LocalRunner
+from gimbal_mc.jobs.worker import Worker
 
 
 class Paced(LocalRunner):

@@ -18,7 +18,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import ROOT, finished, wait_for
-from jobs.spec import CampaignSpec
+from gimbal_mc.jobs.spec import CampaignSpec
 
 EXECUTE = "/processes/dispersion-campaign/execution"
 PARQUET = "application/vnd.apache.parquet"
@@ -54,7 +54,7 @@ def cli_run(tmp_path_factory):
     """The same spec through ``gimbal-mc run`` (another process, another chunk size)."""
     base = tmp_path_factory.mktemp("cli_run")
     (base / "spec.json").write_text(json.dumps(SPEC))
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "run", str(base / "spec.json"), "--out",
+    proc = subprocess.run([sys.executable, "-m", "gimbal_mc.service.cli", "run", str(base / "spec.json"), "--out",
                            str(base / "out"), "--chunk", "7", "--quiet"], cwd=ROOT, capture_output=True, text=True,
                           env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
     assert proc.returncode == 0, proc.stderr
@@ -395,13 +395,13 @@ def test_bearer_token_queue_limit_and_retention(server_factory):
 
 def test_serve_refuses_a_public_address_without_a_token(tmp_path, monkeypatch, capsys):
     env = {k: v for k, v in os.environ.items() if not k.startswith("GIMBAL_MC_")}
-    proc = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--host", "0.0.0.0", "--port", "0",
+    proc = subprocess.run([sys.executable, "-m", "gimbal_mc.service.cli", "serve", "--host", "0.0.0.0", "--port", "0",
                            "--data-dir", str(tmp_path / "d")], cwd=ROOT, capture_output=True, text=True,
                           env={**env, "PYTHONPATH": str(ROOT)}, timeout=60)
     assert proc.returncode == 2
     assert "without a bearer token" in proc.stderr and "GIMBAL_MC_TOKEN" in proc.stderr
     assert "Traceback" not in proc.stderr and not Path(tmp_path / "d").exists()
-    from service.cli import main
+    from gimbal_mc.service.cli import main
 
     monkeypatch.delenv("GIMBAL_MC_TOKEN", raising=False)
     for host in ("::", "192.0.2.10", "gimbal.example.org"):

@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import ROOT, free_port, wait_for
-from service.cli import main
+from gimbal_mc.service.cli import main
 
 SPEC = {
     "name": "cli-jobs", "seed": 3, "n_samples": 16, "t_end_s": 20.0, "gains": [0.0, 50.0],
@@ -37,7 +37,7 @@ def spec_path(tmp_path):
 
 def run_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     base = {k: v for k, v in os.environ.items() if not k.startswith("GIMBAL_MC_")}
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, cwd=ROOT,
+    return subprocess.run([sys.executable, "-m", "gimbal_mc.service.cli", *args], capture_output=True, text=True, cwd=ROOT,
                           env={**base, "PYTHONPATH": str(ROOT), **(env or {})}, timeout=300)
 
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 import pyarrow.parquet as pq
 
 from conftest import finished, wait_for
-from jobs.run import run_campaign
-from jobs.spec import CampaignSpec
+from gimbal_mc.jobs.run import run_campaign
+from gimbal_mc.jobs.spec import CampaignSpec
 
 SPEC = {
     "name": "crash", "seed": 99, "n_samples": 1200, "t_end_s": 100.0, "gains": [0.0, 50.0],

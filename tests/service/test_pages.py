@@ -120,8 +120,8 @@ def test_submit_example_watch_it_finish_and_open_its_results(live_server, page, 
 
 
 def test_examples_offered_are_the_shipped_specs():
-    from jobs.spec import CampaignSpec, load_spec
-    from service.routes.pages import example_specs
+    from gimbal_mc.jobs.spec import CampaignSpec, load_spec
+    from gimbal_mc.service.routes.pages import example_specs
 
     offered = {e["file"]: e for e in example_specs()}
     shipped = sorted(p.name for p in (Path(__file__).resolve().parents[2] / "examples").glob("*.toml"))
