@@ -406,6 +406,26 @@ class JobQueue:
                 (JobStatus.ACCEPTED.value, now, JobStatus.RUNNING.value, now - float(stale_after_s))).fetchall()
         return [r[0] for r in rows]
 
+    def requeue_worker(self, worker: str, message: str = "requeued: its worker process died") -> list[str]:
+        """RUNNING jobs of ``worker`` go back to ACCEPTED at once; returns their ids. For a
+        worker known to be dead (its supervisor saw the process exit), so its job resumes
+        from the last completed chunk without waiting for the heartbeat to go stale."""
+        now = time.time()
+        with self.transaction() as db:
+            rows = db.execute("UPDATE jobs SET status = ?, worker = NULL, heartbeat = NULL, updated = ?, message = ?"
+                              " WHERE status = ? AND worker = ? RETURNING id",
+                              (JobStatus.ACCEPTED.value, now, message, JobStatus.RUNNING.value, worker)).fetchall()
+        return [r[0] for r in rows]
+
+    def detach(self, job_id: str, worker: str) -> bool:
+        """``worker`` no longer touches the files of ``job_id``, a job dismissed while it ran.
+        Until then :meth:`purge_finished` leaves the job alone: its chunk in flight would
+        recreate the directory retention had just deleted."""
+        with self.transaction() as db:
+            cur = db.execute("UPDATE jobs SET worker = NULL WHERE id = ? AND status = ? AND worker = ?",
+                             (job_id, JobStatus.DISMISSED.value, worker))
+        return cur.rowcount == 1
+
     # ------------------------------------------------------------------ files
     def job_dir(self, job_id: str) -> Path:
         """``data_dir/jobs/<id>``. Raises :class:`InvalidJobId` for an id outside the token
@@ -418,15 +438,21 @@ class JobQueue:
             raise InvalidJobId(f"job id: {job_id!r} names a path outside the data directory")
         return path
 
-    def purge_finished(self, older_than_s: float) -> list[str]:
+    def purge_finished(self, older_than_s: float, *, detach_grace_s: float = 3600.0) -> list[str]:
         """Result retention: delete finished jobs (successful, failed, dismissed) that
         finished more than ``older_than_s`` ago, with their result directories; returns
-        their ids. The rows go first, so a crash in between leaves only orphan files."""
-        cutoff = time.time() - float(older_than_s)
+        their ids. The rows go first, so a crash in between leaves only orphan files.
+
+        A job dismissed while running still names its worker until that worker has
+        stopped writing (:meth:`detach`); it is kept until then, or until
+        ``detach_grace_s`` after its last update (a worker that died before detaching)."""
+        now = time.time()
+        cutoff = now - float(older_than_s)
         done = tuple(s.value for s in FINISHED)
         with self.transaction() as db:
-            rows = db.execute("DELETE FROM jobs WHERE status IN (?, ?, ?) AND finished < ? RETURNING id",
-                              (*done, cutoff)).fetchall()
+            rows = db.execute("DELETE FROM jobs WHERE status IN (?, ?, ?) AND finished < ?"
+                              " AND (worker IS NULL OR status != ? OR updated < ?) RETURNING id",
+                              (*done, cutoff, JobStatus.DISMISSED.value, now - float(detach_grace_s))).fetchall()
         ids = [r[0] for r in rows]
         for job_id in ids:
             shutil.rmtree(self.job_dir(job_id), ignore_errors=True)

@@ -60,6 +60,7 @@ Choices this module fixes (see also :mod:`jobs.sampling`):
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -86,6 +87,24 @@ MAX_SEED = 2**63 - 1
 #: Saltelli design: second-order indices are not computed (N * (D + 2) rows).
 SALTELLI_SECOND_ORDER = False
 
+# Hard caps on what one spec may ask for. They bound the cost of validating it (a spec
+# comes from the network) and refuse at submit what could only fail, or exhaust memory,
+# at run time. A server may set lower limits (service.settings.Settings).
+#: requirements per campaign, and characters per requirement string
+MAX_REQUIREMENTS = 100
+MAX_REQUIREMENT_CHARS = 200
+#: gains per campaign: every gain multiplies the rows of every chunk in memory
+MAX_GAINS = 64
+#: values in one list of levels (one_at_a_time levels, grid pct_values, levels_pct)
+MAX_LEVELS = 100
+#: widest percent dispersion (uniform pct, normal/truncnormal sigma_pct and bounds): 10 x nominal
+MAX_PCT = 1000.0
+#: widest lognormal (log-standard-deviation 3: the 1e-6 quantiles are nominal / 2e6 and x 2e6)
+MAX_LOGNORMAL_SIGMA_PCT = 300.0
+#: largest step command, rad (16 turns), and largest event budget per sample
+MAX_STEP_RAD = 100.0
+MAX_EVENTS = 1_000_000
+
 SAMPLERS = ("random", "lhs", "sobol", "saltelli")
 CONTINUOUS_KINDS = ("uniform", "normal", "truncnormal", "lognormal")
 DESIGN_KINDS = ("one_at_a_time", "grid")
@@ -96,8 +115,9 @@ REQUIREMENT_OPS: dict[str, Callable[[Any, Any], Any]] = {
 GAIN_PARAMETER = "K_s"
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-PositivePct = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegativePct = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+PositivePct = Annotated[float, Field(gt=0, le=MAX_PCT, allow_inf_nan=False)]
+NonNegativePct = Annotated[float, Field(ge=0, le=MAX_PCT, allow_inf_nan=False)]
+LogSigmaPct = Annotated[float, Field(gt=0, le=MAX_LOGNORMAL_SIGMA_PCT, allow_inf_nan=False)]
 
 
 def _custom(kind: str, template: str, **ctx: Any) -> PydanticCustomError:
@@ -106,7 +126,8 @@ def _custom(kind: str, template: str, **ctx: Any) -> PydanticCustomError:
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: numbers stay numbers ("5" and true are refused where a number is due)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
 
 # --------------------------------------------------------------------------- dispersions
@@ -154,7 +175,7 @@ class LogNormal(_Strict):
     """Median nominal, log-standard-deviation sigma_pct / 100."""
 
     kind: Literal["lognormal"] = "lognormal"
-    sigma_pct: PositivePct
+    sigma_pct: LogSigmaPct
     truncate: bool = False
 
 
@@ -163,7 +184,7 @@ class OneAtATime(_Strict):
 
     kind: Literal["one_at_a_time"] = "one_at_a_time"
     pct: PositivePct = 20.0
-    levels: list[Finite] | None = Field(default=None, min_length=1)
+    levels: list[Finite] | None = Field(default=None, min_length=1, max_length=MAX_LEVELS)
 
     @field_validator("levels")
     @classmethod
@@ -184,7 +205,7 @@ class Grid(_Strict):
     """Levels (percent change from nominal) of a full-factorial grid."""
 
     kind: Literal["grid"] = "grid"
-    pct_values: list[Finite] = Field(min_length=1)
+    pct_values: list[Finite] = Field(min_length=1, max_length=MAX_LEVELS)
 
     @field_validator("pct_values")
     @classmethod
@@ -203,8 +224,8 @@ Dispersion = Annotated[Union[Fixed, Uniform, Normal, TruncNormal, LogNormal, One
 class Correlation(_Strict):
     """Spearman rank correlation between dispersed parameters, imposed by a Gaussian copula."""
 
-    params: list[str] = Field(min_length=2)
-    matrix: list[list[Finite]]
+    params: list[str] = Field(min_length=2, max_length=len(PARAMETER_NAMES))
+    matrix: list[list[Finite]] = Field(max_length=len(PARAMETER_NAMES))
 
     @model_validator(mode="after")
     def _check(self) -> "Correlation":
@@ -245,16 +266,30 @@ class Correlation(_Strict):
 # --------------------------------------------------------------------------- requirements
 
 _REQUIREMENT_FORM = "'<metric> <op> <limit>', e.g. 'settling_time_2pct_s <= 40'"
-_REQ_RE = re.compile(r"^\s*(?P<metric>[A-Za-z_][A-Za-z0-9_]*)\s*(?P<op>[<>=!]*)\s*(?P<limit>.*?)\s*$")
+_METRIC_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_OP_CHARS = "<>=!"
 
 
 def parse_requirement(text: str) -> dict[str, Any]:
-    """``"settling_time_2pct_s <= 40"`` -> ``{"metric": ..., "op": "<=", "limit": 40.0}``."""
-    m = _REQ_RE.match(text)
-    if m is None or not m.group("op") and not m.group("limit"):
+    """``"settling_time_2pct_s <= 40"`` -> ``{"metric": ..., "op": "<=", "limit": 40.0}``.
+
+    Linear in the length of ``text`` (a spec comes from the network): one anchored
+    match of the name, then plain string scanning; no pattern that can backtrack over
+    the user's text. Longer than MAX_REQUIREMENT_CHARS is refused before any parsing."""
+    if len(text) > MAX_REQUIREMENT_CHARS:
+        raise _custom("requirement_too_long", "requirement of {n} characters: at most {cap} allowed ({form})",
+                      n=len(text), cap=MAX_REQUIREMENT_CHARS, form=_REQUIREMENT_FORM)
+    body = text.strip()
+    m = _METRIC_NAME.match(body)
+    rest = body[m.end():].lstrip() if m is not None else ""
+    op_end = 0
+    while op_end < len(rest) and rest[op_end] in _OP_CHARS:
+        op_end += 1
+    op, limit_text = rest[:op_end], rest[op_end:].strip()
+    if m is None or not op and not limit_text:
         raise _custom("requirement_syntax", "requirement {text!r} is not of the form {form}", text=text,
                       form=_REQUIREMENT_FORM)
-    metric, op, limit_text = m.group("metric"), m.group("op"), m.group("limit")
+    metric = m.group(0)
     _check_metric(metric, f"requirement {text!r}")
     if op not in REQUIREMENT_OPS:
         raise _custom("requirement_operator", "requirement {text!r}: unsupported operator {op!r} (allowed: {allowed})",
@@ -311,7 +346,8 @@ class Requirement(_Strict):
 
 RequirementField = Annotated[Requirement, WithJsonSchema({
     "anyOf": [
-        {"type": "string", "pattern": r"^\s*[A-Za-z_][A-Za-z0-9_]*\s*(<=|<|>=|>)\s*\S+\s*$",
+        {"type": "string", "maxLength": MAX_REQUIREMENT_CHARS,
+         "pattern": r"^\s*[A-Za-z_][A-Za-z0-9_]*\s*(<=|<|>=|>)\s*\S+\s*$",
          "examples": ["settling_time_2pct_s <= 40", "overshoot_pct <= 15"]},
         {"type": "object", "additionalProperties": False, "required": ["metric", "op", "limit"],
          "properties": {"metric": {"enum": list(METRIC_NAMES)}, "op": {"enum": list(REQUIREMENT_OPS)},
@@ -349,6 +385,40 @@ def _fmt(v: float) -> str:
     return f"{v:.6g}"
 
 
+#: SimOptions' field types (dataclass annotations, as strings)
+_OPTION_TYPES = {f.name: str(f.type) for f in dataclasses.fields(SimOptions)}
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _option_problem(name: str, value: Any) -> str | None:
+    """Why ``options.<name> = value`` is refused before it reaches the engine, or None.
+
+    The engine checks ranges; this adds what a REST body can get wrong and the engine
+    would coerce or only fail on at run time: a bool or a string where a number is due,
+    an integer beyond 64 bits, a step command or an event budget with no physical
+    meaning. Unknown names are left to make_options, which lists the allowed ones."""
+    kind = _OPTION_TYPES.get(name)
+    if value is None or kind is None:
+        return None
+    if kind == "float" and not _is_number(value):
+        return f"must be a number, got {type(value).__name__} {value!r}"
+    if kind == "int" and not (isinstance(value, int) and not isinstance(value, bool)):
+        return f"must be an integer, got {type(value).__name__} {value!r}"
+    if kind == "str" and not isinstance(value, str):
+        return f"must be a string, got {type(value).__name__}"
+    if kind.startswith("tuple") and not (isinstance(value, list) and len(value) <= len(PARAMETER_NAMES)
+                                         and all(isinstance(x, str) for x in value)):
+        return f"must be a list of at most {len(PARAMETER_NAMES)} parameter names"
+    if name == "step_rad" and _is_number(value) and math.isfinite(value) and abs(value) > MAX_STEP_RAD:
+        return f"|step_rad| = {_fmt(abs(value))} rad exceeds {MAX_STEP_RAD:g} rad (allowed: 0 < |step_rad| <= {MAX_STEP_RAD:g})"
+    if name == "max_events" and isinstance(value, int) and not 1 <= value <= MAX_EVENTS:
+        return f"{value} is outside 1..{MAX_EVENTS} (allowed: 1 <= max_events <= {MAX_EVENTS})"
+    return None
+
+
 def _violates(spec: ParameterSpec, value: float, attained: bool = True) -> bool:
     """True if ``value`` (a support end, attained or only approached) is outside the physical range."""
     if attained and spec.strict:
@@ -359,7 +429,8 @@ def _violates(spec: ParameterSpec, value: float, attained: bool = True) -> bool:
 class CampaignSpec(BaseModel):
     """A dispersion campaign. See the module docstring for the meaning of every field."""
 
-    model_config = ConfigDict(extra="forbid")
+    # strict: numbers stay numbers ("5" or true for n_samples is refused, not coerced)
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     name: Annotated[str, Field(min_length=1, max_length=200)]
     seed: Annotated[int, Field(ge=0, le=MAX_SEED)]
@@ -371,9 +442,9 @@ class CampaignSpec(BaseModel):
     correlation: Correlation | None = None
     sampler: Literal["random", "lhs", "sobol", "saltelli"] = "random"
     #: default: [0, the preset's K_s] (W/O and W); filled in by validation
-    gains: list[Finite] | None = Field(default=None, min_length=1)
-    requirements: list[RequirementField] = Field(default_factory=list)
-    levels_pct: list[NonNegativePct] | None = Field(default=None, min_length=1, max_length=100)
+    gains: list[Finite] | None = Field(default=None, min_length=1, max_length=MAX_GAINS)
+    requirements: list[RequirementField] = Field(default_factory=list, max_length=MAX_REQUIREMENTS)
+    levels_pct: list[NonNegativePct] | None = Field(default=None, min_length=1, max_length=MAX_LEVELS)
     adaptive: Adaptive | None = None
     prediction: PredictionOption | None = None  # predicted metrics beside the simulated ones (jobs.prediction)
 
@@ -439,6 +510,12 @@ class CampaignSpec(BaseModel):
             err(("options", "t_end_s"), "option_conflict", "set t_end_s at the top level of the spec, not in options",
                 self.options["t_end_s"])
             return
+        for name, value in self.options.items():
+            problem = _option_problem(name, value)
+            if problem is not None:
+                err(("options", name), "invalid_option", "options.{name}: {problem}", value, name=name,
+                    problem=problem)
+                return
         try:
             make_options(t_end_s=self.t_end_s, **self._given_options())
         except ParameterError as e:
@@ -523,6 +600,10 @@ class CampaignSpec(BaseModel):
                 kinds=", ".join(sorted(continuous)))
             return
         design = self.design
+        if design in DESIGN_KINDS and self.design_size() > MAX_SAMPLES:
+            err(("dispersions",), "too_many_samples", "dispersions: the {design} design has {size} cases, more "
+                "than {cap}", None, design=design, size=self.design_size(), cap=MAX_SAMPLES)
+            return
         if self.correlation is not None:
             for p in self.correlation.params:
                 d = self.dispersions.get(p)
@@ -713,6 +794,8 @@ def load_spec(path: str | Path) -> CampaignSpec:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise SpecFileError(f"{path}: cannot read: {e}") from e
+    except UnicodeDecodeError as e:  # a ValueError, not an OSError: a binary or Latin-1 file
+        raise SpecFileError(f"{path}: not UTF-8 text (byte {e.start}: {e.reason}); save the spec as UTF-8") from None
     try:
         if suffix == ".toml":
             data = tomllib.loads(text)
