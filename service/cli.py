@@ -20,6 +20,8 @@ import time
 from typing import Any, Sequence
 
 EXIT_USAGE = 2
+#: 128 + SIGINT, the shell's convention for a command stopped by Ctrl-C
+EXIT_INTERRUPTED = 130
 
 
 class InputError(ValueError):
@@ -382,6 +384,53 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- campaigns
 
+def _names_at(loc: Sequence[Any]) -> list[str]:
+    """The field names a spec accepts at ``loc`` (a pydantic error location), for "did you
+    mean"; parameter names where the location is a parameter-keyed table."""
+    from pydantic import BaseModel
+
+    from gimbal_mc.engine.params import PARAMETER_NAMES
+    from gimbal_mc.jobs.spec import CampaignSpec
+
+    model: Any = CampaignSpec
+    for part in loc:
+        fields = getattr(model, "model_fields", None)
+        if fields is None or part not in fields:
+            return []
+        ann = fields[part].annotation
+        # the first pydantic model among the annotation's arguments (Optional[X], X | None)
+        candidates = [ann, *getattr(ann, "__args__", ())]
+        model = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
+        if model is None:
+            return list(PARAMETER_NAMES) if part in ("dispersions", "nominal", "parameters") else []
+    return list(getattr(model, "model_fields", {}))
+
+
+def spec_error_lines(exc) -> list[str]:
+    """One line per validation error: the field's dotted path once, the message, and a
+    "did you mean" for a misspelt field or parameter name."""
+    import difflib
+
+    lines = []
+    for err in exc.errors():
+        loc = tuple(err["loc"])
+        field = ".".join(str(x) for x in loc)
+        msg = str(err["msg"])
+        if field and msg.startswith(field + ": "):  # the spec's own messages already name it
+            msg = msg[len(field) + 2:]
+        if err["type"] in ("extra_forbidden", "unknown_parameter") and loc:
+            known = _names_at(loc[:-1])
+            if err["type"] == "unknown_parameter" and not known:
+                from gimbal_mc.engine.params import PARAMETER_NAMES
+
+                known = list(PARAMETER_NAMES)
+            close = difflib.get_close_matches(str(loc[-1]), known, n=1, cutoff=0.6)
+            if close:
+                msg += f"; did you mean {'.'.join(str(x) for x in (*loc[:-1], close[0]))!r}?"
+        lines.append(f"{field}: {msg}" if field else msg)
+    return lines
+
+
 def _load_spec(path: str):
     from pydantic import ValidationError
 
@@ -390,8 +439,10 @@ def _load_spec(path: str):
     try:
         return load_spec(path)
     except ValidationError as exc:
-        lines = [f"{'.'.join(str(x) for x in err['loc'])}: {err['msg']}" for err in exc.errors()]
-        raise InputError("spec", f"{path}: " + "; ".join(lines)) from None
+        raise InputError("spec", f"{path}: " + "; ".join(spec_error_lines(exc))) from None
+    except UnicodeDecodeError as exc:
+        raise InputError("spec", f"{path}: not UTF-8 text (byte {exc.start} is {exc.object[exc.start:exc.start + 1]!r})",
+                         "a UTF-8 TOML, YAML or JSON file") from None
     except (SpecFileError, OSError) as exc:
         raise InputError("spec", str(exc)) from None
 
@@ -414,11 +465,38 @@ def cmd_run(args: argparse.Namespace) -> int:
             result = run_campaign(spec, Path(args.out), chunk=args.chunk, resume=args.resume, progress=progress)
         except CampaignError as exc:
             raise InputError(exc.field, str(exc).split(": ", 1)[1]) from None
+        except KeyboardInterrupt:
+            bar.stop()
+            saved, planned = _chunks_saved(spec, Path(args.out), args.chunk)
+            print(f"interrupted: {saved} of {planned} chunks saved; rerun with --resume", file=sys.stderr)
+            return EXIT_INTERRUPTED
     if args.quiet:
         return 0
     print(f"{result.n_samples} samples x {len(spec.gains)} gains -> {result.out / 'runs.parquet'} "
           f"({result.chunks_run} chunks run in {result.seconds:.1f} s)")
     return cmd_summarize(argparse.Namespace(dir=args.out, json=False))
+
+
+def _chunks_saved(spec, out: Path, chunk: int) -> tuple[int, int]:
+    """(chunks on disk, chunks planned) of a campaign in ``out``: what --resume keeps."""
+    from gimbal_mc.jobs import store
+    from gimbal_mc.jobs.run import plan_segments
+
+    plan = set(plan_segments(spec, chunk))
+    return len(store.completed_segments(out) & plan), len(plan)
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    """Validate a spec without running it: exit 0 and one line, or exit 2 naming the field."""
+    spec = _load_spec(args.spec)
+    doc = {"spec": args.spec, "valid": True, "name": spec.name, "samples": spec.design_size(),
+           "gains": list(spec.gains), "preset": spec.preset}
+    if args.json:
+        print(json.dumps(_jsonable(doc), indent=2, allow_nan=False))
+    else:
+        gains = ", ".join(f"{g:g}" for g in spec.gains)
+        print(f"{args.spec}: valid: {spec.name!r}, {doc['samples']} samples x gains [{gains}], preset {spec.preset}")
+    return 0
 
 
 def cmd_summarize(args: argparse.Namespace) -> int:
@@ -469,9 +547,19 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- parser
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("gimbal-mc")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown (not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gimbal-mc",
                                      description="Beta gimbal step response with sensitivity feedback.")
+    parser.add_argument("--version", action="version", version=f"gimbal-mc {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("simulate", help="one step-response simulation, metrics as a table or JSON")
@@ -509,6 +597,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     run.set_defaults(func=cmd_run)
 
+    check = sub.add_parser("check", help="validate a campaign spec without running it")
+    check.add_argument("spec", help="campaign spec file (TOML, YAML or JSON)")
+    check.add_argument("--json", action="store_true", help="print JSON")
+    check.set_defaults(func=cmd_check)
+
     summ = sub.add_parser("summarize", help="print a completed campaign's headline table")
     summ.add_argument("dir", help="results directory")
     summ.add_argument("--json", action="store_true", help="print JSON")
@@ -542,6 +635,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ParameterError, InputError) as exc:
         print(f"gimbal-mc: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt:  # a command without resumable state of its own: one line, no traceback
+        print(f"interrupted: gimbal-mc {args.command} stopped", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except ModuleNotFoundError as exc:  # an optional engine part (reference, closed_loop) not in this build
         if not (exc.name or "").startswith("gimbal_mc.engine."):
             raise
