@@ -19,7 +19,7 @@ from typing import Callable, Iterator, Protocol
 import pandas as pd
 
 from gimbal_mc import engine
-from gimbal_mc.jobs import prediction, store
+from gimbal_mc.jobs import metric_info, prediction, store
 from gimbal_mc.jobs.sampling import draw
 from gimbal_mc.jobs.spec import CampaignSpec
 
@@ -74,19 +74,41 @@ def simulate_chunk(spec: CampaignSpec, start: int, stop: int) -> pd.DataFrame:
     """Rows (sample, gain) for samples [start, stop): the drawn parameters, metrics, status."""
     drawn = draw(spec, start, stop).reset_index(drop=True)
     params = drawn[spec.parameter_columns()]
+    impulse = impulse_current(spec, drawn)
     frames = []
     for gain in spec.gains:
         metrics = engine.simulate(params, gain=gain, **spec.simulate_kwargs())
         rows = drawn.copy()
         rows.insert(1, "gain", float(gain))
+        rows.insert(2, "feedback", metric_info.feedback_label(float(gain), spec.gains))
         metrics["status"] = metrics["status"].astype(str)
         metrics["stick_count"] = metrics["stick_count"].astype("float64")
+        # the ideal derivative's t = 0 impulse sets peak_current_A whenever I_M(0+) is the peak:
+        # flagged per run, since the engine's peak includes t = 0 (docs/MODEL.md)
+        metrics["impulse_current_A"] = impulse
+        metrics["peak_current_is_impulse"] = (impulse > 0) & (metrics["peak_current_A"].to_numpy() <= impulse * (1 + 1e-9))
         parts = [rows, metrics.reset_index(drop=True)]
         if spec.prediction is not None:
             parts.append(prediction.predicted_metrics(spec, drawn, gain))
         frames.append(pd.concat(parts, axis=1))
     out = pd.concat(frames, ignore_index=True)
     return out.sort_values(["sample", "gain"], kind="stable").reset_index(drop=True)
+
+
+def impulse_current(spec: CampaignSpec, drawn: pd.DataFrame):
+    """I_M(0+) = Kd step_rad / L_M per sample (A): the current the ideal derivative on the error
+    puts into the inductance at t = 0 (engine.control.initial_current); 0 with a voltage limit
+    or the derivative on the rate. Shape (len(drawn),)."""
+    import numpy as np
+
+    opts = spec.sim_options()
+    nominal = spec.nominal()
+    n = len(drawn)
+    if opts.derivative != "error" or math.isfinite(opts.v_limit_V):
+        return np.zeros(n)
+    kd = drawn["Kd"].to_numpy(float) if "Kd" in drawn else np.full(n, nominal["Kd"])
+    lm = drawn["L_M"].to_numpy(float) if "L_M" in drawn else np.full(n, nominal["L_M"])
+    return kd * opts.step_rad / lm
 
 
 def prepare_directory(out: Path, spec: CampaignSpec, resume: bool) -> None:
@@ -159,7 +181,7 @@ def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resu
     done = store.completed_segments(out)
     if not done <= set(plan):
         raise CampaignError("chunk", "differs from the interrupted run's chunk size; resume with the same --chunk")
-    meta = store.file_metadata(spec_json(spec), spec.preset)
+    meta = store.file_metadata(spec_json(spec), spec.preset, spec)
     if runner is None:
         runner = LocalRunner()
         engine.warmup()
@@ -224,30 +246,95 @@ def _preload_post_processing() -> None:
         threading.Thread(target=_import_post_processing, name="gimbal-mc preload", daemon=True).start()
 
 
-def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) -> None:
-    """summary.parquet and sensitivity.parquet from runs.parquet (jobs.stats, jobs.drivers)."""
-    import pyarrow as pa
+#: the tidy summaries, one Parquet file per kind (DIR/summary_<kind>.parquet)
+SUMMARY_KINDS = store.SUMMARY_KINDS
+VERDICT = "verdict.json"
 
-    from gimbal_mc.jobs import drivers, stats
 
-    runs = store.read_runs(out / "runs.parquet")
+def summary_tables(spec: CampaignSpec, runs: pd.DataFrame) -> dict[str, pd.DataFrame]:
+    """Every summary table of a campaign, by kind (:data:`SUMMARY_KINDS`); a level sweep's
+    tables carry ``level_pct`` (statistics per level)."""
+    from gimbal_mc.jobs import stats
+
     requirements = [{"metric": r.metric, "op": r.op, "limit": r.limit} for r in spec.requirements]
     levels = spec.sweep_levels()
-    tables = []
+    vmetric = spec.verdict.metric
+    qmetrics = [m for m in dict.fromkeys((vmetric, *QUANTILE_METRICS))
+                if m in runs.columns and metric_info.direction(m) != "none"]
+    out: dict[str, list[pd.DataFrame]] = {k: [] for k in SUMMARY_KINDS}
     for level in (levels if levels is not None else [None]):
         at = runs if level is None else runs[runs["level_pct"].to_numpy() == level].reset_index(drop=True)
         # the same resampling seed at every level: the levels' intervals differ by the data only
-        parts = [stats.summarize(at, requirements=requirements, seed=spec.seed).assign(table="marginal"),
-                 stats.paired_benefit(at, seed=spec.seed).assign(table="paired")]
+        parts = {"marginal": stats.summarize(at, requirements=requirements, seed=spec.seed),
+                 "paired": stats.paired_benefit(at, seed=spec.seed),
+                 "quantile_diff": stats.quantile_differences(at, metrics=qmetrics, t_end_s=spec.t_end_s,
+                                                             seed=spec.seed)}
+        if metric_info.direction(vmetric) != "none":
+            parts["worse_by"] = stats.worse_by(at, vmetric, spec.verdict.worse_by, t_end_s=spec.t_end_s)
         if requirements:
-            parts.append(stats.compliance(at, requirements).assign(table="compliance"))
-        if level is not None:
-            parts = [t.assign(level_pct=level) for t in parts]
-        tables.extend(parts)
+            parts["compliance"] = stats.compliance(at, requirements)
+        for kind, table in parts.items():
+            if level is not None:
+                table = table.assign(level_pct=level)
+            table.insert(0, "feedback", [metric_info.feedback_label(g, spec.gains) for g in table["gain"]])
+            out[kind].append(table)
     if spec.prediction is not None:
-        tables.append(prediction.prediction_error(spec, runs).assign(table="prediction_error"))
-    summary = pd.concat(tables, ignore_index=True, sort=False)
-    store.write_atomic(pa.Table.from_pandas(summary, preserve_index=False), out / "summary.parquet", meta)
+        out["prediction_error"].append(prediction.prediction_error(spec, runs))
+    return {k: pd.concat(v, ignore_index=True) for k, v in out.items() if v}
+
+
+#: metrics whose paired p50/p90/p95/p99 differences are computed (with the verdict's metric):
+#: the headline ones; the paired bootstrap of quantiles costs about a second per metric at 10,000 pairs
+QUANTILE_METRICS = ("settling_time_2pct_s", "settling_time_5pct_s", "overshoot_pct", "steady_state_error_rad")
+
+
+def impulse_note(runs: pd.DataFrame) -> str | None:
+    """A sentence when the t = 0 derivative impulse sets peak_current_A (and peak_voltage_V), else None."""
+    if "peak_current_is_impulse" not in runs.columns:
+        return None
+    k = int(runs["peak_current_is_impulse"].sum())
+    if not k:
+        return None
+    i0 = float(runs["impulse_current_A"].median())
+    return (f"peak_current_A is the ideal derivative's t = 0 impulse I_M(0+) = Kd·step/L_M (median {i0:,.0f} A) in "
+            f"{k:,} of {len(runs):,} runs, and peak_voltage_V (median {float(runs['peak_voltage_V'].median()):,.0f} V) "
+            "is dominated by the same impulse (on the nominal run it is reached within the first integration step): "
+            "both describe the unlimited ideal derivative, not a physical demand. The engine's peaks include t = 0; "
+            "set options.v_limit_V or derivative = \"rate\" for a physical peak.")
+
+
+def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) -> None:
+    """The summaries, the verdict and sensitivity.parquet from runs.parquet (jobs.stats,
+    jobs.verdict, jobs.drivers).
+
+    Tidy summaries: ``summary_<kind>.parquet``, one per kind of :data:`SUMMARY_KINDS`
+    present. ``summary.parquet`` stacks them (column ``kind``; the union of their columns,
+    counts as nullable integers) for the service's summary JSON. ``verdict.json`` holds the
+    verdict (also in every summary file's metadata, ``gimbal_mc.verdict``).
+    """
+
+    import pyarrow as pa
+
+    from gimbal_mc.jobs import drivers
+    from gimbal_mc.jobs.verdict import build_verdict
+
+    runs = store.read_runs(out / "runs.parquet")
+    levels = spec.sweep_levels()
+    tables = summary_tables(spec, runs)
+    verdict = build_verdict(tables, metric=spec.verdict.metric, gains=spec.gains, levels=levels,
+                            t_end_s=spec.t_end_s, impulse_note=impulse_note(runs))
+    verdict_text = store.canonical_json(verdict)
+    smeta = {**meta, b"gimbal_mc.verdict": verdict_text.encode()}
+    for kind, table in tables.items():
+        store.write_atomic(pa.Table.from_pandas(table, preserve_index=False), out / f"summary_{kind}.parquet", smeta)
+    stacked = pd.concat([t.assign(kind=k) for k, t in tables.items()], ignore_index=True, sort=False)
+    stacked.insert(0, "kind", stacked.pop("kind"))
+    for col in stacked.columns:  # counts stay integers in the union (nullable where a kind lacks them)
+        kinds = [t[col] for t in tables.values() if col in t.columns]
+        if kinds and all(pd.api.types.is_integer_dtype(c) for c in kinds):
+            stacked[col] = stacked[col].astype("Int64")
+    store.write_atomic(pa.Table.from_pandas(stacked, preserve_index=False), out / "summary.parquet", smeta)
+    store.write_text_atomic(out / VERDICT, verdict_text)
     if levels is not None:  # the drivers of the widest level: pooling levels would mix in the level itself
         runs = runs[runs["level_pct"].to_numpy() == max(levels)].reset_index(drop=True)
     params = [c for c in spec.parameter_columns() if runs[c].nunique() > 1]

@@ -3,7 +3,8 @@
 ``runs`` is long: one row per (sample, gain) with ``sample`` (int), ``gain`` (float; 0 is the
 "W/O" baseline), the dispersed parameters, the metric columns of :data:`engine.METRIC_NAMES`
 (units in the names: s, pct, rad, V, A, V2s; NaN where undefined, e.g. the settling time of an
-unsettled run) and ``status``. Every metric is "smaller is better".
+unsettled run) and ``status``. Which way a metric is better (smaller, smaller |x|, larger, or
+neither) is declared once in :mod:`jobs.metric_info`; win rates and paired tails use it.
 
 Functions (each returns a tidy DataFrame):
 
@@ -13,6 +14,9 @@ Functions (each returns a tidy DataFrame):
   exact Clopper-Pearson CI.
 * :func:`paired_benefit` -- one row per (gain != baseline, metric): the paired difference
   gain - baseline on the same samples (common random numbers).
+* :func:`quantile_differences` -- one row per (gain, metric, p50/p90/p95/p99): the paired
+  quantile difference q_p(gain) - q_p(baseline), paired bootstrap CI.
+* :func:`worse_by` -- P(gain worse than the baseline on a sample by more than t), per threshold.
 * :func:`status_counts` -- one row per gain, a column per status.
 
 Documented choices
@@ -30,10 +34,10 @@ Documented choices
 * Tolerance bound: Wilks' one-sided non-parametric bound, see :func:`wilks_upper_index`.
 * Binomial CIs: Clopper-Pearson (exact, never below nominal coverage) for requirement
   compliance; Wilson score (close to nominal, no continuity correction) for win rates.
-* Paired mean difference: Student t interval (``mean_ci_*``) and percentile bootstrap
-  (``mean_boot_*``). Median difference: the distribution-free sign-test (binomial
+* Paired mean difference: Student t interval (``mean_diff_t_ci_*``) and percentile bootstrap
+  (``mean_diff_boot_ci_*``): the CI method is in every interval column's name. Median difference: the distribution-free sign-test (binomial
   order-statistic) interval, whose exact coverage (>= nominal) is in ``median_ci_level``.
-  Wins are pairs where the gain is strictly smaller (better) by more than ``tie_tol``; ties
+  Wins are pairs where the gain is strictly better by more than ``tie_tol``; ties
   are reported separately (``n_ties``, ``tie_rate``), not counted as half wins.
 """
 
@@ -50,6 +54,7 @@ import pandas as pd
 from scipy import stats as sps
 
 from gimbal_mc import engine
+from gimbal_mc.jobs import metric_info
 
 OPS: dict[str, Callable] = {"<=": operator.le, "<": operator.lt, ">=": operator.ge, ">": operator.gt}
 FAILED_STATUSES = ("diverged", "nonfinite", "event_limit")
@@ -291,11 +296,15 @@ def compliant(frame: pd.DataFrame, req: Mapping, failed_statuses: Sequence[str] 
     return ok
 
 
+COMPLIANCE_COLUMNS = ["gain", "requirement", "metric", "op", "limit", "n", "successes", "probability",
+                      "cp_ci_low", "cp_ci_high"]
+
+
 def compliance(runs: pd.DataFrame, requirements: Iterable[Mapping], confidence: float = 0.95, *,
                failed_statuses: Sequence[str] = FAILED_STATUSES) -> pd.DataFrame:
     """Probability of meeting each requirement, per gain, with a Clopper-Pearson CI.
 
-    Rows (gain, requirement, metric, op, limit, n, successes, probability, ci_low, ci_high):
+    Rows (gain, requirement, metric, op, limit, n, successes, probability, cp_ci_low, cp_ci_high):
     n counts every row of the gain (missing metrics included, as failures).
     """
     reqs = check_requirements(runs, requirements)
@@ -307,9 +316,8 @@ def compliance(runs: pd.DataFrame, requirements: Iterable[Mapping], confidence: 
             low, high = clopper_pearson_interval(k, n, confidence)
             rows.append({"gain": float(gain), "requirement": requirement_label(req), "metric": req["metric"],
                          "op": req["op"], "limit": float(req["limit"]), "n": n, "successes": k,
-                         "probability": k / n if n else math.nan, "ci_low": low, "ci_high": high})
-    return pd.DataFrame(rows, columns=["gain", "requirement", "metric", "op", "limit", "n", "successes",
-                                       "probability", "ci_low", "ci_high"])
+                         "probability": k / n if n else math.nan, "cp_ci_low": low, "cp_ci_high": high})
+    return pd.DataFrame(rows, columns=COMPLIANCE_COLUMNS)
 
 
 # ----------------------------------------------------------------------------- marginal summary
@@ -333,17 +341,17 @@ def describe(values, *, confidence: float = 0.95, n_boot: int = 2000, rng=0, met
         out.update({k: math.nan for k in ("mean", "std", "min", "max", *PERCENTILES)})
     low, high, used = boot if boot is not None else bootstrap_ci(
         x, _mean_p95, confidence=confidence, n_boot=n_boot, rng=rng, method=method, max_values=max_boot_values)
-    out.update(mean_ci_low=float(low[0]), mean_ci_high=float(high[0]), p95_ci_low=float(low[1]),
-               p95_ci_high=float(high[1]), n_boot_values=used)
+    out.update(mean_boot_ci_low=float(low[0]), mean_boot_ci_high=float(high[0]), p95_boot_ci_low=float(low[1]),
+               p95_boot_ci_high=float(high[1]), n_boot_values=used)
     r = wilks_upper_index(x.size, *tolerance)
     out.update(tolerance_upper=float(np.sort(x)[r - 1]) if r else math.nan, tolerance_rank=r or 0)
     return out
 
 
 SUMMARY_COLUMNS = ["gain", "metric", "n", "n_nan", "mean", "std", "min", "p05", "p50", "p95", "p99", "max",
-                   "mean_ci_low", "mean_ci_high", "p95_ci_low", "p95_ci_high", "n_boot_values",
+                   "mean_boot_ci_low", "mean_boot_ci_high", "p95_boot_ci_low", "p95_boot_ci_high", "n_boot_values",
                    "tolerance_upper", "tolerance_rank"]
-REQUIREMENT_COLUMNS = ["requirement", "p_comply", "p_comply_low", "p_comply_high"]
+REQUIREMENT_COLUMNS = ["requirement", "p_comply", "p_comply_cp_ci_low", "p_comply_cp_ci_high"]
 
 
 def _joint_compliance(frame, reqs, confidence, failed_statuses) -> dict:
@@ -351,7 +359,7 @@ def _joint_compliance(frame, reqs, confidence, failed_statuses) -> dict:
     k, n = int(ok.sum()), int(ok.size)
     low, high = clopper_pearson_interval(k, n, confidence)
     return {"requirement": " & ".join(requirement_label(r) for r in reqs),
-            "p_comply": k / n if n else math.nan, "p_comply_low": low, "p_comply_high": high}
+            "p_comply": k / n if n else math.nan, "p_comply_cp_ci_low": low, "p_comply_cp_ci_high": high}
 
 
 def summarize(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None, requirements: Iterable[Mapping] = (),
@@ -361,11 +369,11 @@ def summarize(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None, requi
     """Marginal statistics per gain and metric: one row per (gain, metric), a column per statistic.
 
     Columns (values in the metric's unit unless said): gain, metric, n (finite values), n_nan
-    (NaN or inf), mean, std (ddof=1), min, p05, p50, p95, p99, max, mean_ci_low/high and
-    p95_ci_low/high (bootstrap, ``confidence``), n_boot_values (values the bootstrap used),
+    (NaN or inf), mean, std (ddof=1), min, p05, p50, p95, p99, max, mean_boot_ci_low/high and
+    p95_boot_ci_low/high (percentile bootstrap, ``confidence``), n_boot_values (values the bootstrap used),
     tolerance_upper (Wilks one-sided upper bound at ``tolerance`` = (coverage, confidence),
     NaN when n is too small), tolerance_rank (its 1-based order-statistic rank, 0 if none).
-    With ``requirements`` also: requirement, p_comply, p_comply_low/high -- the probability
+    With ``requirements`` also: requirement, p_comply, p_comply_cp_ci_low/high -- the probability
     that every requirement on the row's metric holds (Clopper-Pearson CI; NaN metric = fail);
     rows of metrics without a requirement have NaN there. Per-requirement results: :func:`compliance`.
     """
@@ -426,22 +434,28 @@ def paired_wide(runs: pd.DataFrame, metrics: Sequence[str]) -> pd.DataFrame:
 
 def pair_statistics(gain_values, base_values, *, confidence: float = 0.95, n_boot: int = 2000, rng=0,
                     tie_tol: float = 0.0, max_boot_values: int = MAX_BOOT_VALUES,
-                    boot: tuple[float, float] | None = None) -> dict:
+                    boot: tuple[float, float] | None = None, direction: str = "min") -> dict:
     """Paired comparison of one metric: difference d = gain - baseline per sample (metric unit).
 
-    Keys: n_pairs (both finite), mean_difference, mean_ci_low/high (t), mean_boot_low/high
-    (percentile bootstrap), median_difference, median_ci_low/high/level (sign test),
-    n_wins (d < -tie_tol), n_ties (|d| <= tie_tol), n_losses, win_rate, win_ci_low/high
-    (Wilson), tie_rate, n_only_gain_settled (baseline missing, gain finite),
-    n_only_baseline_settled (the reverse), n_neither. ``boot``: the bootstrap interval of
-    the mean, when computed already (:func:`paired_benefit` does all metrics of a gain at once).
+    ``direction`` (jobs.metric_info): ``"abs_min"`` compares |x| (d = |gain| - |baseline|);
+    ``"min"`` counts d < -tie_tol as a win, ``"max"`` d > tie_tol; ``"none"`` counts no wins
+    (the win columns are then None).
+
+    Keys: n_pairs (both finite), mean_diff, mean_diff_t_ci_low/high (Student t),
+    mean_diff_boot_ci_low/high (percentile bootstrap), median_diff,
+    median_diff_sign_ci_low/high/level (sign test), n_wins, n_ties (|d| <= tie_tol),
+    n_losses, win_rate, win_wilson_ci_low/high, tie_rate, n_only_gain_settled (baseline
+    missing, gain finite), n_only_baseline_settled (the reverse), n_neither. ``boot``: the
+    bootstrap interval of the mean, when computed already (:func:`paired_benefit` does all
+    metrics of a gain at once).
     """
     g = np.asarray(gain_values, dtype=float)
     b = np.asarray(base_values, dtype=float)
+    if direction == "abs_min":
+        g, b = np.abs(g), np.abs(b)
     fg, fb = np.isfinite(g), np.isfinite(b)
     d = g[fg & fb] - b[fg & fb]
     n = int(d.size)
-    wins, ties = int(np.sum(d < -tie_tol)), int(np.sum(np.abs(d) <= tie_tol))
     t_low, t_high = t_interval(d, confidence)
     if boot is None:
         b_low, b_high, _ = bootstrap_ci(d, _mean, confidence=confidence, n_boot=n_boot, rng=rng,
@@ -449,22 +463,34 @@ def pair_statistics(gain_values, base_values, *, confidence: float = 0.95, n_boo
     else:
         b_low, b_high = boot
     m_low, m_high, m_level = sign_test_median_ci(d, confidence)
-    w_low, w_high = wilson_interval(wins, n, confidence)
-    return {"n_pairs": n, "mean_difference": float(d.mean()) if n else math.nan,
-            "mean_ci_low": t_low, "mean_ci_high": t_high, "mean_boot_low": float(b_low), "mean_boot_high": float(b_high),
-            "median_difference": float(np.median(d)) if n else math.nan,
-            "median_ci_low": m_low, "median_ci_high": m_high, "median_ci_level": m_level,
-            "n_wins": wins, "n_ties": ties, "n_losses": n - wins - ties,
-            "win_rate": wins / n if n else math.nan, "win_ci_low": w_low, "win_ci_high": w_high,
-            "tie_rate": ties / n if n else math.nan,
-            "n_only_gain_settled": int(np.sum(fg & ~fb)), "n_only_baseline_settled": int(np.sum(~fg & fb)),
-            "n_neither": int(np.sum(~fg & ~fb))}
+    out = {"direction": direction, "compared_on": "|x|" if direction == "abs_min" else "x",
+           "n_pairs": n, "mean_diff": float(d.mean()) if n else math.nan,
+           "mean_diff_t_ci_low": t_low, "mean_diff_t_ci_high": t_high,
+           "mean_diff_boot_ci_low": float(b_low), "mean_diff_boot_ci_high": float(b_high),
+           "median_diff": float(np.median(d)) if n else math.nan,
+           "median_diff_sign_ci_low": m_low, "median_diff_sign_ci_high": m_high,
+           "median_diff_sign_ci_level": m_level}
+    if direction in ("min", "abs_min", "max"):
+        better = d < -tie_tol if direction != "max" else d > tie_tol
+        wins, ties = int(np.sum(better)), int(np.sum(np.abs(d) <= tie_tol))
+        w_low, w_high = wilson_interval(wins, n, confidence)
+        out.update(n_wins=wins, n_ties=ties, n_losses=n - wins - ties, win_rate=wins / n if n else math.nan,
+                   win_wilson_ci_low=w_low, win_wilson_ci_high=w_high, tie_rate=ties / n if n else math.nan)
+    else:  # no better or worse: no wins to count
+        out.update(n_wins=None, n_ties=None, n_losses=None, win_rate=math.nan, win_wilson_ci_low=math.nan,
+                   win_wilson_ci_high=math.nan, tie_rate=math.nan)
+    out.update(n_only_gain_settled=int(np.sum(fg & ~fb)), n_only_baseline_settled=int(np.sum(~fg & fb)),
+               n_neither=int(np.sum(~fg & ~fb)))
+    return out
 
 
-PAIRED_COLUMNS = ["gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high", "mean_boot_low",
-                  "mean_boot_high", "median_difference", "median_ci_low", "median_ci_high", "median_ci_level",
-                  "n_wins", "n_ties", "n_losses", "win_rate", "win_ci_low", "win_ci_high", "tie_rate",
+PAIRED_COLUMNS = ["gain", "metric", "direction", "compared_on", "n_pairs", "mean_diff", "mean_diff_t_ci_low",
+                  "mean_diff_t_ci_high", "mean_diff_boot_ci_low", "mean_diff_boot_ci_high", "median_diff",
+                  "median_diff_sign_ci_low", "median_diff_sign_ci_high", "median_diff_sign_ci_level",
+                  "n_wins", "n_ties", "n_losses", "win_rate", "win_wilson_ci_low", "win_wilson_ci_high", "tie_rate",
                   "n_only_gain_settled", "n_only_baseline_settled", "n_neither"]
+#: integer columns that are None where a metric has no direction (nullable Int64 in pandas)
+NULLABLE_COUNTS = ("n_wins", "n_ties", "n_losses")
 
 
 def paired_benefit(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None, confidence: float = 0.95,
@@ -473,8 +499,10 @@ def paired_benefit(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None, 
     """Paired benefit of each gain versus ``baseline_gain`` on the same samples.
 
     One row per (gain != baseline, metric), columns :data:`PAIRED_COLUMNS` (see
-    :func:`pair_statistics`). Differences are gain - baseline in the metric's unit: negative
-    is an improvement. A sample missing for one gain counts like a missing value.
+    :func:`pair_statistics`). Differences are gain - baseline in the metric's unit, on |x|
+    for a signed metric whose magnitude matters (jobs.metric_info ``abs_min``): negative is
+    an improvement for a smaller-is-better metric. A sample missing for one gain counts
+    like a missing value.
     """
     cols = metric_columns(runs, metrics)
     wide = paired_wide(runs, cols)
@@ -487,7 +515,7 @@ def paired_benefit(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None, 
         # one shared resampling plan for the differences of every metric of this gain
         diffs = []
         for m in cols:
-            d = finite(wide[(m, gain)].to_numpy(dtype=float) - wide[(m, base)].to_numpy(dtype=float))
+            d = finite(metric_info.score(m, wide[(m, gain)]) - metric_info.score(m, wide[(m, base)]))
             if d.size > max_boot_values:
                 d = group_rng(seed, gain, m, "paired").choice(d, size=max_boot_values, replace=False)
             diffs.append(d)
@@ -497,6 +525,166 @@ def paired_benefit(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None, 
             row = {"gain": gain, "metric": m}
             row.update(pair_statistics(wide[(m, gain)], wide[(m, base)], confidence=confidence, n_boot=n_boot,
                                        tie_tol=tie_tol, max_boot_values=max_boot_values,
-                                       boot=(float(low[0]), float(high[0]))))
+                                       boot=(float(low[0]), float(high[0])), direction=metric_info.direction(m)))
             rows.append(row)
-    return pd.DataFrame(rows, columns=PAIRED_COLUMNS)
+    out = pd.DataFrame(rows, columns=PAIRED_COLUMNS)
+    for c in NULLABLE_COUNTS:
+        out[c] = out[c].astype("Int64")
+    return out
+
+
+# ----------------------------------------------------------------------------- the tail, paired
+
+QUANTILES = {"p50": 0.50, "p90": 0.90, "p95": 0.95, "p99": 0.99}
+
+
+def censored_values(metric: str, values, t_end_s: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """(values as ranked, missing mask): |x| for ``abs_min`` metrics; for a metric whose NaN means
+    "not reached before the horizon" (an unsettled run's settling time) NaN becomes ``t_end_s``,
+    a lower bound of the true value (censored), so that quantiles keep every run."""
+    x = metric_info.score(metric, values).copy()
+    missing = ~np.isfinite(x)
+    m = metric_info.info(metric)
+    if t_end_s is not None and m is not None and m.censored_at_horizon:
+        x[missing] = float(t_end_s)
+    return x, missing
+
+
+def paired_quantile_bootstrap(g: np.ndarray, b: np.ndarray, probs: Sequence[float], *, n_boot: int = 2000,
+                              confidence: float = 0.95, rng: np.random.Generator | int = 0,
+                              batch: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Paired percentile bootstrap of q_p(g) - q_p(b) for every p in ``probs`` (quantiles linear,
+    numpy's default): resample the pair indices, so that both sides keep their samples together.
+
+    ``g``, ``b``: shape (n,) finite values of the same samples. Returns (estimate, low, high),
+    each shape (len(probs),). The resampling is scipy.stats.bootstrap's with ``paired=True``
+    and ``method="percentile"`` (the same index draws, batch by batch, for the same generator),
+    vectorized over the quantiles (tested equal to round-off). NaN below 2 pairs.
+    """
+    probs = np.asarray(probs, dtype=float)
+    g = np.asarray(g, dtype=float)
+    b = np.asarray(b, dtype=float)
+    n = g.size
+    est = np.quantile(g, probs) - np.quantile(b, probs) if n else np.full(probs.size, np.nan)
+    if n < 2:
+        return est, np.full(probs.size, np.nan), np.full(probs.size, np.nan)
+    rng = np.random.default_rng(rng)
+    theta = np.empty((probs.size, n_boot))
+    # A resample's quantile from index counts on each side's sorted values, as in
+    # bootstrap_mean_p95: no sort per resample (5x faster than np.quantile of x[i]).
+    h = probs * (n - 1)
+    k0 = np.floor(h).astype(np.int64)
+    k1 = np.minimum(k0 + 1, n - 1)
+    frac = h - k0
+    sides = []
+    for x in (g, b):
+        order = np.argsort(x, kind="stable")
+        sides.append((order, x[order]))
+    for start in range(0, n_boot, batch):
+        k = min(batch, n_boot - start)
+        i = rng.integers(0, n, (k, n))
+        counts = np.bincount((i + (np.arange(k) * n)[:, None]).ravel(), minlength=k * n).reshape(k, n)
+        q = []
+        for order, xs in sides:
+            cum = np.cumsum(counts[:, order], axis=1)
+            j0 = np.stack([np.minimum((cum <= a).sum(axis=1), n - 1) for a in k0])
+            j1 = np.stack([np.minimum((cum <= a).sum(axis=1), n - 1) for a in k1])
+            q.append(xs[j0] + frac[:, None] * (xs[j1] - xs[j0]))
+        theta[:, start:start + k] = q[0] - q[1]
+    alpha = (1.0 - confidence) / 2.0
+    low, high = np.quantile(theta, [alpha, 1.0 - alpha], axis=-1)
+    return est, low, high
+
+
+QUANTILE_DIFF_COLUMNS = ["gain", "metric", "direction", "compared_on", "quantile", "q", "n_pairs_compared",
+                         "n_censored_gain", "n_censored_baseline", "q_gain", "q_baseline", "q_diff",
+                         "q_diff_boot_ci_low", "q_diff_boot_ci_high", "censored"]
+
+
+def _pairs(wide: pd.DataFrame, metric: str, gain: float, base: float, t_end_s: float | None):
+    g, mg = censored_values(metric, wide[(metric, gain)].to_numpy(dtype=float), t_end_s)
+    b, mb = censored_values(metric, wide[(metric, base)].to_numpy(dtype=float), t_end_s)
+    keep = np.isfinite(g) & np.isfinite(b)
+    return g[keep], b[keep], mg[keep], mb[keep]
+
+
+def quantile_differences(runs: pd.DataFrame, *, metrics: Sequence[str] | None = None,
+                         t_end_s: float | None = None, quantiles: Mapping[str, float] = QUANTILES,
+                         confidence: float = 0.95, n_boot: int = 2000, seed: int = 0,
+                         baseline_gain: float = 0.0, max_boot_values: int = MAX_BOOT_VALUES) -> pd.DataFrame:
+    """Paired quantile differences q_p(gain) - q_p(baseline) on the same samples, with a paired
+    bootstrap CI (:func:`paired_quantile_bootstrap`), one row per (gain, metric, quantile).
+
+    Unsettled runs: a metric declared ``censored_at_horizon`` (settling and rise times) counts a
+    missing value as ``t_end_s`` (it is at least that), so every pair is kept; the counts are
+    ``n_censored_gain`` / ``n_censored_baseline``, and ``censored`` is True where either
+    quantile lands on such a run (the difference is then a bound, not an estimate). Other
+    metrics keep the pairs where both are finite. ``abs_min`` metrics compare |x|.
+    Default metrics: those with a direction (jobs.metric_info). Columns :data:`QUANTILE_DIFF_COLUMNS`.
+    """
+    if metrics is None:
+        metrics = [m for m in metric_columns(runs) if metric_info.direction(m) != "none"]
+    cols = metric_columns(runs, metrics)
+    wide = paired_wide(runs, cols)
+    base = float(baseline_gain)
+    names, probs = list(quantiles), np.array([quantiles[k] for k in quantiles], dtype=float)
+    rows = []
+    for gain in (g for g in gains(runs) if g != base):
+        for m in cols:
+            g, b, mg, mb = _pairs(wide, m, gain, base, t_end_s)
+            if g.size > max_boot_values:  # a seeded subsample, as the marginal bootstrap
+                pick = group_rng(seed, gain, m, "quantile-subsample").choice(g.size, size=max_boot_values,
+                                                                             replace=False)
+                gs, bs = g[pick], b[pick]
+            else:
+                gs, bs = g, b
+            _, low, high = paired_quantile_bootstrap(gs, bs, probs, n_boot=n_boot, confidence=confidence,
+                                                     rng=group_rng(seed, gain, m, "quantiles"))
+            qg = np.quantile(g, probs) if g.size else np.full(probs.size, np.nan)
+            qb = np.quantile(b, probs) if b.size else np.full(probs.size, np.nan)
+            info = metric_info.info(m)
+            horizon = float(t_end_s) if t_end_s is not None and info is not None and info.censored_at_horizon \
+                else math.inf
+            for k, name in enumerate(names):
+                rows.append({"gain": gain, "metric": m, "direction": metric_info.direction(m),
+                             "compared_on": "|x|" if metric_info.direction(m) == "abs_min" else "x",
+                             "quantile": name, "q": float(probs[k]), "n_pairs_compared": int(g.size),
+                             "n_censored_gain": int(mg.sum()), "n_censored_baseline": int(mb.sum()),
+                             "q_gain": float(qg[k]), "q_baseline": float(qb[k]), "q_diff": float(qg[k] - qb[k]),
+                             "q_diff_boot_ci_low": float(low[k]), "q_diff_boot_ci_high": float(high[k]),
+                             "censored": bool(qg[k] >= horizon or qb[k] >= horizon)})
+    return pd.DataFrame(rows, columns=QUANTILE_DIFF_COLUMNS)
+
+
+WORSE_BY_COLUMNS = ["gain", "metric", "direction", "threshold", "n_pairs_compared", "n_worse", "p_worse",
+                    "p_worse_wilson_ci_low", "p_worse_wilson_ci_high", "worst_diff"]
+
+
+def worse_by(runs: pd.DataFrame, metric: str, thresholds: Sequence[float], *, t_end_s: float | None = None,
+             confidence: float = 0.95, baseline_gain: float = 0.0) -> pd.DataFrame:
+    """P(the gain is worse than the baseline on the same sample by more than each threshold).
+
+    For a smaller-is-better metric "worse by t" is d = x(gain) - x(baseline) > t (|x| for
+    ``abs_min``; for ``max`` d < -t), on the pairs of :func:`quantile_differences` (unsettled
+    runs counted as ``t_end_s``). ``worst_diff``: the largest difference in the worse
+    direction (signed as d). Wilson interval. One row per (gain, threshold).
+    """
+    direction = metric_info.direction(metric)
+    if direction == "none":
+        raise ValueError(f"{metric} has no better or worse (direction 'none')")
+    wide = paired_wide(runs, [metric])
+    base = float(baseline_gain)
+    rows = []
+    for gain in (g for g in gains(runs) if g != base):
+        g, b, _, _ = _pairs(wide, metric, gain, base, t_end_s)
+        d = g - b
+        worse = d if direction != "max" else -d
+        n = int(d.size)
+        for t in thresholds:
+            k = int(np.sum(worse > float(t)))
+            low, high = wilson_interval(k, n, confidence)
+            rows.append({"gain": gain, "metric": metric, "direction": direction, "threshold": float(t),
+                         "n_pairs_compared": n, "n_worse": k, "p_worse": k / n if n else math.nan,
+                         "p_worse_wilson_ci_low": low, "p_worse_wilson_ci_high": high,
+                         "worst_diff": float(d[np.argmax(worse)]) if n else math.nan})
+    return pd.DataFrame(rows, columns=WORSE_BY_COLUMNS)

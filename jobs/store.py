@@ -12,15 +12,21 @@ Layout of a campaign directory:
 Nothing here depends on the chunk size: the merged file is written in fixed-size row
 groups with metadata that holds only the spec, the package version and the preset, so
 the same campaign gives the same bytes however it was chunked, threaded or resumed.
+Every file also carries the provenance of its model (:func:`file_metadata`: every nominal
+parameter and option, the preset's sha256, the git commit, the seed) and, per column, its
+unit and description (Arrow field metadata, :func:`annotate`).
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
+import math
 import os
 from importlib import metadata
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import pandas as pd
@@ -38,9 +44,88 @@ def package_version() -> str:
         return "0+unknown"
 
 
-def file_metadata(spec_json: str, preset: str) -> dict[bytes, bytes]:
-    return {b"gimbal_mc.spec": spec_json.encode(), b"gimbal_mc.version": package_version().encode(),
-            b"gimbal_mc.preset": preset.encode()}
+def preset_sha256(preset: str) -> str:
+    """sha256 of the preset's TOML file as shipped (the preset is recalibrated within a version)."""
+    from importlib import resources
+
+    data = resources.files("gimbal_mc.engine.presets").joinpath(f"{preset}.toml").read_bytes()
+    return hashlib.sha256(data).hexdigest()
+
+
+@functools.cache
+def git_commit() -> str | None:
+    """The commit of the source checkout this package runs from, or None (an installed wheel, no
+    .git, anything unreadable). Read from .git itself, not by running git: it never fails.
+    Cached: one process writes one commit into every file, whoever commits meanwhile."""
+    try:
+        git = Path(__file__).resolve().parent.parent / ".git"
+        if git.is_file():  # a worktree: "gitdir: PATH"
+            git = (git.parent / git.read_text().split(":", 1)[1].strip()).resolve()
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref:"):
+            return head if len(head) == 40 else None
+        ref = head.split(":", 1)[1].strip()
+        for root in (git, _common_dir(git)):
+            path = root / ref
+            if path.is_file():
+                return path.read_text().strip()
+            packed = root / "packed-refs"
+            if packed.is_file():
+                for line in packed.read_text().splitlines():
+                    if line.endswith(" " + ref):
+                        return line.split(" ", 1)[0]
+    except (OSError, IndexError, UnicodeDecodeError):
+        return None
+    return None
+
+
+def _common_dir(git: Path) -> Path:
+    common = git / "commondir"
+    return (git / common.read_text().strip()).resolve() if common.is_file() else git
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # v_limit_V = inf (no limit): JSON has no infinity
+    if isinstance(value, (tuple, list)):
+        return [_jsonable(v) for v in value]
+    return value
+
+
+def parameters_json(spec: Any) -> str:
+    """Every nominal parameter value (the preset's) and every simulation option actually used
+    (SimOptions, defaults included; infinity as null), as canonical JSON."""
+    import dataclasses
+
+    options = {k: _jsonable(v) for k, v in dataclasses.asdict(spec.sim_options()).items()}
+    return json.dumps({"nominal": {k: float(v) for k, v in spec.nominal().items()}, "options": options},
+                      sort_keys=True, allow_nan=False)
+
+
+def file_metadata(spec_json: str, preset: str, spec: Any = None) -> dict[bytes, bytes]:
+    """The Parquet file metadata of every result file: the spec, the version, the preset and its
+    sha256, the git commit (empty when none), the seed and, given the spec, every nominal
+    parameter and option (:func:`parameters_json`)."""
+    meta = {"gimbal_mc.spec": spec_json, "gimbal_mc.version": package_version(), "gimbal_mc.preset": preset,
+            "gimbal_mc.preset_sha256": preset_sha256(preset), "gimbal_mc.git_commit": git_commit() or ""}
+    if spec is not None:
+        meta["gimbal_mc.seed"] = str(spec.seed)
+        meta["gimbal_mc.parameters"] = parameters_json(spec)
+    return {k.encode(): v.encode() for k, v in meta.items()}
+
+
+def annotate(schema: pa.Schema) -> pa.Schema:
+    """``schema`` with field metadata ``unit`` and ``description`` on every column (jobs.metric_info);
+    a statistic's unit is that of its row's metric ("unit of metric")."""
+    from gimbal_mc.jobs.metric_info import column_info
+
+    fields = []
+    for f in schema:
+        unit, desc = column_info(f.name)
+        if not unit and not desc:  # a column no table declares: say so rather than guess a unit
+            desc = "undeclared column"
+        fields.append(f.with_metadata({**(f.metadata or {}), b"unit": unit.encode(), b"description": desc.encode()}))
+    return pa.schema(fields, metadata=schema.metadata)
 
 
 Segment = tuple[int, int]
@@ -67,7 +152,7 @@ def write_atomic(table: pa.Table, path: Path, meta: dict[bytes, bytes]) -> None:
     """Write ``table`` to ``path`` so that a crash leaves either the old state or the whole file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    table = table.replace_schema_metadata({**(table.schema.metadata or {}), **meta})
+    table = table.cast(annotate(table.schema.with_metadata({**(table.schema.metadata or {}), **meta})))
     pq.write_table(table, tmp, row_group_size=ROW_GROUP_ROWS, compression="zstd")
     with open(tmp, "rb") as fh:
         os.fsync(fh.fileno())
@@ -111,7 +196,7 @@ def merge_parts(out: Path, segments: Iterable[Segment], dest: Path, meta: dict[b
     for part in iter_parts(out, segments):
         part = part.replace_schema_metadata(None)
         if writer is None:
-            schema = part.schema.with_metadata(meta)
+            schema = annotate(part.schema.with_metadata(meta))
             writer = pq.ParquetWriter(tmp, schema, compression="zstd")
         pending.append(part.cast(writer.schema.remove_metadata()))
         pending_rows += part.num_rows
@@ -147,6 +232,21 @@ def read_runs(path: Path) -> pd.DataFrame:
     return pd.DataFrame({name: data[name] for name in schema.names}, copy=False)
 
 
+SUMMARY_KINDS = ("marginal", "paired", "quantile_diff", "worse_by", "compliance", "prediction_error")
+
+
+def read_summaries(out: Path) -> dict[str, pd.DataFrame]:
+    """The tidy summaries of a finished campaign, by kind: DIR/summary_<kind>.parquet that exist."""
+    return {k: pd.read_parquet(Path(out) / f"summary_{k}.parquet") for k in SUMMARY_KINDS
+            if (Path(out) / f"summary_{k}.parquet").exists()}
+
+
+def read_verdict(out: Path) -> dict | None:
+    """DIR/verdict.json, or None (a campaign finished before verdicts were written)."""
+    path = Path(out) / "verdict.json"
+    return json.loads(path.read_text(encoding="utf-8")) if path.exists() else None
+
+
 def read_spec_json(out: Path) -> str | None:
     path = out / "spec.json"
     return path.read_text() if path.exists() else None
@@ -157,6 +257,12 @@ def write_spec_json(out: Path, spec_json: str) -> None:
     tmp = out / "spec.json.tmp"
     tmp.write_text(spec_json)
     os.replace(tmp, out / "spec.json")
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def canonical_json(data: dict) -> str:
