@@ -426,6 +426,22 @@ def _violates(spec: ParameterSpec, value: float, attained: bool = True) -> bool:
     return not value >= spec.lower
 
 
+class VerdictOptions(_Strict):
+    """What the verdict (jobs.verdict) compares: ``metric`` (default the 2 % settling time) and the
+    ``worse_by`` thresholds, in the metric's unit (s by default), of P(W worse than W/O on the
+    same sample by more than t)."""
+
+    metric: str = "settling_time_2pct_s"
+    worse_by: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]] = Field(
+        default_factory=lambda: [1.0, 5.0], min_length=1, max_length=10)
+
+    @field_validator("metric")
+    @classmethod
+    def _metric(cls, v: str) -> str:
+        _check_metric(v, "verdict.metric")
+        return v
+
+
 class CampaignSpec(BaseModel):
     """A dispersion campaign. See the module docstring for the meaning of every field."""
 
@@ -447,6 +463,7 @@ class CampaignSpec(BaseModel):
     levels_pct: list[NonNegativePct] | None = Field(default=None, min_length=1, max_length=MAX_LEVELS)
     adaptive: Adaptive | None = None
     prediction: PredictionOption | None = None  # predicted metrics beside the simulated ones (jobs.prediction)
+    verdict: VerdictOptions = Field(default_factory=VerdictOptions)  # jobs.verdict: metric, worse-by thresholds
 
     # ------------------------------------------------------------------ field checks
 
