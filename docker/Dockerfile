@@ -30,11 +30,11 @@ COPY pyproject.toml README.md ./
 COPY engine ./engine
 COPY jobs ./jobs
 COPY service ./service
+# the example specs are package data (the web form's dropdown, `gimbal-mc examples`)
+COPY examples ./examples
 RUN pip install . && rm -rf /src
 
 WORKDIR /app
-# the web page offers these in its example dropdown (looked up in the working directory)
-COPY examples ./examples
 
 USER gimbal
 # compile every Numba kernel a campaign needs into NUMBA_CACHE_DIR, at build time

@@ -499,6 +499,25 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_examples(args: argparse.Namespace) -> int:
+    """List the shipped example specs, or write them into a folder."""
+    from gimbal_mc.jobs.examples import copy_examples, shipped_examples
+
+    if args.copy is None:
+        for example in shipped_examples():
+            title = next((ln.lstrip("# ").strip() for ln in example.text.splitlines() if ln.startswith("#")), "")
+            print(f"{example.file:<26} {title}")
+        print("(gimbal-mc examples --copy DIR writes them out)")
+        return 0
+    try:
+        written = copy_examples(args.copy, overwrite=args.force)
+    except FileExistsError as exc:
+        raise InputError("--copy", str(exc)) from None
+    for path in written:
+        print(path)
+    return 0
+
+
 def cmd_summarize(args: argparse.Namespace) -> int:
     import pandas as pd
     from rich.console import Console
@@ -601,6 +620,11 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("spec", help="campaign spec file (TOML, YAML or JSON)")
     check.add_argument("--json", action="store_true", help="print JSON")
     check.set_defaults(func=cmd_check)
+
+    ex = sub.add_parser("examples", help="list the shipped example campaign specs, or copy them into a folder")
+    ex.add_argument("--copy", metavar="DIR", default=None, help="write the example specs into DIR")
+    ex.add_argument("--force", action="store_true", help="overwrite files of the same name in DIR")
+    ex.set_defaults(func=cmd_examples)
 
     summ = sub.add_parser("summarize", help="print a completed campaign's headline table")
     summ.add_argument("dir", help="results directory")

@@ -38,9 +38,6 @@ TEMPLATES = _HERE / "templates"
 STATIC = _HERE / "static"
 #: the only files ``/ui/static/`` serves (a fixed list: no path from the URL reaches the disk)
 STATIC_FILES = {"app.js": "text/javascript; charset=utf-8", "style.css": "text/css; charset=utf-8"}
-#: where the example specs are looked for: the source tree (an editable install, or a
-#: container whose working directory is the project), then the working directory
-EXAMPLE_DIRS = (_HERE.parent / "examples", Path.cwd() / "examples")
 #: a job id as the queue makes them (token_urlsafe); anything else cannot be a job
 JOB_ID = re.compile(r"[A-Za-z0-9_-]{1,128}")
 
@@ -59,26 +56,28 @@ def _template(name: str) -> string.Template:
 
 
 def example_specs() -> list[dict[str, Any]]:
-    """``[{"file": "paper-oat.toml", "name": ..., "spec": {...}}]``: the shipped examples,
+    """``[{"file": "paper-oat.toml", "name": ..., "spec": {...}}]``: the examples shipped in
+    the package (found wherever the server runs),
     validated and converted to the REST body's JSON by :func:`jobs.spec.load_spec`. A file
     that does not validate is left out (and logged), so the dropdown offers only specs
     the server accepts."""
+    import tempfile
+
+    from gimbal_mc.jobs.examples import shipped_examples
     from gimbal_mc.jobs.spec import load_spec
 
-    for folder in EXAMPLE_DIRS:
-        files = sorted(folder.glob("*.toml")) if folder.is_dir() else []
-        if files:
-            break
-    else:
-        return []
     out = []
-    for path in files:
-        try:
-            spec = load_spec(path)
-        except Exception as e:  # a broken example must not break the page
-            log.warning("example %s left out: %s", path, e)
-            continue
-        out.append({"file": path.name, "name": spec.name, "spec": spec.model_dump(mode="json", exclude_none=True)})
+    with tempfile.TemporaryDirectory() as tmp:  # load_spec reads a file (its suffix picks the format)
+        for example in shipped_examples():
+            path = Path(tmp) / example.file
+            path.write_text(example.text, encoding="utf-8")
+            try:
+                spec = load_spec(path)
+            except Exception as e:  # a broken example must not break the page
+                log.warning("example %s left out: %s", example.file, e)
+                continue
+            out.append({"file": example.file, "name": spec.name,
+                        "spec": spec.model_dump(mode="json", exclude_none=True)})
     return out
 
 

@@ -32,8 +32,9 @@ def free_port() -> int:
 
 
 class LiveServer:
-    def __init__(self, base: Path, **settings: Any):
+    def __init__(self, base: Path, cwd: Path | None = None, **settings: Any):
         self.base = base
+        self.cwd = ROOT if cwd is None else cwd  # the server's working directory
         self.data_dir = base / "data"
         self.log_path = base / "server.log"
         self.port = free_port()
@@ -50,7 +51,7 @@ class LiveServer:
         cmd = [sys.executable, "-m", "gimbal_mc.service.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
                "--data-dir", str(self.data_dir), "--log-level", "warning"]
         log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(cmd, cwd=ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(cmd, cwd=self.cwd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
         log.close()
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
@@ -72,7 +73,8 @@ class LiveServer:
         return {"Authorization": f"Bearer {self.token}"} if self.token else {}
 
     def client(self, **kw: Any) -> httpx.Client:
-        return httpx.Client(base_url=self.url, headers=self.headers(), timeout=30, **kw)
+        kw.setdefault("timeout", 30)
+        return httpx.Client(base_url=self.url, headers=self.headers(), **kw)
 
     def kill(self) -> None:
         """SIGKILL: no shutdown code runs (a crash)."""
