@@ -169,12 +169,37 @@ def parameter_table(samples: Any, base: Parameters) -> np.ndarray:
 PRESETS = ("paper",)
 
 
+PRESET_ALLOWED = ", ".join(PRESETS) + ", or the path of a preset .toml file"
+
+
+def is_preset_file(name: str) -> bool:
+    """True when ``name`` names a preset file (a path ending in .toml), not a shipped preset."""
+    return str(name).endswith(".toml") and str(name) not in PRESETS
+
+
 def preset_document(name: str) -> dict[str, Any]:
-    """The preset's TOML document (parameters and provenance), from package data."""
+    """The preset's TOML document (parameters and provenance): a shipped preset from
+    package data, or a preset file such as ``gimbal-mc calibrate --out FILE`` writes."""
+    if is_preset_file(name):
+        try:
+            with open(name, "rb") as f:
+                doc = tomllib.load(f)
+        except OSError as exc:
+            raise ParameterError("preset", f"cannot read {name}: {exc.strerror}", PRESET_ALLOWED) from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise ParameterError("preset", f"{name} is not valid TOML: {exc}", PRESET_ALLOWED) from None
+        if not isinstance(doc.get("parameters"), dict):
+            raise ParameterError("preset", f"{name} has no [parameters] table", PRESET_ALLOWED)
+        return doc
     if name not in PRESETS:
-        raise ParameterError("preset", f"unknown preset {name!r}", ", ".join(PRESETS))
+        raise ParameterError("preset", f"unknown preset {name!r}", PRESET_ALLOWED)
     text = resources.files("gimbal_mc.engine.presets").joinpath(f"{name}.toml").read_text()
     return tomllib.loads(text)
+
+
+def shipped_preset_dir():
+    """The folder of the shipped presets (a file there is never overwritten by calibrate)."""
+    return resources.files("gimbal_mc.engine.presets")
 
 
 # --------------------------------------------------------------------------- options

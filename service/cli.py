@@ -115,7 +115,8 @@ def _resolve(args: argparse.Namespace):
         if not math.isfinite(args.gain):
             raise InputError("gain", f"must be finite, got {args.gain}", "finite")
         p = p.replace(K_s=args.gain)
-    kw: dict[str, Any] = {"t_end_s": args.t_end}
+    # a preset file carries its own model choices (derivative, limit, band), as calibrate wrote them
+    kw: dict[str, Any] = {**_preset_model_options(args.preset), "t_end_s": args.t_end}
     if args.dt is not None:
         kw["dt_s"] = args.dt
     kw.update(options)  # --set wins over the flags
@@ -226,6 +227,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _preset_model_options(preset: str) -> dict[str, Any]:
+    """The model options of a preset file; {} for a shipped preset (SimOptions' defaults)."""
+    from gimbal_mc.engine.params import is_preset_file, model_options, preset_document
+
+    return model_options(preset_document(preset)) if is_preset_file(preset) else {}
+
+
 def _preset_value(preset: str, name: str) -> float:
     from gimbal_mc.engine.params import load_preset
 
@@ -281,19 +289,20 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
         raise InputError("threads", f"got {threads}", f"1..{max_threads}")
     set_threads(threads)
     base = load_preset(preset)
+    model = _preset_model_options(preset)
     gains = (0.0, base.K_s)
     df = bench_samples(max(samples, baseline_samples), seed, preset)
     fast_df = df.iloc[:samples]
 
     # warm-up: loads (or compiles) the kernels
     for g in gains:
-        engine.simulate(fast_df.iloc[:2], preset=preset, gain=g, t_end_s=t_end_s)
+        engine.simulate(fast_df.iloc[:2], preset=preset, gain=g, t_end_s=t_end_s, **model)
 
     fast = {}
     per_gain = {}
     for g in gains:
         t0 = time.perf_counter()
-        fast[g] = engine.simulate(fast_df, preset=preset, gain=g, t_end_s=t_end_s)
+        fast[g] = engine.simulate(fast_df, preset=preset, gain=g, t_end_s=t_end_s, **model)
         per_gain[g] = time.perf_counter() - t0
     fast_s = sum(per_gain.values())
     events = np.concatenate([fast[g]["event_count"].to_numpy() for g in gains])
@@ -324,7 +333,7 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
 
     from gimbal_mc.engine.reference import reference_run
 
-    opts = make_options(t_end_s=t_end_s)
+    opts = make_options(t_end_s=t_end_s, **model)
     sub = df.iloc[:baseline_samples]
     ref_overshoot: dict[float, list[float]] = {g: [] for g in gains}
     t0 = time.perf_counter()
@@ -337,7 +346,7 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
     if baseline_samples <= samples:
         fast_sub = {g: fast[g]["overshoot_pct"].to_numpy()[:baseline_samples] for g in gains}
     else:
-        fast_sub = {g: engine.simulate(sub, preset=preset, gain=g, t_end_s=t_end_s)["overshoot_pct"].to_numpy()
+        fast_sub = {g: engine.simulate(sub, preset=preset, gain=g, t_end_s=t_end_s, **model)["overshoot_pct"].to_numpy()
                     for g in gains}
     diffs = np.concatenate([np.abs(fast_sub[g] - np.asarray(ref_overshoot[g])) for g in gains])
     out.update({
@@ -352,7 +361,7 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    res = run_bench(args.samples, args.baseline_samples, args.threads, seed=args.seed)
+    res = run_bench(args.samples, args.baseline_samples, args.threads, seed=args.seed, preset=args.preset)
     if args.json:
         print(json.dumps(_jsonable(res), indent=2, allow_nan=False))
         return 0
@@ -519,37 +528,16 @@ def cmd_examples(args: argparse.Namespace) -> int:
 
 
 def cmd_summarize(args: argparse.Namespace) -> int:
-    import pandas as pd
-    from rich.console import Console
-    from rich.table import Table
+    from gimbal_mc.service.cli_summary import print_summary, summary_document
 
-    path = Path(args.dir) / "summary.parquet"
+    out = Path(args.dir)
+    path = out / "summary_marginal.parquet"
     if not path.exists():
         raise InputError("dir", f"{path} not found (is the campaign complete?)")
-    summary = pd.read_parquet(path)
-    headline = ["settling_time_2pct_s", "settling_time_5pct_s", "overshoot_pct", "quadratic_cost"]
-    marginal = summary[(summary["table"] == "marginal") & summary["metric"].isin(headline)]
-    paired = summary[(summary["table"] == "paired") & summary["metric"].isin(headline)]
     if args.json:
-        print(json.dumps({"marginal": _jsonable(marginal.to_dict("records")),
-                          "paired": _jsonable(paired.to_dict("records"))}, indent=2))
+        print(json.dumps(summary_document(out), indent=2, allow_nan=False))
         return 0
-    level = ["level_pct"] if "level_pct" in summary.columns else []  # a level sweep
-    table = Table(title=f"campaign {Path(args.dir).name}: per gain")
-    cols = level + ["gain", "metric", "n", "mean", "p50", "p95", "max", "tolerance_upper"]
-    for col in cols:
-        table.add_column(col, justify="right")
-    for _, row in marginal.iterrows():
-        table.add_row(*(_fmt(row[c]) for c in cols))
-    benefit = Table(title="paired against gain 0 (negative = better)")
-    cols = level + ["gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high", "win_rate"]
-    for col in cols:
-        benefit.add_column(col, justify="right")
-    for _, row in paired.iterrows():
-        benefit.add_row(*(_fmt(row[c]) for c in cols))
-    console = Console()
-    console.print(table)
-    console.print(benefit)
+    print_summary(out)
     return 0
 
 
@@ -582,7 +570,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     sim = sub.add_parser("simulate", help="one step-response simulation, metrics as a table or JSON")
-    sim.add_argument("--preset", default="paper", help="parameter preset (default: paper)")
+    sim.add_argument("--preset", default="paper", metavar="NAME|FILE",
+                     help="parameter preset: a shipped name or a preset .toml file (default: paper)")
     sim.add_argument("--set", action="append", metavar="NAME=VALUE",
                      help="override a parameter (K_V, T_C, ..., K_s, n_D) or a SimOptions field "
                           "(e.g. v_limit_V=100, derivative=error); repeatable")
@@ -605,6 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="reference (LSODA) samples, the first M of the same set (default 10)")
     bench.add_argument("--threads", type=int, default=None, metavar="T", help="Numba threads (default: all)")
     bench.add_argument("--seed", type=int, default=0, help="numpy Generator seed (default 0)")
+    bench.add_argument("--preset", default="paper", metavar="NAME|FILE", help="parameter preset (default: paper)")
     bench.add_argument("--json", action="store_true", help="print JSON")
     bench.set_defaults(func=cmd_bench)
 

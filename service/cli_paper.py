@@ -31,9 +31,25 @@ def _progress(quiet: bool):
 
 # ------------------------------------------------------------------------ calibrate
 
+def _preset_out(raw: str) -> Path:
+    """The preset file calibrate writes: the user's path, never a shipped preset inside the
+    installed package (an upgrade would silently drop it, and every user would share it)."""
+    from gimbal_mc.engine.params import shipped_preset_dir
+
+    out = Path(raw)
+    if out.suffix != ".toml":
+        raise InputError("--out", f"{raw!r} is not a .toml file", "a path ending in .toml")
+    shipped = Path(str(shipped_preset_dir())).resolve()
+    if out.resolve().parent == shipped:
+        raise InputError("--out", f"{out} is inside the shipped presets ({shipped})",
+                         "a preset file outside the installed package; load it with --preset FILE")
+    return out
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from gimbal_mc.jobs import calibration as cal
 
+    _preset_out(args.out)  # refuse a shipped preset before the search, not after it
     _positive_int("popsize", args.popsize, 5)
     _positive_int("maxiter", args.maxiter)
     derivatives = tuple(args.derivative or cal.DERIVATIVES)
@@ -59,7 +75,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.stick_model:
         command += "".join(f" --stick-model {m}" for m in stick_models)
     text = cal.preset_text(result, command=command)
-    out = Path(args.out) if args.out else Path(cal.__file__).resolve().parents[1] / "engine" / "presets" / "paper.toml"
+    out = _preset_out(args.out)
     out.write_text(text)
     best = result.best
     if args.json:
@@ -173,9 +189,11 @@ def cmd_gain_lq(args: argparse.Namespace) -> int:
 def register(sub) -> None:
     cal = sub.add_parser("calibrate", help="fit the paper preset's motor and inertia values to the paper's tables")
     cal.add_argument("--seed", type=int, default=0, help="differential evolution seed (default 0)")
-    cal.add_argument("--out", metavar="FILE", help="preset file to write (default: engine/presets/paper.toml)")
-    cal.add_argument("--popsize", type=int, default=12, help="DE population per variable (default 12)")
-    cal.add_argument("--maxiter", type=int, default=50, help="DE generations per outer choice (default 50)")
+    cal.add_argument("--out", required=True, metavar="FILE.toml",
+                     help="preset file to write (never a shipped preset); use it with --preset FILE")
+    # the defaults are the settings the shipped paper preset was made with (its provenance)
+    cal.add_argument("--popsize", type=int, default=10, help="DE population per variable (default 10)")
+    cal.add_argument("--maxiter", type=int, default=100, help="DE generations per outer choice (default 100)")
     cal.add_argument("--derivative", action="append", choices=("rate", "error"),
                      help="derivative placements to search (repeatable; default both)")
     cal.add_argument("--v-limit", action="append", metavar="V",
@@ -183,8 +201,8 @@ def register(sub) -> None:
     cal.add_argument("--stick-model", action="append", choices=("exact", "band"),
                      help="stick-slip models to search: the exact Karnopp model and/or a velocity band "
                           "(repeatable; default both)")
-    cal.add_argument("--objective", choices=("residuals", "acceptance"), default="residuals",
-                     help="residuals: the 20 table numbers (default); acceptance: the issue's four acceptance "
+    cal.add_argument("--objective", choices=("residuals", "acceptance"), default="acceptance",
+                     help="residuals: the 20 table numbers; acceptance (default): the four acceptance "
                           "criteria first, the residuals as tie-break")
     cal.add_argument("--quiet", action="store_true", help="no progress lines")
     cal.add_argument("--json", action="store_true", help="print JSON")
