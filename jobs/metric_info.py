@@ -55,7 +55,7 @@ METRICS: dict[str, MetricInfo] = {m.name: m for m in (
                impulse_dominated=True),
     MetricInfo("peak_current_A", "A", "min", "max |I_M| on the step grid, t = 0 included",
                impulse_dominated=True),
-    MetricInfo("stick_count", "1", "none", "number of sticks (stick-slip events)"),
+    MetricInfo("stick_count", "1", "min", "number of sticks (stick-slip events; fewer is better: less hunting)"),
     MetricInfo("time_stuck_s", "s", "none", "time stuck after the first breakaway"),
 )}
 

@@ -52,7 +52,8 @@ LABELS = {
 }
 UNITS = {"settling_time_2pct_s": "s", "settling_time_5pct_s": "s", "overshoot_pct": "%"}
 COUNT_COLUMNS = ("n", "n_nan", "n_pairs", "n_wins", "n_ties", "n_losses", "successes", "n_only_gain_settled",
-                 "n_only_baseline_settled", "n_neither", "n_boot_values", "tolerance_rank")
+                 "n_only_baseline_settled", "n_neither", "n_boot_values", "tolerance_rank", "n_pairs_compared",
+                 "n_censored_gain", "n_censored_baseline", "n_worse")
 BASELINE_COLOR = "#4d4d4d"
 GAIN_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
 
@@ -60,9 +61,14 @@ CSS = """
 body { font-family: sans-serif; margin: 2em auto; max-width: 1100px; color: #222; line-height: 1.4; }
 h1 { border-bottom: 2px solid #444; padding-bottom: 0.2em; }
 h2 { border-bottom: 1px solid #aaa; margin-top: 2em; }
-table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.9em; }
-th, td { border: 1px solid #bbb; padding: 0.2em 0.6em; text-align: right; }
-th { background: #eee; }
+table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.85em; }
+th, td { border: 1px solid #bbb; padding: 0.2em 0.5em; text-align: right; }
+th { background: #eee; overflow-wrap: anywhere; min-width: 3.5em; }
+.tbl-wrap { max-width: 100%; overflow-x: auto; }
+#verdict { border: 2px solid #444; background: #f7f7f2; padding: 0.4em 1em; margin: 1em 0; }
+#verdict h2 { margin-top: 0.3em; border: 0; }
+#verdict li { margin: 0.25em 0; }
+#verdict .conclusion { font-weight: bold; }
 figure { margin: 1em 0; }
 figure img { max-width: 100%; height: auto; }
 figcaption { font-size: 0.9em; color: #444; }
@@ -107,8 +113,12 @@ def _spec_text(out: Path) -> str:
 
 # --------------------------------------------------------------------------- helpers
 
-def gain_label(gain: float) -> str:
-    return "W/O (K_s = 0)" if gain == 0 else f"W (K_s = {gain:g})"
+def gain_label(gain: float, gains: Sequence[float] = ()) -> str:
+    """W/O (K_s = 0), W (K_s = ...): the feedback label (jobs.metric_info) with its gain."""
+    from gimbal_mc.jobs.metric_info import feedback_label
+
+    name = feedback_label(gain, list(gains) or [0.0, gain])
+    return f"{name} (K_s = {gain:g})" if "(" not in name else name
 
 
 def gain_color(gains: Sequence[float], gain: float) -> str:
@@ -137,8 +147,10 @@ def table_html(frame: pd.DataFrame) -> str:
     for col in frame.columns:
         if col in COUNT_COLUMNS and pd.api.types.is_numeric_dtype(frame[col]):
             frame[col] = frame[col].round().astype("Int64")
-    return frame.to_html(index=False, na_rep="n/a", float_format=lambda x: f"{x:.5g}", border=0,
-                         classes="tbl", escape=True)
+    html_text = frame.to_html(index=False, na_rep="n/a", float_format=lambda x: f"{x:.5g}", border=0,
+                              classes="tbl", escape=True)
+    return f'<div class="tbl-wrap">\n{html_text}\n</div>\n'
+
 
 
 def _style(gain: float) -> str:
@@ -308,10 +320,10 @@ def paired_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], met
         else:
             ax.text(0.5, 0.5, "no pair where both runs have a value", transform=ax.transAxes, ha="center")
         ax.axvline(0.0, color="black", linestyle="--", linewidth=1.0, label="zero (no difference)")
-        ax.set_xlabel(f"difference in {label}\n(K_s = {g:g} minus K_s = 0; negative = better with feedback)")
+        ax.set_xlabel(f"difference in {label}\n({gain_label(g, gains)} minus W/O; negative = better with feedback)")
         _headroom(ax)
         ax.set_ylabel("sample pairs per bin")
-        ax.set_title(f"paired difference, K_s = {g:g} vs 0: {ok.size} of {d.size} pairs")
+        ax.set_title(f"paired difference, {gain_label(g, gains)} − W/O: {ok.size} of {d.size} pairs")
         ax.legend(loc="best")
         if d.size - ok.size:
             notes.append(f"K_s = {g:g}: {d.size - ok.size} of {d.size} pairs")
@@ -325,45 +337,74 @@ def paired_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], met
     return figs.png(fig), caption
 
 
-def level_figure(figs: Figures, summary: pd.DataFrame, gains: Sequence[float], metric: str) -> tuple[bytes, str]:
+def level_figure(figs: Figures, tables: dict[str, pd.DataFrame], gains: Sequence[float],
+                 metric: str) -> tuple[bytes, str]:
     """A level sweep: the mean of ``metric`` per gain against the dispersion level (left) and
-    the paired mean difference gain minus 0 with its 95 % interval (right)."""
+    the paired differences gain minus W/O, mean (t CI) and p95 (paired bootstrap CI), with
+    their bands (right): the benefit and its tail at each level."""
     fig, (left, right) = figs.new(ncols=2)
     label = LABELS.get(metric, metric)
     unit = UNITS.get(metric, "")
-    marginal = summary[(summary["table"] == "marginal") & (summary["metric"] == metric)]
-    paired = summary[(summary["table"] == "paired") & (summary["metric"] == metric)]
+    marginal = tables["marginal"][tables["marginal"]["metric"] == metric]
+    paired = tables["paired"][tables["paired"]["metric"] == metric]
+    qd = tables.get("quantile_diff", pd.DataFrame(columns=["metric", "quantile", "gain", "level_pct"]))
+    qd = qd[(qd["metric"] == metric) & (qd["quantile"] == "p95")]
     for g in gains:
         rows = marginal[marginal["gain"] == g].sort_values("level_pct")
         color = gain_color(gains, g)
         left.plot(rows["level_pct"], rows["mean"], marker="o", color=color, linestyle=_style(g),
-                  label=gain_label(g))
-        left.fill_between(rows["level_pct"], rows["mean_ci_low"], rows["mean_ci_high"], color=color, alpha=0.15)
+                  label=gain_label(g, gains))
+        left.fill_between(rows["level_pct"], rows["mean_boot_ci_low"], rows["mean_boot_ci_high"], color=color,
+                          alpha=0.15)
         if g == 0:
             continue
         rows = paired[paired["gain"] == g].sort_values("level_pct")
-        right.plot(rows["level_pct"], rows["mean_difference"], marker="o", color=color, label=gain_label(g))
-        right.fill_between(rows["level_pct"], rows["mean_ci_low"], rows["mean_ci_high"], color=color, alpha=0.2)
+        right.plot(rows["level_pct"], rows["mean_diff"], marker="o", color=color,
+                   label=f"{gain_label(g, gains)}: mean")
+        right.fill_between(rows["level_pct"], rows["mean_diff_t_ci_low"], rows["mean_diff_t_ci_high"], color=color,
+                           alpha=0.2)
+        rows = qd[qd["gain"] == g].sort_values("level_pct")
+        if not rows.empty:
+            right.plot(rows["level_pct"], rows["q_diff"], marker="s", color=color, linestyle=":",
+                       label=f"{gain_label(g, gains)}: p95")
+            right.fill_between(rows["level_pct"], rows["q_diff_boot_ci_low"], rows["q_diff_boot_ci_high"],
+                               color=color, alpha=0.1, hatch="//")
     right.axhline(0.0, color="black", linestyle="--", linewidth=1.0)
     left.set_xlabel("dispersion level [± % of nominal]")
     right.set_xlabel("dispersion level [± % of nominal]")
     left.set_ylabel(f"mean {label}")
-    right.set_ylabel(f"mean paired difference [{unit}]" if unit else "mean paired difference")
-    left.set_title(f"mean per gain (band: 95 % bootstrap CI)")
-    right.set_title("paired: gain minus K_s = 0 (band: 95 % t CI)")
+    right.set_ylabel(f"paired difference W − W/O [{unit}]" if unit else "paired difference W − W/O")
+    left.set_title("mean per gain (band: 95 % bootstrap CI)")
+    right.set_title("W − W/O: mean (t CI) and p95 (paired bootstrap CI)")
     left.legend(loc="best")
     if len(gains) > 1:
         right.legend(loc="best")
     caption = (f"Benefit of sensitivity feedback against the dispersion level, {_esc(label)}: every level runs "
-               "the same draws (common random numbers across levels and gains), so the curves are paired; "
-               "means are over the runs with a value.")
+               "the same draws (common random numbers across levels and gains), so the curves are paired. Right: "
+               "the mean paired difference (solid) and the paired p95 difference (dotted, hatched band), "
+               "negative = better with feedback.")
     return figs.png(fig), caption
+
+
+def level_table(tables: dict[str, pd.DataFrame], metric: str) -> pd.DataFrame:
+    """Per (level, gain): the mean paired difference and the p95 difference with their intervals."""
+    paired = tables["paired"][tables["paired"]["metric"] == metric]
+    cols = ["level_pct", "feedback", "n_pairs", "mean_diff", "mean_diff_t_ci_low", "mean_diff_t_ci_high", "win_rate"]
+    out = paired[cols]
+    qd = tables.get("quantile_diff")
+    if qd is not None and not qd.empty:
+        p95 = qd[(qd["metric"] == metric) & (qd["quantile"] == "p95")][
+            ["level_pct", "feedback", "q_diff", "q_diff_boot_ci_low", "q_diff_boot_ci_high"]]
+        p95 = p95.rename(columns={"q_diff": "p95_diff", "q_diff_boot_ci_low": "p95_diff_boot_ci_low",
+                                  "q_diff_boot_ci_high": "p95_diff_boot_ci_high"})
+        out = out.merge(p95, on=["level_pct", "feedback"], how="left")
+    return out.sort_values(["feedback", "level_pct"], kind="stable")
 
 
 def tornado_figure(figs: Figures, sens: pd.DataFrame, gains: Sequence[float]) -> tuple[bytes, str] | None:
     """|Spearman rho| of each parameter: settling time at gain 0 and its benefit per non-zero gain."""
     panels = [(0.0, SETTLING, f"{LABELS[SETTLING]}, W/O (K_s = 0)")]
-    panels += [(g, f"benefit:{SETTLING}", f"benefit (K_s = {g:g} minus 0) in settling time, 2 % band")
+    panels += [(g, f"benefit:{SETTLING}", f"benefit ({gain_label(g, gains)} − W/O) in settling time, 2 % band")
                for g in gains if g != 0]
     chosen = []
     for g, m, title in panels:
@@ -460,7 +501,7 @@ def _runs_section(runs: pd.DataFrame, gains: Sequence[float]) -> str:
     rows = []
     for g in gains:
         frame = runs[runs["gain"] == g]
-        row: dict[str, Any] = {"gain": g, "runs": len(frame)}
+        row: dict[str, Any] = {"feedback": gain_label(g, gains), "runs": len(frame)}
         for m in ("settling_time_2pct_s", "settling_time_5pct_s"):
             if m in frame:
                 row[f"no {m} (unsettled)"] = int((~np.isfinite(frame[m].to_numpy(dtype=np.float64))).sum())
@@ -477,36 +518,98 @@ def _runs_section(runs: pd.DataFrame, gains: Sequence[float]) -> str:
     return _section("runs", "Runs and unsettled responses", body + table_html(pd.DataFrame(rows)))
 
 
-def _headline_section(summary: pd.DataFrame) -> str:
+def _headline_section(tables: dict[str, pd.DataFrame]) -> str:
     parts = []
-    marginal = summary[(summary["table"] == "marginal") & summary["metric"].isin(HEADLINE)]
-    cols = [c for c in ("level_pct", "gain", "metric", "n", "n_nan", "mean", "p50", "p95", "tolerance_upper", "p_comply")
-            if c in marginal and (c != "p_comply" or marginal[c].notna().any())]
+    marginal = tables["marginal"][tables["marginal"]["metric"].isin(HEADLINE)]
+    cols = [c for c in ("level_pct", "feedback", "metric", "n", "n_nan", "mean", "p50", "p95", "max", "tolerance_upper",
+                        "p_comply") if c in marginal and (c != "p_comply" or marginal[c].notna().any())]
     parts.append("<h3>Per gain (marginal)</h3>\n<p>n: runs with a value; n_nan: runs without one (unsettled or "
                  "failed); tolerance_upper: Wilks one-sided 95 %/95 % upper tolerance bound.</p>\n")
     parts.append(table_html(marginal[cols]))
-    paired = summary[(summary["table"] == "paired") & summary["metric"].isin(HEADLINE)]
-    if not paired.empty:
-        cols = [c for c in ("level_pct", "gain", "metric", "n_pairs", "mean_difference", "mean_ci_low", "mean_ci_high",
-                            "win_rate", "win_ci_low", "win_ci_high", "n_only_gain_settled",
-                            "n_only_baseline_settled", "n_neither") if c in paired]
-        parts.append("<h3>Paired against gain 0 (negative difference = better with feedback)</h3>\n"
-                     "<p>mean_difference: mean of metric(gain) − metric(0) over the samples where both have a "
-                     "value, with its 95 % t interval; win_rate: share of pairs where the gain is better, with "
-                     "its Wilson 95 % interval.</p>\n")
+    paired = tables.get("paired")
+    if paired is not None and not paired.empty:
+        paired = paired[paired["metric"].isin(HEADLINE)]
+        cols = [c for c in ("level_pct", "feedback", "metric", "n_pairs", "mean_diff", "mean_diff_t_ci_low",
+                            "mean_diff_t_ci_high", "win_rate", "win_wilson_ci_low", "win_wilson_ci_high",
+                            "n_only_gain_settled", "n_only_baseline_settled") if c in paired]
+        parts.append("<h3>Paired against W/O (negative difference = better with feedback)</h3>\n"
+                     "<p>mean_diff: mean of metric(W) − metric(W/O) over the samples where both have a "
+                     "value, with its 95 % t interval; win_rate: share of pairs where W is better, with "
+                     "its Wilson 95 % interval; n_only_*: pairs where only one side has a value.</p>\n")
         parts.append(table_html(paired[cols]))
-    compliance = summary[summary["table"] == "compliance"]
-    if not compliance.empty:
-        cols = [c for c in ("level_pct", "gain", "requirement", "n", "successes", "probability", "ci_low", "ci_high")
-                if c in compliance]
+    qd = tables.get("quantile_diff")
+    if qd is not None and not qd.empty:
+        cols = [c for c in ("level_pct", "feedback", "metric", "quantile", "q_gain", "q_baseline", "q_diff",
+                            "q_diff_boot_ci_low", "q_diff_boot_ci_high", "n_censored_gain", "n_censored_baseline",
+                            "censored") if c in qd]
+        parts.append("<h3>The tail, paired: quantile differences W − W/O</h3>\n<p>q_gain, q_baseline: the p50 to "
+                     "p99 of W and of W/O on the same samples; q_diff their difference with its 95 % paired "
+                     "bootstrap interval (pair indices resampled). A run without a settling time counts as the "
+                     "horizon t_end (n_censored_*); censored = the quantile falls on such runs, so it is a bound. "
+                     "|x| for the signed steady-state error.</p>\n")
+        parts.append(table_html(qd[cols]))
+    wb = tables.get("worse_by")
+    if wb is not None and not wb.empty:
+        cols = [c for c in ("level_pct", "feedback", "metric", "threshold", "n_pairs_compared", "n_worse", "p_worse",
+                            "p_worse_wilson_ci_low", "p_worse_wilson_ci_high", "worst_diff") if c in wb]
+        parts.append("<h3>How often W is worse on the same sample</h3>\n<p>p_worse: share of pairs where W is "
+                     "worse than W/O by more than the threshold (Wilson 95 % interval); worst_diff: the worst "
+                     "pair.</p>\n")
+        parts.append(table_html(wb[cols]))
+    compliance = tables.get("compliance")
+    if compliance is not None and not compliance.empty:
+        cols = [c for c in ("level_pct", "feedback", "requirement", "n", "successes", "probability", "cp_ci_low",
+                            "cp_ci_high") if c in compliance]
         parts.append("<h3>Requirements</h3>\n<p>Probability of meeting each requirement (a run without a value "
                      "fails it), with the Clopper-Pearson 95 % interval.</p>\n")
         parts.append(table_html(compliance[cols]))
     return _section("headline", "Headline statistics", "".join(parts))
 
 
+def _verdict_section(verdict: dict | None) -> str:
+    if verdict is None:
+        return _section("verdict", "Verdict", '<p class="note">No verdict.json: rerun the campaign\'s statistics '
+                        "(gimbal-mc run DIR --resume) to compute it.</p>\n")
+    items = []
+    for entry in verdict["gains"]:
+        first, *rest = entry["sentences"]
+        items.append(f'<li><span class="conclusion">{_esc(first)}</span> ' + " ".join(_esc(x) for x in rest) + "</li>")
+    tail = verdict["sentences"][sum(len(e["sentences"]) for e in verdict["gains"]):]
+    items += [f"<li>{_esc(x)}</li>" for x in tail]
+    body = ("<p>Computed from the statistics below: better or worse means the 95 % interval of the paired "
+            "difference excludes 0; the tail is the paired p95 difference.</p>\n<ul>\n" + "\n".join(items)
+            + "\n</ul>\n")
+    return _section("verdict", "Verdict", body)
+
+
+def provenance(path: Path) -> dict[str, str]:
+    """The provenance keys of a result file's Parquet metadata (jobs.store.file_metadata), decoded."""
+    import pyarrow.parquet as pq
+
+    meta = pq.read_schema(path).metadata or {}
+    return {k.decode()[len("gimbal_mc."):]: v.decode() for k, v in meta.items()
+            if k.startswith(b"gimbal_mc.") and k not in (b"gimbal_mc.spec", b"gimbal_mc.verdict")}
+
+
+def _provenance_section(prov: dict[str, str]) -> str:
+    from gimbal_mc.engine.params import SPEC_BY_NAME
+
+    items = [(k, prov[k]) for k in ("version", "git_commit", "preset", "preset_sha256", "seed") if k in prov]
+    body = "<dl class=\"facts\">\n" + "".join(f"<dt>{_esc(k)}</dt><dd><code>{_esc(v or 'none')}</code></dd>\n"
+                                               for k, v in items) + "</dl>\n"
+    if "parameters" in prov:
+        params = json.loads(prov["parameters"])
+        nominal = pd.DataFrame([{"parameter": k, "value": v, "unit": SPEC_BY_NAME[k].unit if k in SPEC_BY_NAME else ""}
+                                for k, v in params["nominal"].items()])
+        options = "; ".join(f"{k} = {v}" for k, v in sorted(params["options"].items()))
+        body += ("<p>Nominal parameters (the preset's; dispersed ones vary around them):</p>\n"
+                 + table_html(nominal.set_index("parameter").T.reset_index(drop=True))
+                 + f"<p>Options used: {_esc(options)} (v_limit_V null: no limit).</p>\n")
+    return _section("provenance", "Provenance (as recorded in every Parquet file)", body)
+
+
 def _cases_section(runs: pd.DataFrame) -> str:
-    cols = ["case", "gain", "overshoot_pct", "settling_time_2pct_s", "settling_time_5pct_s"]
+    cols = ["case", "feedback", "overshoot_pct", "settling_time_2pct_s", "settling_time_5pct_s"]
     frame = runs.sort_values(["sample", "gain"], kind="stable")[[c for c in cols if c in runs]]
     body = ("<p>One row per case and gain (a design with few cases: the values themselves instead of their "
             "distributions). n/a: no value (unsettled).</p>\n")
@@ -516,7 +619,8 @@ def _cases_section(runs: pd.DataFrame) -> str:
 def _facts(spec: CampaignSpec, runs: pd.DataFrame, runs_version: str | None) -> str:
     items = [("campaign", spec.name), ("design", spec.design),
              ("sampler", spec.sampler if spec.design == "sampled" else "n/a"),
-             ("samples", str(runs["sample"].nunique())), ("gains K_s", ", ".join(f"{g:g}" for g in spec.gains)),
+             ("samples", str(runs["sample"].nunique())),
+             ("gains K_s", ", ".join(f"{gain_label(g, spec.gains)}" for g in spec.gains)),
              ("preset", spec.preset), ("horizon", f"{spec.t_end_s:g} s"), ("seed", str(spec.seed)),
              ("requirements", "; ".join(str(r) for r in spec.requirements) or "none"),
              ("gimbal-mc version", store.package_version())]
@@ -532,13 +636,15 @@ def build_report(out_dir: Path | str) -> Path:
     import pyarrow.parquet as pq
 
     out = Path(out_dir)
-    for name in ("runs.parquet", "summary.parquet", "sensitivity.parquet"):
+    for name in ("runs.parquet", "summary_marginal.parquet", "sensitivity.parquet"):
         if not (out / name).exists():
             raise FileNotFoundError(f"{out / name} not found (is the campaign complete?)")
     spec_text = _spec_text(out)
     spec = CampaignSpec.from_mapping(json.loads(spec_text))
     runs = store.read_runs(out / "runs.parquet")
-    summary = pd.read_parquet(out / "summary.parquet")
+    summary = store.read_summaries(out)
+    verdict = store.read_verdict(out)
+    prov = provenance(out / "runs.parquet")
     sens = pd.read_parquet(out / "sensitivity.parquet")
     runs_version = (pq.read_schema(out / "runs.parquet").metadata or {}).get(b"gimbal_mc.version")
     runs_version = runs_version.decode() if runs_version is not None else None
@@ -546,9 +652,12 @@ def build_report(out_dir: Path | str) -> Path:
     figs = Figures()
     with figs.context():
         sections = _sections(spec, spec_text, runs, summary, sens, traj, figs)
+    sections.insert(len(sections) - 1, _provenance_section(prov))
+    # the verdict first, above the fold: it is what the campaign was run to find out
     doc = ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
            f"<title>{_esc(spec.name)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n"
-           f"<h1>{_esc(spec.name)}</h1>\n{_facts(spec, runs, runs_version)}" + "".join(sections)
+           f"<h1>{_esc(spec.name)}</h1>\n{_verdict_section(verdict)}{_facts(spec, runs, runs_version)}"
+           + "".join(sections)
            + f"<footer><p>gimbal-mc {_esc(store.package_version())}</p></footer>\n</body>\n</html>\n")
     path = out / REPORT
     tmp = path.with_name(path.name + ".tmp")
@@ -557,7 +666,8 @@ def build_report(out_dir: Path | str) -> Path:
     return path
 
 
-def _sections(spec: CampaignSpec, spec_text: str, runs: pd.DataFrame, summary: pd.DataFrame, sens: pd.DataFrame,
+def _sections(spec: CampaignSpec, spec_text: str, runs: pd.DataFrame, summary: dict[str, pd.DataFrame],
+              sens: pd.DataFrame,
               traj: pd.DataFrame, figs: Figures) -> list[str]:
     gains = sorted(float(g) for g in spec.gains)
     others = [g for g in gains if g != 0]
@@ -568,6 +678,8 @@ def _sections(spec: CampaignSpec, spec_text: str, runs: pd.DataFrame, summary: p
     if levels is not None:
         body = "".join(_fig(level_figure(figs, summary, gains, m), f"{m} against the dispersion level")
                        for m in (SETTLING, "overshoot_pct") if m in runs)
+        body += (f"<p>{_esc(SETTLING)}: the paired mean and p95 differences W − W/O at each level, with their "
+                 "95 % intervals (t; paired bootstrap).</p>\n" + table_html(level_table(summary, SETTLING)))
         sections.append(_section("levels", "Benefit against the dispersion level", body))
         # the distributions and the paired histogram below are of the widest level
         runs = runs[runs["level_pct"].to_numpy() == max(levels)]

@@ -135,16 +135,16 @@ def test_summarize_columns_and_values():
     assert row["mean"] == pytest.approx(x.mean())
     assert row["std"] == pytest.approx(x.std(ddof=1))
     assert row.p95 == pytest.approx(np.percentile(x, 95))
-    assert row.mean_ci_low < row["mean"] < row.mean_ci_high
-    assert row.p95_ci_low < row.p95 < row.p95_ci_high
+    assert row.mean_boot_ci_low < row["mean"] < row.mean_boot_ci_high
+    assert row.p95_boot_ci_low < row.p95 < row.p95_boot_ci_high
     assert row.tolerance_upper == np.sort(x)[-2] and row.tolerance_rank == 99  # n = 100: second largest
     again = stats.summarize(runs, n_boot=300)
     pd.testing.assert_frame_equal(out, again)  # seeded
     one = stats.summarize(runs, metrics=["settling_time_2pct_s"], n_boot=300)
     # the same resamples whichever metrics are summarized together (one matrix product per
     # group of columns: equal to rounding, not bitwise)
-    np.testing.assert_allclose(one.mean_ci_low, out[out.metric == "settling_time_2pct_s"].mean_ci_low, rtol=1e-13)
-    np.testing.assert_array_equal(one.p95_ci_low, out[out.metric == "settling_time_2pct_s"].p95_ci_low)
+    np.testing.assert_allclose(one.mean_boot_ci_low, out[out.metric == "settling_time_2pct_s"].mean_boot_ci_low, rtol=1e-13)
+    np.testing.assert_array_equal(one.p95_boot_ci_low, out[out.metric == "settling_time_2pct_s"].p95_boot_ci_low)
 
 
 def test_summarize_counts_nan_and_small_groups():
@@ -162,11 +162,11 @@ def test_summarize_with_requirements_and_compliance():
     req = [{"metric": "settling_time_2pct_s", "op": "<=", "limit": 28.0}]
     comp = stats.compliance(runs, req)
     assert list(comp.columns) == ["gain", "requirement", "metric", "op", "limit", "n", "successes",
-                                  "probability", "ci_low", "ci_high"]
+                                  "probability", "cp_ci_low", "cp_ci_high"]
     r0 = comp[comp.gain == 0.0].iloc[0]
     x0 = runs.loc[runs.gain == 0.0, "settling_time_2pct_s"].to_numpy()
     assert r0.n == 100 and r0.successes == int(np.sum(x0 <= 28.0))  # NaN compares False
-    assert (r0.ci_low, r0.ci_high) == pytest.approx(stats.clopper_pearson_interval(r0.successes, 100))
+    assert (r0.cp_ci_low, r0.cp_ci_high) == pytest.approx(stats.clopper_pearson_interval(r0.successes, 100))
     r50 = comp[comp.gain == 50.0].iloc[0]
     assert r50.probability > r0.probability
     assert r0.requirement == "settling_time_2pct_s <= 28"
@@ -204,12 +204,12 @@ def test_paired_benefit_exactly_five_seconds_faster():
     assert list(out.columns) == stats.PAIRED_COLUMNS
     row = out.iloc[0]
     assert row.gain == 50.0 and row.n_pairs == 200
-    assert row.mean_difference == pytest.approx(-5.0)
-    assert row.median_difference == pytest.approx(-5.0)
-    assert row.mean_ci_low == pytest.approx(-5.0) and row.mean_ci_high == pytest.approx(-5.0)
-    assert row.median_ci_low == pytest.approx(-5.0) and row.median_ci_high == pytest.approx(-5.0)
+    assert row.mean_diff == pytest.approx(-5.0)
+    assert row.median_diff == pytest.approx(-5.0)
+    assert row.mean_diff_t_ci_low == pytest.approx(-5.0) and row.mean_diff_t_ci_high == pytest.approx(-5.0)
+    assert row.median_diff_sign_ci_low == pytest.approx(-5.0) and row.median_diff_sign_ci_high == pytest.approx(-5.0)
     assert row.win_rate == 1.0 and row.n_wins == 200 and row.n_ties == 0 and row.n_losses == 0
-    assert row.win_ci_high == 1.0 and row.win_ci_low > 0.98
+    assert row.win_wilson_ci_high == 1.0 and row.win_wilson_ci_low > 0.98
 
 
 def test_paired_benefit_noisy_intervals():
@@ -221,13 +221,13 @@ def test_paired_benefit_noisy_intervals():
                       pd.DataFrame({"sample": np.arange(n), "gain": 50.0, "iae": gain})], ignore_index=True)
     row = stats.paired_benefit(runs, n_boot=1000).iloc[0]
     d = gain - base
-    assert (row.mean_ci_low, row.mean_ci_high) == pytest.approx(stats.t_interval(d))
-    assert row.mean_ci_low < -1.0 < row.mean_ci_high
-    assert row.mean_boot_low == pytest.approx(row.mean_ci_low, abs=0.05)
-    assert row.median_ci_low < row.median_difference < row.median_ci_high
-    assert row.median_ci_level >= 0.95
+    assert (row.mean_diff_t_ci_low, row.mean_diff_t_ci_high) == pytest.approx(stats.t_interval(d))
+    assert row.mean_diff_t_ci_low < -1.0 < row.mean_diff_t_ci_high
+    assert row.mean_diff_boot_ci_low == pytest.approx(row.mean_diff_t_ci_low, abs=0.05)
+    assert row.median_diff_sign_ci_low < row.median_diff < row.median_diff_sign_ci_high
+    assert row.median_diff_sign_ci_level >= 0.95
     assert row.win_rate == pytest.approx(np.mean(d < 0))
-    assert row.win_ci_low < row.win_rate < row.win_ci_high
+    assert row.win_wilson_ci_low < row.win_rate < row.win_wilson_ci_high
 
 
 def test_paired_benefit_nan_counts():
@@ -244,7 +244,7 @@ def test_paired_benefit_nan_counts():
     assert row.n_only_baseline_settled == 3
     assert row.n_neither == 1
     assert row.n_pairs == 50 - 6 - 3 - 1
-    assert row.mean_difference == pytest.approx(-5.0)
+    assert row.mean_diff == pytest.approx(-5.0)
 
 
 def test_paired_benefit_ties_reported_separately():
