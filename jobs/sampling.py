@@ -25,8 +25,8 @@ Then, with ``correlation``, the Gaussian copula: ``z = Phi^-1(u)``, ``z' = L z``
 ``L`` the Cholesky factor of the Pearson matrix ``2 sin(pi rho_s / 6)`` (so that the
 requested Spearman ``rho_s`` comes out: rank correlation does not change under the
 marginals' monotone maps), ``u' = Phi(z')``. Finally each parameter's inverse CDF (the
-marginals are listed in :mod:`jobs.spec`). Truncated marginals use
-``F^-1(F(a) + u (F(b) - F(a)))``.
+marginals are listed in :mod:`jobs.spec`): ``scipy.stats`` norm, truncnorm and lognorm
+``ppf``; a lognormal truncated below is ``exp`` of a truncnorm in log space.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from typing import Iterator
 
 import numpy as np
 import pandas as pd
-from scipy import special
+from scipy import special, stats
 
 from gimbal_mc.engine.params import PARAMETER_NAMES, SPEC_BY_NAME
 from gimbal_mc.jobs.spec import SALTELLI_SECOND_ORDER, CampaignSpec
@@ -153,22 +153,25 @@ def _ppf(spec: CampaignSpec, name: str, u: np.ndarray) -> np.ndarray:
             if d.truncate:
                 lo = max(lo, bound)
         if lo == -np.inf:
-            x = nom + sd * special.ndtri(u)
+            x = stats.norm.ppf(u, loc=nom, scale=sd)
         else:
-            pa, pb = special.ndtr((lo - nom) / sd), special.ndtr((hi - nom) / sd)
-            x = np.clip(nom + sd * special.ndtri(pa + u * (pb - pa)), lo, hi)
+            x = np.clip(stats.truncnorm.ppf(u, (lo - nom) / sd, (hi - nom) / sd, loc=nom, scale=sd), lo, hi)
     elif d.kind == "lognormal":
         s = d.sigma_pct / 100
         if d.truncate and bound > 0:
-            pa = special.ndtr((np.log(bound) - np.log(nom)) / s)
-            u = pa + u * (1.0 - pa)
-        x = nom * np.exp(s * special.ndtri(u))
+            # a lognormal truncated below is the exponential of a normal truncated below
+            x = np.exp(stats.truncnorm.ppf(u, (np.log(bound) - np.log(nom)) / s, np.inf, loc=np.log(nom), scale=s))
+        else:
+            x = stats.lognorm.ppf(u, s, scale=nom)
     else:  # pragma: no cover - the spec admits no other continuous kind
         raise AssertionError(d.kind)
     return _guard(name, x)
 
 
 def _copula(spec: CampaignSpec, params: tuple[str, ...], u: np.ndarray) -> np.ndarray:
+    # Written out rather than scipy.stats.multivariate_normal/norm.cdf of a matrix product:
+    # a BLAS mat-mul sums in an order that depends on the batch shape and thread count, and
+    # row i must be bitwise the same whatever chunk it is drawn in (tests/jobs/test_sampling.py).
     corr = spec.correlation
     if corr is None:
         return u

@@ -263,3 +263,36 @@ def test_one_million_random_samples_is_fast():
     elapsed = time.perf_counter() - t0
     assert len(df) == 1_000_000
     assert elapsed < 20.0, elapsed  # a smoke check; measured about 0.4 s
+
+
+@pytest.mark.parametrize("param, dispersion, dist", [m for m in MARGINALS if m[1]["kind"] != "uniform"],
+                         ids=[f"{p}-{d['kind']}-{i}" for i, (p, d, _) in enumerate(MARGINALS) if d["kind"] != "uniform"])
+def test_scipy_marginals_keep_the_closed_form_numbers(param, dispersion, dist):
+    """The marginals are scipy.stats ppf calls; the draws equal the closed-form inverse CDFs
+    they replaced, F^-1(F(a) + u (F(b) - F(a))) with ndtr/ndtri, to 1e-12 relative."""
+    from scipy import special
+
+    from gimbal_mc.jobs.sampling import _random_uniforms
+
+    s = spec({param: dispersion}, n=20000, seed=7)
+    got = draw(s)[param].to_numpy()
+    u = _random_uniforms(7, [engine.PARAMETER_NAMES.index(param)], 0, 20000)[:, 0]
+    nom, bound = NOM[param], engine.params.SPEC_BY_NAME[param].lower
+    d = dispersion
+    if d["kind"] == "lognormal":
+        sd = d["sigma_pct"] / 100
+        if d.get("truncate") and bound > 0:
+            pa = special.ndtr((np.log(bound) - np.log(nom)) / sd)
+            u = pa + u * (1.0 - pa)
+        want = nom * np.exp(sd * special.ndtri(u))
+    else:
+        sd = nom * d["sigma_pct"] / 100
+        if d["kind"] == "normal":
+            lo, hi = (bound if d.get("truncate") else -np.inf), np.inf
+        else:
+            lo, hi = nom * (1 - d["low_pct"] / 100), nom * (1 + d["high_pct"] / 100)
+            lo = max(lo, bound) if d.get("truncate") else lo
+        pa, pb = special.ndtr((lo - nom) / sd), special.ndtr((hi - nom) / sd)
+        want = np.clip(nom + sd * special.ndtri(pa + u * (pb - pa)), lo, hi)
+    # near a truncation bound at 0 both forms lose digits to cancellation: a few ulps of nominal
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=8 * np.spacing(nom))
