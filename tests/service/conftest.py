@@ -46,12 +46,15 @@ class LiveServer:
             if value is not None:
                 self.env[f"GIMBAL_MC_{key.upper()}"] = str(value)
         self.proc: subprocess.Popen | None = None
+        #: run in the server's process before exec (a resource limit, for a test)
+        self.preexec_fn = None
 
     def start(self) -> "LiveServer":
         cmd = [sys.executable, "-m", "gimbal_mc.service.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
                "--data-dir", str(self.data_dir), "--log-level", "warning"]
         log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(cmd, cwd=self.cwd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(cmd, cwd=self.cwd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                                     preexec_fn=self.preexec_fn)
         log.close()
         deadline = time.monotonic() + START_TIMEOUT_S
         while time.monotonic() < deadline:
