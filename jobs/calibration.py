@@ -463,28 +463,18 @@ def acceptance_violation(values: np.ndarray) -> np.ndarray:
     return total
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    if isinstance(v, float):
-        return repr(float(v)) if math.isfinite(v) else ('"inf"' if v > 0 else '"-inf"')
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(type(v))
-
-
 def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate") -> str:
-    """The `paper` preset's TOML text: parameters, options and provenance with residuals."""
+    """The `paper` preset's TOML text: parameters, options and provenance with residuals
+    (written by tomli-w; the comments a TOML writer cannot place go in the header, and the
+    parameters' units in a [units] table)."""
+    import tomli_w
+
     base = load_preset("paper")
     fit = result.best
     params = base.as_dict()
     params.update({k: fit.parameters[k] for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A", "K_s")})
     res = fit.values - paper_values()
-    lines = [
+    header = [
         "# The `paper` preset: Space Station Freedom beta gimbal, \"Space Station Freedom beta",
         "# gimbal control via sensitivity models\" (see shared/paper/).",
         "#",
@@ -492,54 +482,47 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
         "# matter, and L_M/R_M = 1 ms is not identifiable); K_BEMF, K_T, J_A, the effective gain K_s and the",
         "# discrete options below are FITTED to the paper's two tables by",
         f"# `{command}` (jobs/calibration.py, docs/CALIBRATION.md). Written by that command.",
+        "#",
+        "# [options] are the SimOptions of the paper's experiments; settling_band_pct picks",
+        "# settling_time_{2,5}pct_s. [provenance.searched_detail]: per outer choice, the velocity band",
+        "# it chose (rad/s), its acceptance violation (0 = all four criteria met) and how many of the",
+        "# four criteria it meets. [[provenance.residuals]]: one row per number of the paper's tables.",
         "",
-        "[provenance]",
-        'status = "calibrated"',
-        f"command = {_toml_value(command)}",
-        f"seed = {result.seed}",
-        'objective = "mean over the 20 table numbers of 2*(sqrt(1 + r^2) - 1), r = (model - paper) / tolerance; tolerance 1.5 pp overshoot, 3.5 s settling; unsettled = settling at t_end_s"',
-        f"objective_value = {fit.objective!r}",
-        f"searched_for = {_toml_value(result.settings.get('objective', 'residuals'))}",
-        f"acceptance_violation = {fit.violation!r}",
-        f"rms_normalized = {float(rms_of_values(fit.values))!r}",
-        f"t_end_s = {T_END_S!r}",
-        f"popsize = {result.settings.get('popsize')}",
-        f"maxiter = {result.settings.get('maxiter')}",
-        f"paper_gain = {PAPER_GAIN!r}",
-        f"K_s_scale = {fit.K_s_scale!r}",
-        'K_s_note = "K_s = sign * K_s_scale * paper_gain: the gain of 50 in its printed units has no measurable effect (docs/CALIBRATION.md)"',
-        f"rms_overshoot_pct = {float(np.sqrt(np.mean(res[0::2] ** 2)))!r}",
-        f"rms_settling_time_s = {float(np.sqrt(np.mean(res[1::2] ** 2)))!r}",
-        "",
-        "[provenance.acceptance]",
     ]
-    for k, ok in acceptance(fit.values).items():
-        lines.append(f"{_toml_value(k)} = {_toml_value(bool(ok))}")
-    lines += ["", "[provenance.searched]"]
-    for f in result.fits:
-        lines.append(f"{fit_key(f)} = {f.objective!r}")
-    lines += ["", "# per outer choice: the velocity band it chose (rad/s), its acceptance violation",
-              "# (0 = all four criteria met) and how many of the four criteria it meets",
-              "[provenance.searched_detail]"]
-    for f in result.fits:
-        lines.append(f"{fit_key(f)} = {{ stick_band_rad_s = {f.choice.stick_band_rad_s!r}, "
-                     f"violation = {f.violation!r}, criteria_met = {f.criteria_met} }}")
-    lines += ["", "# one row per number of the paper's tables: paper value, model value, model - paper"]
-    for (case, fb, metric), model, paper in zip(TARGETS, fit.values, paper_values()):
-        lines += ["[[provenance.residuals]]",
-                  f"case = {_toml_value(case)}", f"feedback = {_toml_value(fb)}", f"metric = {_toml_value(metric)}",
-                  f"paper = {float(paper)!r}", f"model = {float(model)!r}", f"residual = {float(model - paper)!r}"]
-    lines += ["", "[options]",
-              "# SimOptions of the paper's experiments; settling_band_pct picks settling_time_{2,5}pct_s",
-              f"settling_band_pct = {fit.choice.band_pct}",
-              f"derivative = {_toml_value(fit.choice.derivative)}",
-              f"v_limit_V = {_toml_value(float(fit.choice.v_limit_V))}",
-              f"stick_band_rad_s = {float(fit.choice.stick_band_rad_s)!r}",
-              "", "[parameters]"]
-    units = {s.symbol: s.unit for s in engine.params.PARAMETER_SPECS}
-    for name in engine.PARAMETER_NAMES:
-        lines.append(f"{name} = {params[name]!r}    # {units[name]}".rstrip(" #"))
-    return "\n".join(lines) + "\n"
+    provenance = {
+        "status": "calibrated",
+        "command": command,
+        "seed": int(result.seed),
+        "objective": "mean over the 20 table numbers of 2*(sqrt(1 + r^2) - 1), r = (model - paper) / tolerance; "
+                     "tolerance 1.5 pp overshoot, 3.5 s settling; unsettled = settling at t_end_s",
+        "objective_value": float(fit.objective),
+        "searched_for": str(result.settings.get("objective", "residuals")),
+        "acceptance_violation": float(fit.violation),
+        "rms_normalized": float(rms_of_values(fit.values)),
+        "t_end_s": float(T_END_S),
+        "popsize": int(result.settings.get("popsize")),
+        "maxiter": int(result.settings.get("maxiter")),
+        "paper_gain": float(PAPER_GAIN),
+        "K_s_scale": float(fit.K_s_scale),
+        "K_s_note": "K_s = sign * K_s_scale * paper_gain: the gain of 50 in its printed units has no measurable "
+                    "effect (docs/CALIBRATION.md)",
+        "rms_overshoot_pct": float(np.sqrt(np.mean(res[0::2] ** 2))),
+        "rms_settling_time_s": float(np.sqrt(np.mean(res[1::2] ** 2))),
+        "acceptance": {k: bool(ok) for k, ok in acceptance(fit.values).items()},
+        "searched": {fit_key(f): float(f.objective) for f in result.fits},
+        "searched_detail": {fit_key(f): {"stick_band_rad_s": float(f.choice.stick_band_rad_s),
+                                         "violation": float(f.violation), "criteria_met": int(f.criteria_met)}
+                            for f in result.fits},
+        "residuals": [{"case": case, "feedback": fb, "metric": metric, "paper": float(paper), "model": float(model),
+                       "residual": float(model - paper)}
+                      for (case, fb, metric), model, paper in zip(TARGETS, fit.values, paper_values())],
+    }
+    options = {"settling_band_pct": int(fit.choice.band_pct), "derivative": str(fit.choice.derivative),
+               "v_limit_V": float(fit.choice.v_limit_V), "stick_band_rad_s": float(fit.choice.stick_band_rad_s)}
+    doc = {"provenance": provenance, "options": options,
+           "parameters": {name: float(params[name]) for name in engine.PARAMETER_NAMES},
+           "units": {s.symbol: s.unit for s in engine.params.PARAMETER_SPECS if s.unit}}
+    return "\n".join(header) + tomli_w.dumps(doc)
 
 
 def preset_options(doc: Mapping | None = None) -> tuple[Choice, dict]:
