@@ -404,9 +404,10 @@ def _option_problem(name: str, value: Any) -> str | None:
     if value is None or kind is None:
         return None
     if kind == "float" and not _is_number(value):
-        return f"must be a number, got {type(value).__name__} {value!r}"
+        return f"must be a number, got {type(value).__name__} {value!r} (allowed: a JSON number)"
     if kind == "int" and not (isinstance(value, int) and not isinstance(value, bool)):
-        return f"must be an integer, got {type(value).__name__} {value!r}"
+        limit = f"1 <= {name} <= {MAX_EVENTS}" if name == "max_events" else "an integer"
+        return f"must be an integer, got {type(value).__name__} {value!r} (allowed: {limit})"
     if kind == "str" and not isinstance(value, str):
         return f"must be a string, got {type(value).__name__}"
     if kind.startswith("tuple") and not (isinstance(value, list) and len(value) <= len(PARAMETER_NAMES)

@@ -11,13 +11,22 @@ is refused (the job was dismissed, or requeued because this worker looked dead) 
 when the worker stops; on a clean stop the job goes straight back to the queue
 (:meth:`JobQueue.release`). Any exception from the campaign marks the job FAILED with
 the message; it never ends the job thread's caller or the supervisor.
+
+With ``isolate`` (the service's default) each job's ``run_campaign`` runs in a warm
+child process, a campaign host, and a stop kills that process: a dismissed job stops
+within a poll (0.05 s) of the refused heartbeat, whether it is in a chunk of any length,
+in the statistics or in the report. Only the chunk in flight is lost; the finished part
+files are written atomically and stay. A host that dies on its own (the OOM killer)
+fails its job with that reason; the next job gets a fresh host.
 """
 
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 import secrets
+import signal
 import socket
 import sqlite3
 import threading
@@ -42,6 +51,130 @@ def default_chunk(spec: CampaignSpec) -> int:
     results do not depend on the chunk size; run_campaign's resume does)."""
     total = run.checkpoints(spec)[-1]
     return max(MIN_CHUNK, min(MAX_CHUNK, -(-total // CHUNKS_PER_JOB)))
+
+
+#: how often a job thread looks at its stop flag and its campaign host's messages
+HOST_POLL_S = 0.05
+
+
+def die_with_parent(parent_pid: int, *, pdeathsig: bool = True) -> None:
+    """A child must not outlive its parent (after a kill -9 the restarted server's
+    worker takes the job over): SIGKILL on the parent's death where the kernel sends it
+    (Linux PR_SET_PDEATHSIG), and a watchdog on the parent pid every 0.2 s. The kernel
+    signal follows the parent *thread* that started the child, so a child started from
+    a short-lived thread (a campaign host) relies on the watchdog alone."""
+    if pdeathsig:
+        try:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            threading.Event().wait(0.2)
+
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=watch, name="gimbal-mc parent watch", daemon=True).start()
+
+
+def _host_main(conn, parent_pid: int) -> None:
+    """A campaign host: warm the kernels, then run one campaign per request until the
+    pipe closes. It reports progress and the outcome over the pipe; its parent kills it
+    to cancel, so nothing here needs to poll for a stop."""
+    die_with_parent(parent_pid, pdeathsig=False)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C on the server: the parent stops us
+    from gimbal_mc import engine
+
+    engine.warmup()
+    conn.send(("ready",))
+    while True:
+        try:
+            spec_data, out, chunk = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            spec = CampaignSpec.model_validate(spec_data)
+            result = run.run_campaign(spec, out, chunk=chunk, resume=True,
+                                      progress=lambda d, t, sec: conn.send(("progress", d, t, sec)))
+            conn.send(("done", result.n_samples))
+        except Exception as exc:  # noqa: BLE001 (reported as the job's failure; the host lives on)
+            log.exception("campaign in %s failed", out)
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+class _Host:
+    """One campaign host process and the parent's end of its pipe."""
+
+    def __init__(self) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_host_main, args=(child, os.getpid()), name="gimbal-mc campaign",
+                                daemon=True)
+        self.proc.start()
+        child.close()
+        self.ready = False
+
+    def wait_ready(self, stop: threading.Event) -> bool:
+        """True once warmed up; False if ``stop`` is set first. Raises if the host dies."""
+        while not self.ready:
+            if stop.is_set():
+                return False
+            if self.conn.poll(HOST_POLL_S):
+                try:
+                    msg = self.conn.recv()
+                except (EOFError, OSError):
+                    raise RuntimeError(f"the campaign process exited while starting (exit code "
+                                       f"{self.proc.exitcode})") from None
+                self.ready = msg[0] == "ready"
+        return True
+
+    def kill(self) -> None:
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(5)
+        self.conn.close()
+
+
+class _HostPool:
+    """Warm campaign hosts: one is started ahead, so a job does not wait for the imports
+    and the kernel load (seconds), and a killed host is replaced at once."""
+
+    def __init__(self) -> None:
+        self._idle: list[_Host] = []
+        self._lock = threading.Lock()
+
+    def prewarm(self) -> None:
+        with self._lock:
+            if not self._idle:
+                self._idle.append(_Host())
+
+    def acquire(self) -> _Host:
+        with self._lock:
+            while self._idle:
+                host = self._idle.pop()
+                if host.proc.is_alive():
+                    return host
+                host.kill()
+        return _Host()
+
+    def release(self, host: _Host) -> None:
+        with self._lock:
+            self._idle.append(host)
+
+    def discard(self, host: _Host) -> None:
+        host.kill()
+        self.prewarm()
+
+    def close(self) -> None:
+        with self._lock:
+            idle, self._idle = self._idle, []
+        for host in idle:
+            host.kill()
 
 
 _WARMUP = threading.Lock()
@@ -79,11 +212,13 @@ class Worker:
     ``runner``: where chunks are simulated (default: in this process, run.LocalRunner).
     ``chunk``: samples per chunk, or None for :func:`default_chunk`. A job must be
     resumed with the chunk size it started with, so change it only between jobs.
+    ``isolate``: run each job in a campaign host process, killed on a stop (module
+    docstring); only without a ``runner`` (a Dask runner stops between chunks).
     """
 
     def __init__(self, queue: JobQueue, *, runner: run.Runner | None = None, max_running: int = 1,
                  heartbeat_s: float = 2.0, stale_after_s: float = 30.0, poll_s: float = 0.5,
-                 name: str | None = None, chunk: int | None = None):
+                 name: str | None = None, chunk: int | None = None, isolate: bool = False):
         if max_running < 1:
             raise ValueError(f"max_running: must be >= 1, got {max_running}")
         if heartbeat_s <= 0 or poll_s <= 0:
@@ -105,6 +240,8 @@ class Worker:
         self._supervisor: threading.Thread | None = None
         self._samples_processed = 0
         self._warm = False
+        self._beat_now = False
+        self._hosts = _HostPool() if isolate and runner is None else None
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> None:
@@ -112,6 +249,8 @@ class Worker:
         if self._supervisor is not None and self._supervisor.is_alive():
             return
         self._stopping.clear()
+        if self._hosts is not None:
+            self._hosts.prewarm()
         self._recover()
         self._supervisor = threading.Thread(target=self._supervise, name=f"gimbal-mc worker {self.name}",
                                             daemon=True)
@@ -135,9 +274,14 @@ class Worker:
         for a in active:
             if a.thread is not None:
                 a.thread.join(max(0.0, deadline - time.monotonic()))
+        if self._hosts is not None:
+            self._hosts.close()
 
     def wake(self) -> None:
-        """Claim now rather than at the next poll (e.g. right after a submit)."""
+        """Claim now rather than at the next poll (e.g. right after a submit), and
+        heartbeat every running job now (right after a dismiss: the refused heartbeat
+        stops the job without waiting for ``heartbeat_s``)."""
+        self._beat_now = True
         self._wake.set()
 
     # ------------------------------------------------------------------ figures
@@ -190,8 +334,9 @@ class Worker:
         with self._lock:
             active = list(self._active.values())
         now = time.monotonic()
+        beat_all, self._beat_now = self._beat_now, False
         for a in active:
-            if now - a.last_beat >= self.heartbeat_s:
+            if beat_all or now - a.last_beat >= self.heartbeat_s:
                 self._beat(a)
 
     def _beat(self, a: _Active) -> None:
@@ -264,6 +409,9 @@ class Worker:
                     self.queue.release(job.id, self.name)
             else:
                 self.queue.finish(job.id, self.name, status, message, samples_done=n)
+            if reason == "dismissed":
+                # this worker no longer writes to the job's directory: retention may delete it
+                self.queue.detach(job.id, self.name)
         except Exception:
             log.exception("could not record the end of job %s (recovery will requeue it)", job.id)
         finally:
@@ -277,7 +425,7 @@ class Worker:
         except Exception as exc:
             return JobStatus.FAILED, f"invalid spec: {exc}", None
         chunk = self.chunk or default_chunk(spec)
-        runner = self._runner()
+        runner = self._runner() if self._hosts is None else None
 
         # what earlier runs left on disk, so a resumed job's rate counts only this run's samples
         on_disk = sum(b - s for s, b in store.completed_segments(self.queue.job_dir(job.id)))
@@ -291,6 +439,8 @@ class Worker:
                 a.seconds = seconds
             self._beat(a)
 
+        if self._hosts is not None:
+            return self._campaign_in_host(a, spec, chunk, progress)
         try:
             result = run.run_campaign(spec, self.queue.job_dir(job.id), chunk=chunk, resume=True,
                                       progress=progress, runner=runner, should_stop=a.stop.is_set)
@@ -298,3 +448,38 @@ class Worker:
             # dismissed: the row already says so; requeued or shut down: another run resumes it
             return None, "", None
         return JobStatus.SUCCESSFUL, "", result.n_samples
+
+    def _campaign_in_host(self, a: _Active, spec: CampaignSpec, chunk: int,
+                          progress: run.Progress) -> tuple[JobStatus | None, str, int | None]:
+        """Run the job in a campaign host, relaying its progress; a stop kills the host."""
+        host = self._hosts.acquire()
+        reusable = False
+        try:
+            if not host.wait_ready(a.stop):
+                reusable = True  # stopped before it started: the host is still good
+                return None, "", None
+            host.conn.send((spec.model_dump(mode="json"), str(self.queue.job_dir(a.job.id)), chunk))
+            while True:
+                if a.stop.is_set():
+                    return None, "", None
+                if not host.conn.poll(HOST_POLL_S):
+                    continue
+                try:
+                    msg = host.conn.recv()
+                except (EOFError, OSError):
+                    host.proc.join(1)
+                    return (JobStatus.FAILED, f"the campaign process died (exit code {host.proc.exitcode}; "
+                            "killed, or out of memory); its finished chunks are kept", None)
+                if msg[0] == "progress":
+                    progress(*msg[1:])
+                elif msg[0] == "done":
+                    reusable = True
+                    return JobStatus.SUCCESSFUL, "", msg[1]
+                elif msg[0] == "error":
+                    reusable = True
+                    return JobStatus.FAILED, msg[1], None
+        finally:
+            if reusable:
+                self._hosts.release(host)
+            else:
+                self._hosts.discard(host)

@@ -15,6 +15,7 @@ the routes that write or read files are plain ``def`` (Starlette's thread pool).
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import logging
 import multiprocessing
@@ -27,6 +28,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import Headers
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -35,7 +37,7 @@ from gimbal_mc.jobs.spec import CampaignSpec
 from gimbal_mc.service.routes import Problem, install_problem_handlers, problem_response
 from gimbal_mc.service.routes.jobs import status_json
 from gimbal_mc.service.routes.processes import _prefers_html
-from gimbal_mc.service.settings import Settings
+from gimbal_mc.service.settings import ENV_PREFIX, Settings, is_loopback
 
 log = logging.getLogger("gimbal_mc.service")
 
@@ -101,6 +103,82 @@ class BodyLimit:
         await self.app(scope, limited, send)
 
 
+#: methods a cross-site page could use to change something (GET and HEAD change nothing)
+UNSAFE_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+
+
+class OriginCheck:
+    """Without a token, a request that changes something must come from this server's own
+    pages or an allowed origin. Otherwise any web page the user opens could queue or
+    dismiss jobs on a loopback server (a cross-site request needs no token it cannot
+    read). ``Origin`` must be in ``allowed`` or be the request's own loopback origin
+    (``http://127.0.0.1:8000`` asking ``127.0.0.1:8000``); a missing Origin (curl, the
+    CLI, scripts) passes, as browsers always send one on a cross-origin POST."""
+
+    def __init__(self, app: ASGIApp, allowed: list[str]):
+        self.app = app
+        self.allowed = {o.rstrip("/").lower() for o in allowed}
+
+    def _allowed(self, origin: str, host: str) -> bool:
+        origin = origin.rstrip("/").lower()
+        if origin in self.allowed:
+            return True
+        scheme, _, authority = origin.partition("://")
+        if scheme not in ("http", "https") or authority != host.lower():
+            return False
+        hostname = authority.rsplit(":", 1)[0] if not authority.endswith("]") else authority
+        return is_loopback(hostname.strip("[]"))
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] in UNSAFE_METHODS:
+            headers = Headers(scope=scope)
+            origin = headers.get("origin")
+            if origin is not None and not self._allowed(origin, headers.get("host", "")):
+                response = problem_response(
+                    403, f"Origin: {origin!r} may not change jobs on this server (no token is set; allowed: this "
+                         f"server's own loopback origin{', ' + ', '.join(sorted(self.allowed)) if self.allowed else ''}"
+                         f"; set {ENV_PREFIX}ALLOWED_ORIGINS or a token)", title="Cross-origin request refused",
+                    errors=[{"field": "Origin", "message": f"{origin!r} is not allowed", "type": "origin"}])
+                return await response(scope, receive, send)
+        await self.app(scope, receive, send)
+
+
+class ExposureGuard:
+    """Without a token, refuse every request that reached this server on a non-loopback
+    address: the last line behind the start-up checks, for a launcher they cannot see
+    (``uvicorn.run(app, host="0.0.0.0")``, gunicorn, a container's port mapping)."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        server = scope.get("server") if scope["type"] == "http" else None
+        if server and server[0] and not is_loopback(str(server[0])) and scope["path"] != "/health":
+            response = problem_response(
+                403, f"this server has no bearer token and was reached on {server[0]}, which is not a loopback "
+                     f"address; set {ENV_PREFIX}TOKEN", title="Token required off loopback")
+            return await response(scope, receive, send)
+        await self.app(scope, receive, send)
+
+
+def launcher_host(argv: list[str] | None = None, environ: dict[str, str] | None = None) -> str | None:
+    """The address ``uvicorn`` was told to bind (``--host X``, ``--host=X`` or
+    ``UVICORN_HOST``), or None. create_app runs before uvicorn binds, so this is how the
+    factory sees an off-loopback bind that GIMBAL_MC_HOST does not name."""
+    import sys
+
+    argv = sys.argv if argv is None else argv
+    environ = os.environ if environ is None else environ
+    if not argv or "uvicorn" not in os.path.basename(argv[0]) and not any("uvicorn" in a for a in argv[:3]):
+        return None
+    for i, arg in enumerate(argv):
+        if arg == "--host" and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--host="):
+            return arg.split("=", 1)[1]
+    return environ.get("UVICORN_HOST")
+
+
 #: ``GET /jobs/{id}`` with an id of the queue's alphabet (routes.jobs.JOB_ID)
 STATUS_PATH = re.compile(r"^/jobs/([A-Za-z0-9_-]{1,64})$")
 
@@ -161,7 +239,7 @@ class Purger:
                 return
 
 
-def make_worker(queue: JobQueue, settings: Settings, runner=None):
+def make_worker(queue: JobQueue, settings: Settings, runner=None, name: str | None = None):
     from gimbal_mc.jobs.worker import Worker
 
     # None: the worker's in-process default; distributed is imported only for a cluster
@@ -169,41 +247,30 @@ def make_worker(queue: JobQueue, settings: Settings, runner=None):
         from gimbal_mc.jobs.dask_runner import make_runner
 
         runner = make_runner(settings.scheduler)
+    # without a runner of its own, each job runs in a campaign host process that a
+    # dismiss kills: cancellation reaches into the kernel (jobs.worker)
     return Worker(queue, runner=runner, max_running=settings.max_running_jobs,
                   heartbeat_s=settings.heartbeat_s, stale_after_s=settings.stale_after_s,
-                  chunk=settings.chunk_samples)
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """A worker must not outlive its server (after a kill -9 the restarted server's
-    worker takes the job over): SIGKILL on the parent's death where the kernel sends it
-    (Linux PR_SET_PDEATHSIG), and a watchdog on the parent pid every 0.2 s."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-    def watch() -> None:
-        while True:
-            if os.getppid() != parent_pid:
-                os._exit(1)
-            threading.Event().wait(0.2)
-
-    if os.getppid() != parent_pid:
-        os._exit(1)
-    threading.Thread(target=watch, name="gimbal-mc parent watch", daemon=True).start()
+                  chunk=settings.chunk_samples, name=name, isolate=runner is None)
 
 
 #: how much lower than the server the worker process runs (os.nice increment)
 WORKER_NICENESS = 10
+#: restart delays after a worker process dies, one step longer per death within RESTART_RESET_S
+#: (a worker that dies at once on every start must not spin)
+RESTART_BACKOFF_S = (1.0, 2.0, 5.0, 10.0, 30.0)
+#: a worker that has lived this long is healthy again: the backoff starts over
+RESTART_RESET_S = 60.0
 
 
-def _worker_process_main(settings_data: dict, wake, rate, parent_pid: int) -> None:
+def _worker_process_main(settings_data: dict, wake_fd, rate, parent_pid: int, name: str) -> None:
     """The child process: a Worker on the server's data directory until SIGTERM, which
     stops it cleanly (the job in flight goes back to the queue)."""
-    _die_with_parent(parent_pid)
+    import select
+
+    from gimbal_mc.jobs.worker import die_with_parent
+
+    die_with_parent(parent_pid)
     # the campaign's kernel threads fill every core: below the server's priority, a status
     # request is answered as soon as it arrives instead of after the kernels' time slice
     with contextlib.suppress(OSError):
@@ -214,12 +281,19 @@ def _worker_process_main(settings_data: dict, wake, rate, parent_pid: int) -> No
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s:     %(name)s: %(message)s")
     settings = Settings(**settings_data)
     queue = JobQueue(settings.data_dir, max_queued=settings.max_queued_jobs)
-    worker = make_worker(queue, settings)
+    worker = make_worker(queue, settings, name=name)
     worker.start()
+    fd = wake_fd.fileno()
     try:
         while not stop.is_set():
-            if wake.wait(0.25):
-                wake.clear()
+            readable, _, _ = select.select([fd], [], [], 0.25)
+            if readable:
+                try:
+                    data = os.read(fd, 4096)
+                except OSError:
+                    data = b""
+                if not data:  # the server closed its end: it is gone
+                    break
                 worker.wake()
             rate.value = worker.samples_per_second()
     finally:
@@ -229,34 +303,138 @@ def _worker_process_main(settings_data: dict, wake, rate, parent_pid: int) -> No
 
 class WorkerProcess:
     """A Worker in a child process (spawned: a fresh interpreter, no inherited threads or
-    locks), with the Worker interface the routes use: start, stop, wake, samples_per_second."""
+    locks), with the Worker interface the routes use: start, stop, wake, samples_per_second.
+
+    Nothing here can block on the child: a wake-up is one byte written to a non-blocking
+    pipe (a dead or busy child just misses it; it polls the queue anyway), and the shared
+    rate is a lock-free double. A ``multiprocessing.Event`` would not do: its lock, held
+    by a child that dies inside ``wait``, is never released, and ``set()`` on the event
+    loop would then wait forever, freezing every route."""
 
     def __init__(self, settings: Settings):
         ctx = multiprocessing.get_context("spawn")
-        self._wake = ctx.Event()
+        self._ctx = ctx
+        self._settings = settings
         self._rate = ctx.Value("d", 0.0, lock=False)
-        self._proc = ctx.Process(target=_worker_process_main, name="gimbal-mc worker", daemon=True,
-                                 args=(settings.model_dump(mode="json"), self._wake, self._rate, os.getpid()))
+        self.generation = 0
+        self._new_process()
+
+    def _new_process(self) -> None:
+        import secrets
+        import socket
+
+        self.generation += 1
+        #: the name the child's Worker claims jobs under: the supervisor requeues that
+        #: name's jobs when the process dies
+        self.name = f"{socket.gethostname()}:{os.getpid()}:w{self.generation}:{secrets.token_hex(3)}"
+        reader, self._writer = self._ctx.Pipe(duplex=False)
+        self._reader = reader
+        os.set_blocking(self._writer.fileno(), False)
+        self._rate.value = 0.0
+        # not daemonic: a daemonic process may not start children (its campaign hosts);
+        # it dies with the server all the same (die_with_parent)
+        self._proc = self._ctx.Process(target=_worker_process_main, name="gimbal-mc worker", daemon=False,
+                                       args=(self._settings.model_dump(mode="json"), reader, self._rate,
+                                             os.getpid(), self.name))
+        self.started_at = None
 
     def start(self) -> None:
+        import time
+
         self._proc.start()
+        self._reader.close()  # the child's copy is its own; ours would keep the pipe open
+        self.started_at = time.monotonic()
+
+    def restart(self) -> None:
+        """A new child process (after this one died); call from the event loop's thread,
+        so that the parent-death signal is tied to a thread that lives as long as the server."""
+        self._writer.close()
+        self._proc.join(0)  # reap the dead child (it has exited: no wait)
+        self._new_process()
+        self.start()
 
     def stop(self, timeout: float = 20.0) -> None:
         if self._proc.is_alive():
             self._proc.terminate()
             self._proc.join(timeout)
-        if self._proc.is_alive():  # stuck in a chunk: the next worker's stale recovery takes the job
+        if self._proc.is_alive():  # stuck: the next worker's stale recovery takes the job
             self._proc.kill()
             self._proc.join(5)
+        self._writer.close()
 
     def wake(self) -> None:
-        self._wake.set()
+        try:
+            os.write(self._writer.fileno(), b"w")
+        except (BlockingIOError, BrokenPipeError, OSError):
+            pass  # a full pipe already holds a wake-up; a dead child is the supervisor's business
 
     def is_alive(self) -> bool:
         return self._proc.is_alive()
 
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    @property
+    def exitcode(self) -> int | None:
+        return self._proc.exitcode
+
     def samples_per_second(self) -> float:
         return float(self._rate.value) if self._proc.is_alive() else 0.0
+
+
+class WorkerSupervisor:
+    """Watches the worker process from the event loop, every heartbeat: a dead worker is
+    reported (``/health``: degraded, 503), its running jobs are requeued at once (one
+    UPDATE, off the loop) and a new worker starts after a backoff. Nothing here waits on
+    the child: ``is_alive`` is a non-blocking ``waitpid``."""
+
+    def __init__(self, worker: WorkerProcess, queue: JobQueue, interval_s: float):
+        self.worker, self.queue, self.interval_s = worker, queue, interval_s
+        self.restarts = 0
+        self.deaths: list[float] = []
+        self.degraded_since: float | None = None
+        self.last_exit: int | None = None
+
+    @property
+    def degraded(self) -> bool:
+        return self.degraded_since is not None
+
+    async def run(self) -> None:
+        import asyncio
+        import time
+
+        from starlette.concurrency import run_in_threadpool
+
+        while True:
+            await asyncio.sleep(self.interval_s)
+            if self.worker.is_alive():
+                continue
+            now = time.monotonic()
+            self.degraded_since = self.degraded_since or now
+            self.last_exit = self.worker.exitcode
+            if self.worker.started_at is not None and now - self.worker.started_at > RESTART_RESET_S:
+                self.deaths.clear()
+            self.deaths.append(now)
+            dead_name = self.worker.name
+            log.error("the worker process %s (pid %s) died with exit code %s; requeueing its jobs and "
+                      "restarting it", dead_name, self.worker.pid, self.last_exit)
+            try:
+                ids = await run_in_threadpool(self.queue.requeue_worker, dead_name)
+                if ids:
+                    log.warning("requeued %d job(s) of the dead worker: %s", len(ids), ", ".join(ids))
+            except Exception:  # the stale-heartbeat recovery of the next worker covers it
+                log.exception("could not requeue the dead worker's jobs")
+            delay = RESTART_BACKOFF_S[min(len(self.deaths) - 1, len(RESTART_BACKOFF_S) - 1)]
+            if delay:
+                await asyncio.sleep(delay)
+            try:
+                self.worker.restart()
+                self.restarts += 1
+            except Exception:
+                log.exception("could not restart the worker process; retrying")
+                continue
+            self.degraded_since = None
 
 
 def _openapi(app: FastAPI):
@@ -283,26 +461,36 @@ def create_app(settings: Settings | None = None, *, start_worker: bool = True, r
     from gimbal_mc.service.routes import processes
 
     settings = settings or Settings()
-    # gimbal-mc serve checks this before listening; here it also covers `uvicorn --factory`
-    # when GIMBAL_MC_HOST names the address uvicorn binds
+    # gimbal-mc serve checks this before listening; here it also covers `uvicorn --factory`,
+    # whether GIMBAL_MC_HOST or uvicorn's own --host names the address it binds
     settings.check_exposure()
+    bound = launcher_host()
+    if bound is not None and "host" not in settings.model_fields_set:
+        settings.model_copy(update={"host": bound}).check_exposure()
     queue = JobQueue(settings.data_dir, max_queued=settings.max_queued_jobs)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         purger = Purger(queue, settings.result_retention_days * 86400.0, settings.purge_interval_s)
         purger.start()
+        supervision = None
         if start_worker:
             if settings.worker_process and runner is None:
                 app.state.worker = WorkerProcess(settings)
+                app.state.supervisor = WorkerSupervisor(app.state.worker, queue, settings.heartbeat_s)
             else:
                 app.state.worker = make_worker(queue, settings, runner)
             app.state.worker.start()
+            if app.state.supervisor is not None:
+                supervision = asyncio.get_running_loop().create_task(app.state.supervisor.run())
         try:
             yield
         finally:
+            if supervision is not None:
+                supervision.cancel()
             if app.state.worker is not None:
-                app.state.worker.stop()
+                # off the loop: a stop waits for the child (up to its timeout)
+                await run_in_threadpool(app.state.worker.stop)
             purger.stop()
             queue.close()
 
@@ -315,6 +503,7 @@ def create_app(settings: Settings | None = None, *, start_worker: bool = True, r
     app.state.settings = settings
     app.state.queue = queue
     app.state.worker = None
+    app.state.supervisor = None
     install_problem_handlers(app)
     app.include_router(processes.router)
     app.include_router(jobs_routes.router)
@@ -331,4 +520,7 @@ def create_app(settings: Settings | None = None, *, start_worker: bool = True, r
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     if settings.token:
         app.add_middleware(BearerAuth, token=settings.token)
+    else:
+        app.add_middleware(OriginCheck, allowed=settings.allowed_origins)
+        app.add_middleware(ExposureGuard)
     return app

@@ -12,8 +12,10 @@ import ipaddress
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from gimbal_mc.jobs.spec import MAX_GAINS, MAX_LEVELS, MAX_REQUIREMENTS
 
 ENV_PREFIX = "GIMBAL_MC_"
 
@@ -57,6 +59,26 @@ class Settings(BaseSettings):
     queue_retry_after_s: Annotated[int, Field(ge=1)] = 30
     worker_process: bool = Field(True, description="run the worker in a child process (no GIL shared with the "
                                                    "API); False: a thread of the server process")
+    # ---- bounded work per request (each a 422 naming the field and the limit); the spec
+    # itself caps these at jobs.spec's MAX_* whatever the server allows
+    max_gains: Annotated[int, Field(ge=1, le=MAX_GAINS)] = 16
+    max_requirements: Annotated[int, Field(ge=0, le=MAX_REQUIREMENTS)] = 50
+    max_levels: Annotated[int, Field(ge=1, le=MAX_LEVELS)] = 100
+    max_steps_per_sample: Annotated[int, Field(ge=1)] = 200_000
+    max_work_steps: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 2e10
+    max_json_depth: Annotated[int, Field(ge=4, le=200)] = 32
+    max_int_digits: Annotated[int, Field(ge=19, le=4000)] = 20
+    allowed_origins: list[str] = Field(default_factory=list, description=(
+        "without a token, the browser origins (scheme://host:port) allowed to POST or DELETE besides the "
+        "server's own loopback origin"))
+
+    @field_validator("token")
+    @classmethod
+    def _real_token(cls, v: str | None) -> str | None:
+        # a blank token would pass a truthiness check yet protect nothing
+        if v is not None and not v.strip():
+            raise ValueError("token: must not be empty or whitespace only (unset it to run without a token)")
+        return None if v is None else v.strip()
 
     def check_exposure(self) -> None:
         """Raise :class:`InsecureBind` when ``host`` is not loopback and no token is set."""

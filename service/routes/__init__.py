@@ -4,6 +4,9 @@ entry per offending field, named by its dotted path in the request)."""
 
 from __future__ import annotations
 
+import logging
+import re
+import uuid
 from http import HTTPStatus
 from typing import Any, Iterable
 
@@ -11,6 +14,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("gimbal_mc.service")
 
 PROBLEM_TYPE = "application/problem+json"
 #: OGC API - Processes exception types, where one fits; otherwise ``about:blank`` (RFC 9457)
@@ -88,3 +93,25 @@ def install_problem_handlers(app: FastAPI) -> None:
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = field_errors(exc.errors())
         return problem_response(422, summarize_errors(errors), title="Invalid request", errors=errors)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        # a bug or a broken environment: the client gets a problem detail with an id to
+        # quote, the log gets the traceback under the same id (never the other way round)
+        correlation_id = correlation_id_of(request)
+        log.error("unhandled error [correlation_id=%s] %s %s", correlation_id, request.method, request.url.path,
+                  exc_info=exc)
+        return problem_response(500, f"internal error; quote correlation_id {correlation_id} to the operator "
+                                     "(the server log has the details)", correlation_id=correlation_id,
+                                headers={CORRELATION_HEADER: correlation_id})
+
+
+#: the response header (and, when well-formed, the request header) carrying the correlation id
+CORRELATION_HEADER = "X-Correlation-ID"
+_CORRELATION_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def correlation_id_of(request: Request) -> str:
+    """The client's X-Correlation-ID when it is a plain token, else a new random one."""
+    given = request.headers.get(CORRELATION_HEADER, "")
+    return given if _CORRELATION_ID.match(given) else uuid.uuid4().hex

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import FileResponse, PlainTextResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 
 from gimbal_mc.jobs.queue import Job, JobStatus
 from gimbal_mc.service.routes import OGC_EXCEPTION, Problem
@@ -35,6 +35,8 @@ RESULT_FILES = {
 #: chunk files of an unfinished job (jobs.store.part_path's names)
 PART_NAME = re.compile(r"^runs-\d{10}-\d{10}\.parquet$")
 FINISHED = (JobStatus.SUCCESSFUL, JobStatus.FAILED, JobStatus.DISMISSED)
+#: the largest list offset (SQLite's OFFSET is a signed 64-bit integer; no queue is near it)
+MAX_OFFSET = 2**53
 
 
 def _iso(value) -> str | None:
@@ -84,7 +86,7 @@ def _get_job(request: Request, job_id: str) -> Job:
 
 @router.get("/jobs", summary="Jobs, newest first (paged; filter by status)")
 def list_jobs(request: Request, status: JobStatus | None = Query(None, description="only jobs with this status"),
-              limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0)):
+              limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0, le=MAX_OFFSET)):
     queue = request.app.state.queue
     jobs = queue.list(status=status, limit=limit, offset=offset)
     matched = queue.count(status)
@@ -121,13 +123,35 @@ def dismiss_job(request: Request, job_id: str):
     job = request.app.state.queue.cancel(job_id)
     if job is None:
         raise Problem(404, f"no job {job_id!r}", title="No such job", type_=OGC_EXCEPTION + "no-such-job")
+    worker = request.app.state.worker
+    if worker is not None:
+        worker.wake()  # heartbeat now: the refused heartbeat stops the job without waiting heartbeat_s
     return job_status(job)
 
 
 # --------------------------------------------------------------------------- results
 
 def _job_dir(request: Request, job: Job) -> Path:
-    return request.app.state.queue.job_dir(job.id)
+    """The job's directory; a 409 if it is not a plain directory of this data directory
+    (a symlink put there by someone with access to the disk is not followed)."""
+    from gimbal_mc.jobs.queue import InvalidJobId
+
+    queue = request.app.state.queue
+    try:
+        path = queue.job_dir(job.id)
+    except InvalidJobId:
+        path = None
+    if path is None or os.path.islink(path) or \
+            (os.path.lexists(path) and os.path.realpath(path) != os.path.join(os.path.realpath(queue.jobs_root), job.id)):
+        raise Problem(409, f"job {job.id}: its directory is not a plain directory inside the data directory "
+                      "(a symlink?); its files are not served", title="Job directory refused")
+    return path
+
+
+def _inside(path: Path, job_dir: Path) -> bool:
+    """True when ``path`` has no symlink between the job directory and itself."""
+    rel = os.path.relpath(path, job_dir)
+    return os.path.realpath(path) == os.path.join(os.path.realpath(job_dir), rel)
 
 
 def _part_links(request: Request, job: Job) -> list[dict[str, str]]:
@@ -169,8 +193,9 @@ def summary_json(request: Request, job_id: str):
 
     job = _get_job(request, job_id)
     _require_results(request, job)
-    path = _job_dir(request, job) / "summary.parquet"
-    if not path.is_file():
+    job_dir = _job_dir(request, job)
+    path = job_dir / "summary.parquet"
+    if path.is_symlink() or not path.is_file() or not _inside(path, job_dir):
         raise Problem(404, f"job {job.id} has no summary.parquet", title="No such result")
     return {"jobID": job.id, "records": _jsonable(pd.read_parquet(path).to_dict("records"))}
 
@@ -179,9 +204,22 @@ def _file(request: Request, path: Path, media_type: str, filename: str | None = 
     """``path`` with ETag/Last-Modified; If-None-Match -> 304; Range and If-Range -> 206/416
     (Starlette's FileResponse). The files are written once, atomically, so the stat
     taken here describes the bytes that are sent."""
+    job_dir = path.parents[1] if path.parent.name == "parts" else path.parent
     try:
-        st = os.stat(path)
-    except FileNotFoundError:
+        # lstat and O_NOFOLLOW: a symlink in place of a result is never followed (it could
+        # point anywhere on the disk); the realpath check covers a symlinked parts/
+        st = os.lstat(path)
+        if stat_mod.S_ISREG(st.st_mode) and _inside(path, job_dir):
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+            try:
+                st = os.fstat(fd)
+            finally:
+                os.close(fd)
+        else:
+            st = None
+    except (FileNotFoundError, NotADirectoryError):
+        st = None
+    except OSError:  # ELOOP: it became a symlink meanwhile
         st = None
     if st is None or not stat_mod.S_ISREG(st.st_mode):
         raise Problem(404, f"{path.name} does not exist for this job", title="No such result")
@@ -193,7 +231,32 @@ def _file(request: Request, path: Path, media_type: str, filename: str | None = 
         if etag in tags or "*" in tags:
             return Response(status_code=304, headers={"ETag": etag,
                                                       "Last-Modified": response.headers["last-modified"]})
+    _check_range(request, response, st.st_size)
     return response
+
+
+def _check_range(request: Request, response: FileResponse, size: int) -> None:
+    """A Range header FileResponse would refuse, refused here first as a problem detail
+    (Starlette answers those in plain text). The same parser, so the same decisions."""
+    from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable
+
+    http_range = request.headers.get("range")
+    if http_range is None or request.method not in ("GET", "HEAD"):
+        return
+    if_range = request.headers.get("if-range")
+    if if_range is not None and not response._should_use_range(if_range):
+        return
+    try:
+        FileResponse._parse_range_header(http_range, size)
+    except MalformedRangeHeader as exc:
+        raise Problem(400, f"Range: {exc.content or 'malformed'} (allowed: bytes=START-END within 0..{size - 1})",
+                      title="Malformed Range", errors=[{"field": "Range", "message": str(exc.content),
+                                                        "type": "range"}]) from None
+    except RangeNotSatisfiable:
+        raise Problem(416, f"Range: {http_range!r} starts beyond the end of the file ({size} bytes)",
+                      title="Range not satisfiable", headers={"Content-Range": f"bytes */{size}"},
+                      errors=[{"field": "Range", "message": f"the file has {size} bytes", "type": "range",
+                               "allowed": {"lt": size}}]) from None
 
 
 @router.api_route("/jobs/{job_id}/results/parts/{name}", methods=["GET", "HEAD"], summary="One finished chunk of an unfinished job")
@@ -224,13 +287,22 @@ def report(request: Request, job_id: str):
 
 # --------------------------------------------------------------------------- operations
 
-@router.get("/health", summary="Liveness (no token needed)")
+@router.get("/health", summary="Liveness (no token needed); 503 while the worker is down")
 def health(request: Request):
     worker = request.app.state.worker
+    supervisor = getattr(request.app.state, "supervisor", None)
     counts = request.app.state.queue.counts()
     alive = worker is not None and getattr(worker, "is_alive", lambda: True)()
-    return {"status": "ok", "worker": None if worker is None else ("running" if alive else "stopped"),
+    body = {"status": "ok", "worker": None if worker is None else ("running" if alive else "stopped"),
             "jobs": {s.value: counts.get(s, 0) for s in JobStatus}}
+    if supervisor is not None:
+        body["worker_restarts"] = supervisor.restarts
+    if worker is not None and not alive:
+        # the supervisor restarts it within a heartbeat plus its backoff; until then no job runs
+        body["status"] = "degraded"
+        body["worker"] = "restarting" if supervisor is not None else "stopped"
+        return JSONResponse(body, status_code=503)
+    return body
 
 
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")

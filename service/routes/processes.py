@@ -137,11 +137,63 @@ def describe_process():
 
 # --------------------------------------------------------------------------- execution
 
-def _parse_spec(body: bytes) -> CampaignSpec:
+class _LongInt:
+    """A JSON integer literal with more digits than allowed, kept unparsed: Python's
+    ``int()`` is quadratic in the digits and refuses more than 4300 with a ValueError
+    that names no field. The walk below reports it with its path."""
+
+    __slots__ = ("digits",)
+
+    def __init__(self, digits: int):
+        self.digits = digits
+
+
+def _invalid(field: str, message: str, kind: str, title: str = "Invalid campaign spec", **allowed) -> Problem:
+    entry = {"field": field, "message": message, "type": kind}
+    if allowed:
+        entry["allowed"] = allowed
+    return Problem(422, f"{field}: {message}", title=title, type_=OGC_EXCEPTION + "invalid-input", errors=[entry])
+
+
+def _load_json(body: bytes, max_depth: int, max_int_digits: int) -> Any:
+    """The body as JSON, refusing nesting deeper than ``max_depth`` and integer literals
+    longer than ``max_int_digits`` (each a 422 naming where). Linear in the body."""
+
+    def parse_int(text: str):
+        digits = len(text) - text.startswith("-")
+        return _LongInt(digits) if digits > max_int_digits else int(text)
+
     try:
-        data = json.loads(body)
+        data = json.loads(body, parse_int=parse_int)
+    except RecursionError:  # the C scanner's own limit, far beyond max_depth
+        raise _invalid("(body)", f"JSON nested deeper than {max_depth} levels", "json_too_deep",
+                       le=max_depth) from None
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise Problem(400, f"the body is not JSON: {exc}", title="Malformed body") from None
+    except ValueError as exc:  # anything else the decoder refuses: still the client's body
+        raise Problem(400, f"the body is not JSON: {exc}", title="Malformed body") from None
+    stack: list[tuple[Any, tuple, int]] = [(data, (), 1)]
+    while stack:  # iterative: a deep document must not exhaust this walk's stack either
+        node, path, depth = stack.pop()
+        where = ".".join(str(p) for p in path) or "(body)"
+        if isinstance(node, _LongInt):
+            raise _invalid(where, f"an integer of {node.digits} digits; at most {max_int_digits} allowed",
+                           "int_too_long", max_digits=max_int_digits)
+        if isinstance(node, (dict, list)):
+            if depth > max_depth:
+                raise _invalid(where, f"JSON nested deeper than {max_depth} levels", "json_too_deep",
+                               le=max_depth)
+            items = node.items() if isinstance(node, dict) else enumerate(node)
+            stack.extend((v, path + (k,), depth + 1) for k, v in items)
+    return data
+
+
+def _parse_spec(body: bytes, settings=None) -> CampaignSpec:
+    """Parse and validate an execute body (JSON, a spec or OGC's inputs wrapper), then
+    the server's limits. Runs in the thread pool, never on the event loop."""
+    max_depth = settings.max_json_depth if settings is not None else 32
+    max_digits = settings.max_int_digits if settings is not None else 20
+    data = _load_json(body, max_depth, max_digits)
     if isinstance(data, dict) and "inputs" in data and set(data) <= OGC_EXECUTE_MEMBERS:
         data = data["inputs"]
     if not isinstance(data, dict):
@@ -149,22 +201,87 @@ def _parse_spec(body: bytes) -> CampaignSpec:
                       title="Invalid campaign spec", errors=[{"field": "(body)", "message": "not an object",
                                                               "type": "model_type"}])
     try:
-        return CampaignSpec.from_mapping(data)
+        spec = CampaignSpec.from_mapping(data)
     except ValidationError as exc:
         errors = field_errors(exc.errors(include_url=False))
         raise Problem(422, summarize_errors(errors), title="Invalid campaign spec",
                       type_=OGC_EXCEPTION + "invalid-input", errors=errors) from None
+    if settings is not None:
+        _check_limits(spec, settings)
+    return spec
 
 
-def _check_limits(spec: CampaignSpec, max_samples: int) -> None:
+def _check_limits(spec: CampaignSpec, settings) -> None:
+    """The server's limits on one job (settings), each a 422 naming the field and the limit."""
+    max_samples = settings if isinstance(settings, int) else settings.max_samples_per_job
     size = spec.max_size()
     if size > max_samples:
         field = "adaptive.max_samples" if spec.adaptive is not None else "n_samples"
-        message = (f"the campaign has {size} samples; this server runs at most {max_samples} per job "
-                   f"(allowed: 1..{max_samples})")
-        raise Problem(422, f"{field}: {message}", title="Campaign too large", type_=OGC_EXCEPTION + "invalid-input",
-                      errors=[{"field": field, "message": message, "type": "too_many_samples",
-                               "allowed": {"le": max_samples}}])
+        raise _invalid(field, f"the campaign has {size} samples; this server runs at most {max_samples} per job "
+                              f"(allowed: 1..{max_samples})", "too_many_samples", title="Campaign too large",
+                       le=max_samples)
+    if isinstance(settings, int):
+        return
+    if len(spec.gains) > settings.max_gains:
+        raise _invalid("gains", f"{len(spec.gains)} gains; this server runs at most {settings.max_gains} per job "
+                                f"(each gain is a full set of runs)", "too_many_gains", le=settings.max_gains)
+    if len(spec.requirements) > settings.max_requirements:
+        raise _invalid("requirements", f"{len(spec.requirements)} requirements; at most "
+                                       f"{settings.max_requirements} allowed", "too_many_requirements",
+                       le=settings.max_requirements)
+    lists = [("levels_pct", spec.levels_pct)]
+    for name, d in spec.dispersions.items():
+        if d.kind == "one_at_a_time" and d.levels is not None:
+            lists.append((f"dispersions.{name}.levels", d.levels))
+        elif d.kind == "grid":
+            lists.append((f"dispersions.{name}.pct_values", d.pct_values))
+    for field, values in lists:
+        if values is not None and len(values) > settings.max_levels:
+            raise _invalid(field, f"{len(values)} values; at most {settings.max_levels} allowed",
+                           "too_many_values", le=settings.max_levels)
+    options = spec.sim_options()
+    steps = options.n_steps
+    if steps > settings.max_steps_per_sample:
+        field = "options.dt_s" if "dt_s" in spec.options else "t_end_s"
+        raise _invalid(field, f"t_end_s / dt_s = {steps} steps per sample; this server allows at most "
+                              f"{settings.max_steps_per_sample}", "too_many_steps", le=settings.max_steps_per_sample)
+    if options.max_events > settings.max_steps_per_sample:
+        raise _invalid("options.max_events", f"{options.max_events} events per sample; this server allows at most "
+                                             f"{settings.max_steps_per_sample}", "too_many_events",
+                       le=settings.max_steps_per_sample)
+    work = size * len(spec.gains) * steps
+    if work > settings.max_work_steps:
+        raise _invalid("n_samples", f"samples x gains x steps = {size} x {len(spec.gains)} x {steps} = {work:.3g} "
+                                    f"integration steps; this server runs at most {settings.max_work_steps:.3g} per "
+                                    f"job", "too_much_work", title="Campaign too large", le=settings.max_work_steps)
+
+
+#: media types the execute endpoint reads (a browser's cross-site "simple" request can
+#: only send text/plain, form data or multipart, so requiring JSON also forces a preflight)
+JSON_TYPES = ("application/json",)
+
+
+def _require_json(request: Request) -> None:
+    media = request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
+    if media not in JSON_TYPES:
+        raise Problem(415, f"Content-Type: {media or 'none'} is not accepted; send the spec as application/json",
+                      title="Unsupported media type", errors=[{
+                          "field": "Content-Type", "message": f"got {media or 'none'}", "type": "media_type",
+                          "allowed": {"enum": ", ".join(JSON_TYPES)}}])
+
+
+def _submit_failed(exc: Exception, settings) -> Problem:
+    """The queue could not store a valid job: the server's condition, not the client's input."""
+    import errno
+    import sqlite3
+
+    text = str(exc)
+    if (isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)) or "full" in text.lower():
+        return Problem(507, f"the server's disk is full, so the job cannot be stored ({text}); retry later",
+                       title="Insufficient storage", headers={"Retry-After": str(settings.queue_retry_after_s)})
+    kind = "database" if isinstance(exc, sqlite3.Error) else "file system"
+    return Problem(503, f"the queue's {kind} is unavailable ({text}); retry later", title="Queue unavailable",
+                   headers={"Retry-After": str(settings.queue_retry_after_s)})
 
 
 @router.post(EXECUTION_PATH, status_code=201, summary="Queue a dispersion campaign",
@@ -181,9 +298,14 @@ async def execute(request: Request,
     from gimbal_mc.jobs.queue import QueueFull
     from gimbal_mc.service.routes.jobs import job_status
 
+    import sqlite3
+
     settings = request.app.state.settings
-    spec = _parse_spec(await request.body())
-    _check_limits(spec, settings.max_samples_per_job)
+    _require_json(request)
+    body = await request.body()
+    # parsing and validation cost grows with the body: off the event loop, so that a
+    # large spec never holds up /health or a status poll
+    spec = await run_in_threadpool(_parse_spec, body, settings)
     queue = request.app.state.queue
     try:
         job, created = await run_in_threadpool(queue.submit, spec, priority=priority,
@@ -191,6 +313,8 @@ async def execute(request: Request,
     except QueueFull as exc:
         raise Problem(429, str(exc), title="Queue full",
                       headers={"Retry-After": str(settings.queue_retry_after_s)}) from None
+    except (sqlite3.Error, OSError) as exc:
+        raise _submit_failed(exc, settings) from None
     worker = request.app.state.worker
     if created and worker is not None:
         worker.wake()
