@@ -51,7 +51,7 @@ def test_predicted_columns_sit_beside_the_simulated_ones(campaign):
 
 def test_prediction_error_rows_match_a_recomputation_from_runs(campaign):
     _, runs, summary = campaign
-    pe = summary[summary["table"] == "prediction_error"]
+    pe = summary[summary["kind"] == "prediction_error"]
     assert len(pe) == 2 * 2 * len(PREDICTED_METRICS) * len(STICK_CLASSES)  # gains x orders x metrics x classes
     for (gain, order, metric), _ in pe.groupby(["gain", "order", "metric"]):
         at = runs[runs["gain"] == gain]
@@ -96,7 +96,7 @@ def test_without_the_option_nothing_is_added(tmp_path):
     run_campaign(s, tmp_path, chunk=3)
     runs = pd.read_parquet(tmp_path / "runs.parquet")
     assert not [c for c in runs.columns if "_pred" in c]
-    assert "prediction_error" not in set(pd.read_parquet(tmp_path / "summary.parquet")["table"])
+    assert "prediction_error" not in set(pd.read_parquet(tmp_path / "summary.parquet")["kind"])
 
 
 @pytest.mark.parametrize("changes, where", [

@@ -16,7 +16,8 @@ SPEC = {
                     "T_S": {"kind": "uniform", "pct": 25}},
     "requirements": ["settling_time_5pct_s <= 40", "overshoot_pct <= 12"],
 }
-FILES = ("runs.parquet", "summary.parquet", "sensitivity.parquet")
+FILES = ("runs.parquet", "summary.parquet", "sensitivity.parquet", "summary_marginal.parquet", "summary_paired.parquet",
+         "summary_quantile_diff.parquet", "summary_worse_by.parquet", "verdict.json")
 
 
 def spec(**changes):
@@ -44,6 +45,8 @@ def test_results_are_complete_and_carry_provenance(reference_run):
     meta = runs.schema.metadata
     assert json.loads(meta[b"gimbal_mc.spec"])["name"] == "small"
     assert meta[b"gimbal_mc.preset"] == b"paper" and meta[b"gimbal_mc.version"]
+    assert json.loads(meta[b"gimbal_mc.parameters"])["nominal"]["K_V"] > 0 and meta[b"gimbal_mc.preset_sha256"]
+    assert "feedback" in df and set(df["feedback"]) == {"W", "W/O"}
     assert json.loads((out / "spec.json").read_text())["seed"] == 11
 
 
@@ -163,17 +166,24 @@ def test_level_sweep_runs_every_level_on_the_same_draws(tmp_path):
         np.testing.assert_allclose(rel10, rel25 * 10 / 25, rtol=1e-12, atol=1e-15)
         assert np.abs(rel25).max() <= 0.25 and np.abs(rel25).max() > 0.1
     summary = pd.read_parquet(out / "summary.parquet")
-    paired = summary[(summary["table"] == "paired") & (summary["metric"] == "overshoot_pct")]
+    paired = summary[(summary["kind"] == "paired") & (summary["metric"] == "overshoot_pct")]
     assert sorted(paired["level_pct"]) == [0.0, 10.0, 25.0]
     # each level's paired statistics are those of that level's runs alone
     at25 = runs[runs["level_pct"] == 25].pivot(index="sample", columns="gain", values="overshoot_pct")
     expected = (at25[50.0] - at25[0.0]).mean()
-    got = paired.loc[paired["level_pct"] == 25, "mean_difference"].item()
+    got = paired.loc[paired["level_pct"] == 25, "mean_diff"].item()
     assert got == pytest.approx(expected, rel=1e-12)
-    compliance = summary[summary["table"] == "compliance"]
+    compliance = summary[summary["kind"] == "compliance"]
     assert set(compliance["level_pct"]) == {0.0, 10.0, 25.0}
+    # the tidy file of a kind holds the same rows as its kind in the stacked one
+    tidy = pd.read_parquet(out / "summary_paired.parquet")
+    assert len(tidy) == (summary["kind"] == "paired").sum()
     html = (out / "report.html").read_text()
     assert 'id="levels"' in html and "Benefit against the dispersion level" in html
+    assert "p95_diff" in html  # the level table shows the tail beside the mean
+    verdict = json.loads((out / "verdict.json").read_text())
+    assert [e["level_pct"] for e in verdict["gains"]] == [0.0, 10.0, 25.0]
+    assert verdict["level_claim"] and any("paper's claim" in s for s in verdict["sentences"])
     # one chunk size or another: the same bytes
     run_campaign(sweep, tmp_path / "one_chunk", chunk=36)
     assert contents(tmp_path / "one_chunk") == contents(out)
