@@ -212,10 +212,16 @@ def cmd_submit(args: argparse.Namespace) -> int:
             return 0
         print(f"job {job['jobID']} {job['status']} at {client.server}/jobs/{job['jobID']}", file=sys.stderr)
         job = _wait(client, job, args.poll, args.quiet)
+        if job["status"] == "successful" and not args.json:  # the answer, not only the status
+            from gimbal_mc.service.cli_summary import served_verdict
+
+            verdict = served_verdict(client, job["jobID"])
     if args.json:
         print(json.dumps(job, indent=2))
     else:
-        _print_status(job)
+        for line in verdict if job["status"] == "successful" else []:
+            print(f"- {line}")
+        _print_status(job)  # the last line, as without --wait
     return 0 if job["status"] == "successful" else 1
 
 

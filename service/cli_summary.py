@@ -107,3 +107,17 @@ def print_summary(out: Path, console=None) -> None:
                                       ("q_baseline", "W/O"), ("q_diff", "W − W/O"),
                                       ("q_diff_boot_ci_low", "CI low"), ("q_diff_boot_ci_high", "CI high")],
                              fixed=("feedback", "quantile")))
+
+
+def served_verdict(client, job_id: str) -> list[str]:
+    """The verdict's sentences of a finished job on a server: from the metadata of its
+    summary.parquet (``gimbal_mc.verdict``, jobs.run.write_statistics); [] when there is none."""
+    import io
+    import json
+
+    import pyarrow.parquet as pq
+
+    data = client.request("GET", f"/jobs/{job_id}/results/summary.parquet").content
+    meta = pq.read_schema(io.BytesIO(data)).metadata or {}
+    text = meta.get(b"gimbal_mc.verdict")
+    return list(json.loads(text)["sentences"]) if text else []

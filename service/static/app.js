@@ -348,12 +348,12 @@ function summaryRows(body) {
   return [];
 }
 
-// One table per value of the "table" column (marginal, paired, compliance), each with
-// only the columns that have a value in that table.
+// One table per value of the "kind" column (marginal, paired, quantile_diff, worse_by,
+// compliance), each with only the columns that have a value in that table.
 function summaryTables(rows) {
   const groups = new Map();
   for (const r of rows) {
-    const g = r.table ?? "summary";
+    const g = r.kind ?? r.table ?? "summary";
     if (!groups.has(g)) groups.set(g, []);
     groups.get(g).push(r);
   }
@@ -362,7 +362,7 @@ function summaryTables(rows) {
     const cols = [];
     for (const r of group) {
       for (const [k, v] of Object.entries(r)) {
-        if (k !== "table" && v !== null && v !== undefined && !cols.includes(k)) cols.push(k);
+        if (k !== "kind" && k !== "table" && v !== null && v !== undefined && !cols.includes(k)) cols.push(k);
       }
     }
     const table = el("table", {class: "summary", dataset: {table: name}},
@@ -395,6 +395,22 @@ async function download(path, filename, errorBox) {
   a.click();
   a.remove();
   setTimeout(() => URL.revokeObjectURL(url), 60000);
+}
+
+// The verdict, from the report's #verdict section: its sentences, copied as text (the
+// report itself stays in its sandboxed frame), shown at the top of the results.
+function showVerdict(reportHtml) {
+  const doc = new DOMParser().parseFromString(reportHtml, "text/html");
+  const items = doc.querySelectorAll("#verdict li");
+  const box = document.getElementById("verdict");
+  if (!box || !items.length) return;
+  const list = document.getElementById("verdict-list");
+  list.replaceChildren(...Array.from(items, (li) => {
+    const head = li.querySelector(".conclusion");
+    const rest = li.textContent.slice(head ? head.textContent.length : 0).trim();
+    return el("li", {}, ...(head ? [el("strong", {}, head.textContent), " "] : []), rest);
+  }));
+  box.hidden = false;
 }
 
 function jobPage() {
@@ -450,6 +466,7 @@ function jobPage() {
     document.getElementById("summary").hidden = false;
     const rep = await api(path + "/report", {headers: {Accept: "text/html"}});
     if (rep.ok && typeof rep.body === "string") {
+      showVerdict(rep.body);
       document.getElementById("report-frame").srcdoc = rep.body;
       // with a token the plain link would be refused: open the copy fetched here instead
       if (token()) document.getElementById("report-link").href = URL.createObjectURL(new Blob([rep.body], {type: "text/html"}));

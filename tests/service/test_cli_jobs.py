@@ -47,6 +47,7 @@ def test_submit_wait_with_progress_bar_then_status_jobs_fetch(live_server, spec_
     job_id = proc.stdout.strip().splitlines()[-1].split()[0]  # the status line after the bar
     assert "successful" in proc.stdout and "16/16" in proc.stdout
     assert "cli-jobs" in proc.stdout  # the progress bar's line (rich, not a terminal: printed once at the end)
+    assert "in the mean" in proc.stdout and "p95" in proc.stdout  # the verdict, printed when the job ends
 
     monkeypatch.setenv("GIMBAL_MC_SERVER", live_server.url)
     assert main(["status", job_id, "--json"]) == 0

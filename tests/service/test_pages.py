@@ -94,16 +94,20 @@ def test_submit_example_watch_it_finish_and_open_its_results(live_server, page, 
     expect(page.locator("#job-status")).to_have_attribute("data-status", "successful")
     expect(page.locator("#job-name")).to_have_text(name)
     records = httpx.get(f"{live_server.url}/jobs/{job_id}/results/summary").json()["records"]
-    tables = {r["table"] for r in records}
+    tables = {r["kind"] for r in records}
     assert {"marginal", "paired", "compliance"} <= tables  # the example has requirements
     for table in tables:
         shown = page.locator(f'table.summary[data-table="{table}"] tbody tr')
-        expect(shown).to_have_count(sum(r["table"] == table for r in records))
+        expect(shown).to_have_count(sum(r["kind"] == table for r in records))
     marginal = page.locator('table.summary[data-table="marginal"]')
     expect(marginal.locator("thead")).to_contain_text("metric")
-    metrics = {r["metric"] for r in records if r["table"] == "marginal"}
+    metrics = {r["metric"] for r in records if r["kind"] == "marginal"}
     for metric in metrics:
         expect(marginal.locator("tbody")).to_contain_text(metric)
+
+    # the verdict, computed from the statistics, heads the results
+    expect(page.locator("#verdict")).to_be_visible()
+    expect(page.locator("#verdict-list li").first).to_contain_text("in the mean")
 
     # the report's plots are images in the report frame
     frame = page.frame_locator("#report-frame")
