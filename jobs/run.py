@@ -37,12 +37,38 @@ class Runner(Protocol):
                      ) -> Iterator[tuple[tuple[int, int], pd.DataFrame]]: ...
 
 
+#: samples per progress update of the default runner: small enough for a bar that moves,
+#: large enough that the batch kernel's fan-out over the cores stays cheap
+PROGRESS_BATCH = 250
+
+
 class LocalRunner:
-    """In this process, one chunk at a time (the batch kernel itself uses every core)."""
+    """In this process, one chunk at a time (the batch kernel itself uses every core).
+
+    With ``on_samples``, a chunk is simulated in sub-batches of ``batch`` samples and
+    ``on_samples(k)`` is called after each, so a progress bar moves by samples, not by
+    chunk. Every sample is independent (bitwise invariant to batch size), so the chunk's
+    rows are the same either way.
+    """
+
+    def __init__(self, on_samples: Callable[[int], None] | None = None, batch: int | None = None):
+        self.on_samples = on_samples
+        self.batch = PROGRESS_BATCH if batch is None else batch
 
     def run_segments(self, spec, segments):
-        for seg in segments:
-            yield seg, simulate_chunk(spec, *seg)
+        for start, stop in segments:
+            if self.on_samples is None or stop - start <= self.batch:
+                rows = simulate_chunk(spec, start, stop)
+            else:
+                pieces = []
+                for a in range(start, stop, self.batch):
+                    b = min(a + self.batch, stop)
+                    pieces.append(simulate_chunk(spec, a, b))
+                    if b < stop:
+                        self.on_samples(b - a)
+                # each piece is sorted by (sample, gain) and the pieces follow each other
+                rows = pd.concat(pieces, ignore_index=True)
+            yield (start, stop), rows
 
 
 class Cancelled(Exception):
@@ -164,11 +190,15 @@ def benefit_halfwidth(out: Path, spec: CampaignSpec, segments: list[store.Segmen
 
 def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resume: bool = False,
                  progress: Progress | None = None, stop_after_chunks: int | None = None,
-                 runner: Runner | None = None, should_stop: Callable[[], bool] | None = None) -> RunResult:
+                 runner: Runner | None = None, should_stop: Callable[[], bool] | None = None,
+                 phase: Callable[[str], None] | None = None) -> RunResult:
     """Run (or finish) ``spec`` into ``out``. ``stop_after_chunks`` simulates an
     interruption after that many new chunks (tests); the directory is then resumable.
     ``runner`` (default :class:`LocalRunner`) simulates the chunks; ``should_stop`` is
     polled after every chunk and raises :class:`Cancelled` when it returns True.
+    ``progress(done, total, seconds)`` is called as samples finish (within a chunk with the
+    default runner); ``phase(name)`` when the campaign enters ``"finalizing"`` (merging the
+    parts, statistics and report, which take seconds after the last sample).
 
     With adaptive stopping the campaign ends at the first checkpoint where the mean
     benefit's half-width is below the target, or at adaptive.max_samples.
@@ -182,13 +212,20 @@ def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resu
     if not done <= set(plan):
         raise CampaignError("chunk", "differs from the interrupted run's chunk size; resume with the same --chunk")
     meta = store.file_metadata(spec_json(spec), spec.preset, spec)
-    if runner is None:
-        runner = LocalRunner()
-        engine.warmup()
-    _preload_post_processing()
     t0 = time.perf_counter()
     total = checkpoints(spec)[-1]
     done_samples = sum(b - a for a, b in done)
+    in_chunk = 0  # samples of the chunk in flight that have finished
+
+    def chunk_samples(k: int) -> None:
+        nonlocal in_chunk
+        in_chunk += k
+        progress(done_samples + in_chunk, total, time.perf_counter() - t0)
+
+    if runner is None:
+        runner = LocalRunner(on_samples=chunk_samples if progress is not None else None)
+        engine.warmup()
+    _preload_post_processing()
     ran = 0
     stop_at = None
     for ckpt in checkpoints(spec):
@@ -202,6 +239,7 @@ def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resu
                 done.add(seg)
                 ran += 1
                 done_samples += seg[1] - seg[0]
+                in_chunk = 0
                 if progress is not None:
                     progress(done_samples, total, time.perf_counter() - t0)
                 if should_stop is not None and should_stop():
@@ -219,6 +257,8 @@ def run_campaign(spec: CampaignSpec, out: Path | str, *, chunk: int = 2000, resu
             stop_at = ckpt
             break
     segments = [s for s in plan if s[1] <= stop_at]
+    if phase is not None:
+        phase("finalizing")
     rows = store.merge_parts(out, segments, out / "runs.parquet", meta)
     write_statistics(spec, out, meta)
     from gimbal_mc.jobs.report import build_report  # matplotlib is loaded only here

@@ -470,8 +470,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         def progress(done: int, total: int, seconds: float) -> None:
             bar.update(task, completed=done, rate=done / seconds if seconds > 0 else 0.0)
 
+        def phase(name: str) -> None:  # the seconds after the last sample: merge, statistics, report
+            bar.update(task, description=f"{spec.name}: {name} (statistics, report)")
+
         try:
-            result = run_campaign(spec, Path(args.out), chunk=args.chunk, resume=args.resume, progress=progress)
+            result = run_campaign(spec, Path(args.out), chunk=args.chunk, resume=args.resume, progress=progress,
+                                  phase=phase)
         except CampaignError as exc:
             raise InputError(exc.field, str(exc).split(": ", 1)[1]) from None
         except KeyboardInterrupt:

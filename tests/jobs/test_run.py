@@ -227,3 +227,22 @@ def test_adaptive_stopping_with_several_gains_waits_for_the_widest_interval(tmp_
                                adaptive={"target_halfwidth_s": target, "max_samples": 24,
                                          "metric": "settling_time_5pct_s"}), tmp_path / "adaptive", chunk=8)
     assert result.n_samples == expected
+
+
+def test_progress_moves_by_samples_within_a_chunk_and_finalizing_is_announced(tmp_path, monkeypatch):
+    """With the default runner the bar hears of every sub-batch of a chunk, not only of
+    the chunk, then of the finalizing phase; the result is the same bytes as a run
+    without progress (one batch per chunk)."""
+    from gimbal_mc.jobs import run as run_mod
+
+    calls, phases = [], []
+    monkeypatch.setattr(run_mod, "PROGRESS_BATCH", 16)
+    run_campaign(spec(), tmp_path / "p", chunk=60, progress=lambda d, t, s: calls.append((d, t)),
+                 phase=phases.append)
+    total = calls[-1][1]
+    done = [d for d, _ in calls]
+    assert done == sorted(done) and done[-1] == total
+    assert len(calls) > -(-total // 60)  # more updates than chunks
+    assert phases == ["finalizing"]
+    run_campaign(spec(), tmp_path / "q", chunk=60)
+    assert contents(tmp_path / "p") == contents(tmp_path / "q")
