@@ -37,7 +37,7 @@ from gimbal_mc.engine.control import initial_current
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
-                              armed_band, mode_after_switch, sign, step_mode, step_plan)
+                              armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan)
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
 
@@ -356,8 +356,9 @@ def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work
         t = illinois_point(lo, hi, g_lo, g_hi)
         jet_partial_step(u, t, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
         g = _margin(out, p, s, band)
-        lo, hi, g_lo, g_hi, side = illinois_update(t, g, _switched(out, p, s, band), lo, hi, g_lo, g_hi, side)
-        if illinois_converged(g, scale, lo, hi, h):
+        crossed = _switched(out, p, s, band)
+        lo, hi, g_lo, g_hi, side = illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side)
+        if illinois_converged(g, crossed, scale, lo, hi, h):
             break
     if hi != t:
         jet_partial_step(u, hi, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
@@ -411,6 +412,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
         linear_part(p, cfg, mode, fb, filters, nf, jacs[mode])
         invert_stage_matrix(jacs[mode], dt, mwork, minvs[mode])
     vals = np.zeros(ny)
+    p_ext = extend_parameters(p, cfg)  # for the Dahl step cap, computed exactly as the float engine does
     y[I_M, 0] = initial_current(p, cfg, derivative_on_error)
     s = 0.0
     n0 = p[K_T] * y[I_M, 0] - y[T_D, 0]
@@ -431,7 +433,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 vals[j] = y[j, 0]
             mode = step_mode(vals, p, s, cfg, fb)
             band_now = armed_band(vals, s, cfg[CFG_BAND])
-            h_try, on_grid = step_plan(grade_h, grade_i, h_left, dt)
+            h_try, on_grid, whole = step_plan(dahl_step_cap(vals, p_ext, s, dt), grade_h, grade_i, h_left, dt)
             if on_grid:
                 jet_step(y, dt, minvs[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
                          work, y_new)
@@ -442,7 +444,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
             event = _switched(y_new, p, s, band_now)
             if not event:
                 h = h_try
-                h_left, grade_h, grade_i = after_accept(h, h_left, grade_h, grade_i)
+                h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
             else:
                 h = _locate(y, h_try, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jacs[mode],
                             minv_part, mwork, _margin(y_new, p, s, band_now), band_now, y_new)

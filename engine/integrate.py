@@ -24,10 +24,10 @@ from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
 from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
-                            INV_T_DL, N_EXTENDED, N_PARAMS, T_DL)
+                            INV_T_DL, N_D, N_EXTENDED, N_PARAMS, SIGMA, T_DL)
 from gimbal_mc.engine.control import command_voltage, initial_current, integrator_rate, limit_voltage
 from gimbal_mc.engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
-from gimbal_mc.engine.plant import holding_limit, holding_torque, plant_rhs
+from gimbal_mc.engine.plant import dahl_shape_slope, holding_limit, holding_torque, plant_rhs
 from gimbal_mc.engine.sensitivity import filter_rhs
 
 # trajectory record columns before the filter states
@@ -306,22 +306,56 @@ def grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next):
     return h_left, grade_h, grade_i, False
 
 
+#: The Dahl law is the one stiff term left explicit (its rate depends on the state, so it
+#: cannot sit in the stored stage matrix). Its stiffness while slipping is
+#: lambda_D = sigma*D'(a)*|beta_dot|/T_DL; a (sub-)step is capped at DAHL_STEP/lambda_D.
+#: During the fast first second of a step response (|beta_dot| ~ 1 rad/s, lambda_D up to
+#: ~200 1/s) a 0.05 s step has h*lambda_D ~ 3: the explicit Dahl state then lagged by
+#: ~0.3 in-lbf, a torque bias that left the angle ~2e-5 rad off the reference at the first
+#: peak and at every later stick (the T_C+20 % W/O case sticks 6e-6 rad inside its 2 %
+#: band). With the cap at 0.25 the error is ~2e-7 rad, for ~20 extra sub-steps per run.
+#: The cap is a continuous function of the state, so it adds no discontinuity.
+DAHL_STEP = 0.25
+#: ... floored at this fraction of dt_s, which bounds the cost of a pathological run
+DAHL_STEP_FLOOR = 1e-3
+
+
 @inline
-def step_plan(grade_h, grade_i, h_left, dt):
-    """(size of the next (sub-)step, whether it is a full grid step with its stored matrix)."""
+def dahl_step_cap(y, p, s, dt):
+    """Largest (sub-)step from y that keeps h*lambda_D <= DAHL_STEP (s; inf while stuck)."""
+    if s == 0.0:
+        return math.inf
+    a = 1.0 - y[T_D] * s * p[INV_T_DL]
+    lam = p[SIGMA] * dahl_shape_slope(a, p[N_D]) * abs(y[BETA_DOT]) * p[INV_T_DL]
+    if lam * dt <= DAHL_STEP:
+        return math.inf
+    return max(DAHL_STEP / lam, DAHL_STEP_FLOOR * dt)
+
+
+@inline
+def step_plan(cap, grade_h, grade_i, h_left, dt):
+    """(size of the next (sub-)step, whether it is a full grid step with its stored matrix,
+    whether it is the whole planned (graded) sub-step rather than a piece cut by ``cap``)."""
     if grade_h > 0.0:
-        return graded_size(grade_h, grade_i, h_left), False
-    if h_left != dt:
-        return h_left, False  # the horizon's last, shorter step
-    return dt, True
+        h = graded_size(grade_h, grade_i, h_left)
+    elif h_left != dt:
+        h = h_left  # the horizon's last, shorter step, or the rest of a cut grid step
+    else:
+        h = dt
+    if cap < h:
+        return cap, False, False
+    return h, h == dt and grade_h == 0.0, True
 
 
 @inline
-def after_accept(h, h_left, grade_h, grade_i):
-    """Step bookkeeping after a (sub-)step of size h without a switch: (h_left, grade_h, grade_i)."""
+def after_accept(h, whole, h_left, grade_h, grade_i):
+    """Step bookkeeping after a (sub-)step of size h without a switch: (h_left, grade_h, grade_i).
+    A graded sub-step cut into pieces by the Dahl cap moves on to the next size only
+    once it is ``whole``."""
     h_left = h_left - h if h < h_left else 0.0
     if grade_h > 0.0:
-        grade_i += 1
+        if whole:
+            grade_i += 1
         if h_left == 0.0:
             grade_h = 0.0
     return h_left, grade_h, grade_i
@@ -400,8 +434,19 @@ def illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side):
 
 
 @inline
-def illinois_converged(g, scale, lo, hi, h):
-    return abs(g) <= 1e-14 * scale or hi - lo <= 1e-15 * h + 1e-300
+def illinois_converged(g, crossed, scale, lo, hi, h):
+    """Stop when the bracket is round-off wide, or at a point ON THE SWITCHED SIDE whose
+    margin is round-off small.
+
+    A small margin on the unswitched side must not stop the search: the located step is
+    the bracket's switched end ``hi``, which may then still be the whole step, and the
+    event lands on the grid point instead of at its instant. Regula falsi on a nearly
+    linear margin (the current ramping while stuck) often hits the root from one side
+    at its first trial, so this happened whenever the last bits of a parameter put that
+    trial on the unswitched side: T_C = 7.2 broke away 8 ms late and settled at 37.65 s,
+    T_C = 6*1.2 = 7.199999999999999 at 30.02 s (issue 11 item 5).
+    """
+    return (crossed and abs(g) <= 1e-14 * scale) or hi - lo <= 1e-15 * h + 1e-300
 
 
 @borrow
@@ -420,8 +465,9 @@ def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwor
         t = illinois_point(lo, hi, g_lo, g_hi)
         partial_step(u, t, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
         g = switching_margin(out, p, s, band)
-        lo, hi, g_lo, g_hi, side = illinois_update(t, g, switched(out, p, s, band), lo, hi, g_lo, g_hi, side)
-        if illinois_converged(g, scale, lo, hi, h):
+        crossed = switched(out, p, s, band)
+        lo, hi, g_lo, g_hi, side = illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side)
+        if illinois_converged(g, crossed, scale, lo, hi, h):
             break
     if hi != t:
         partial_step(u, hi, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
@@ -483,7 +529,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
         while h_left > 0.0:
             mode = step_mode(y, p, s, cfg, fb)
             band_now = armed_band(y, s, band)
-            h_try, on_grid = step_plan(grade_h, grade_i, h_left, dt)
+            h_try, on_grid, whole = step_plan(dahl_step_cap(y, p, s, dt), grade_h, grade_i, h_left, dt)
             mi = mode
             if not on_grid:
                 invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
@@ -492,7 +538,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             event = switched(y_new, p, s, band_now)
             if not event:
                 h = h_try
-                h_left, grade_h, grade_i = after_accept(h, h_left, grade_h, grade_i)
+                h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
             else:
                 h = locate_switch(y, h_try, switching_margin(y_new, p, s, band_now), p, s, band_now, cfg, fb,
                                   filters, nf, jacs[mode], minvs, mwork, work, ys, f, buf, y_new)
