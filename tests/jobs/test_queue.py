@@ -316,3 +316,38 @@ def test_connections_of_ended_threads_are_closed(queue):
     queue.close()
     assert queue.open_connections() == 0
     assert queue.get(job.id) == job  # usable again after close
+
+
+def test_requeue_worker_takes_back_only_that_workers_running_jobs(queue):
+    mine, theirs, waiting = (queue.submit(spec(seed=s))[0] for s in (1, 2, 3))
+    queue.claim("dead")
+    queue.claim("alive")
+    queue.heartbeat(mine.id, "dead", 8)
+    assert queue.requeue_worker("dead") == [mine.id]
+    back = queue.get(mine.id)
+    assert back.status is JobStatus.ACCEPTED and back.worker is None and back.samples_done == 8
+    assert "died" in back.message
+    assert queue.get(theirs.id).status is JobStatus.RUNNING
+    assert queue.get(waiting.id).status is JobStatus.ACCEPTED
+    assert queue.requeue_worker("dead") == []
+    assert not queue.heartbeat(mine.id, "dead", 16)  # the dead worker's late beat is refused
+
+
+def test_purge_waits_until_a_dismissed_jobs_worker_has_let_go(queue):
+    job = queue.submit(spec())[0]
+    queue.claim("w")
+    queue.cancel(job.id)  # dismissed while its chunk still runs
+    queue.job_dir(job.id).mkdir(parents=True)
+    time.sleep(0.05)
+    assert queue.purge_finished(0.0) == []  # the worker may still write there
+    assert queue.job_dir(job.id).exists()
+    assert queue.detach(job.id, "w")
+    assert queue.purge_finished(0.0) == [job.id]
+    assert not queue.job_dir(job.id).exists()
+    # a worker that died before it let go holds the job at most detach_grace_s
+    other = queue.submit(spec())[0]
+    queue.claim("gone")
+    queue.cancel(other.id)
+    time.sleep(0.05)
+    assert queue.purge_finished(0.0) == []
+    assert queue.purge_finished(0.0, detach_grace_s=0.01) == [other.id]

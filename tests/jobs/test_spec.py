@@ -329,3 +329,33 @@ def test_several_errors_are_reported_together():
     errs = errors_of(base(dispersions={"K_Q": {"kind": "uniform", "pct": 10},
                                        "T_C": {"kind": "uniform", "pct": 150}}, options={"dt_s": 0}))
     assert {".".join(map(str, e["loc"])) for e in errs} == {"dispersions.K_Q", "dispersions.T_C", "options.dt_s"}
+
+
+def test_requirement_parsing_is_linear_and_capped():
+    import time
+
+    from gimbal_mc.jobs.spec import MAX_REQUIREMENT_CHARS, parse_requirement
+
+    assert parse_requirement("  overshoot_pct>=3  ") == {"metric": "overshoot_pct", "op": ">=", "limit": 3.0}
+    # the old pattern backtracked over the spaces: 42 s for 120 KB; now refused unparsed
+    hostile = "overshoot_pct <=" + " " * 120_000 + "1x"
+    t0 = time.perf_counter()
+    with pytest.raises(ValidationError, match="at most 200"):
+        CampaignSpec.from_mapping({"name": "r", "seed": 1, "requirements": [hostile]})
+    assert time.perf_counter() - t0 < 0.5
+    # at the cap, the worst case parses in linear time
+    worst = "overshoot_pct <=" + " " * (MAX_REQUIREMENT_CHARS - 18) + "1x"
+    t0 = time.perf_counter()
+    for _ in range(1000):
+        with pytest.raises(Exception):
+            parse_requirement(worst)
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_a_non_utf8_spec_file_is_a_spec_file_error(tmp_path):
+    from gimbal_mc.jobs.spec import SpecFileError, load_spec
+
+    path = tmp_path / "latin1.toml"
+    path.write_bytes('name = "Düsseldorf"\nseed = 1\n'.encode("latin-1"))
+    with pytest.raises(SpecFileError, match="not UTF-8"):
+        load_spec(path)

@@ -93,8 +93,8 @@ def test_a_killed_worker_is_replaced_its_job_resumed_and_submits_never_block(ser
         assert worker_pid(server) != victim
     assert "requeued 1 job(s) of the dead worker" in server.log()
     print(f"\ndead worker noticed in {noticed_s:.2f} s; submit with the worker down {submit_s * 1000:.0f} ms")
-    server.stop()  # SIGTERM is honoured: a clean stop
-    assert server.proc.returncode == 0, server.log()
+    server.stop()  # SIGTERM is honoured: a clean stop (uvicorn re-raises it once shut down: -15)
+    assert server.proc.returncode in (0, -signal.SIGTERM), server.log()
 
 
 def test_a_hostile_requirement_is_a_fast_422_while_health_answers(server_factory):
@@ -148,3 +148,20 @@ def test_dismiss_frees_the_worker_within_the_cancel_bound(server_factory):
     assert job["status"] == "successful", (job, server.log())
     assert freed_s < 6.0, f"the worker took {freed_s:.2f} s to take the next job (target 2 s)"
     print(f"\ndismiss -> next job claimed in {freed_s:.2f} s, finished in {done_s:.1f} s")
+
+
+def test_retention_never_races_a_dismissed_jobs_chunk(server_factory):
+    # a retention of ~9 ms, applied every 0.2 s: a dismissed job is due at once
+    server = server_factory(heartbeat_s=2.0, chunk_samples=100, result_retention_days=1e-7, purge_interval_s=0.2)
+    with server.client() as client:
+        job_id = client.post(EXECUTE, json={**MEDIUM, "n_samples": 3000}).raise_for_status().json()["jobID"]
+        wait_for(client, job_id, lambda j: j["samples_done"] >= 100, poll=0.02)
+        job_dir = server.data_dir / "jobs" / job_id
+        assert client.delete(f"/jobs/{job_id}").json()["status"] == "dismissed"
+        deadline = time.monotonic() + 30
+        while client.get(f"/jobs/{job_id}").status_code != 404:
+            assert time.monotonic() < deadline, "the dismissed job was never purged"
+            time.sleep(0.05)
+        # the purge came after the worker let go: nothing writes the directory again
+        time.sleep(3.0)
+        assert not job_dir.exists(), sorted(p.name for p in job_dir.rglob("*"))
