@@ -151,7 +151,10 @@ def _run_one(p, opts, kw: dict[str, Any], reference: bool) -> dict[str, Any]:
 
 
 def _record(result: dict[str, Any], p, opts, engine_name: str) -> dict[str, Any]:
-    return {**result, "engine": engine_name, "parameters": p.as_dict(), "options": dataclasses.asdict(opts)}
+    from gimbal_mc.engine.params import energy_consistency
+
+    return {**result, "engine": engine_name, "parameters": p.as_dict(), "options": dataclasses.asdict(opts),
+            "motor": energy_consistency(p)}  # K_BEMF against 0.112985*K_T (issue 11)
 
 
 def _fmt(value: Any) -> str:
@@ -217,6 +220,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     console = Console()
     console.print(table)
     console.print(caption)
+    for note in dict.fromkeys(r["motor"]["note"] for _, _, r in records if r["motor"]["note"]):
+        console.print(note)
     if changed:
         console.print("changed from preset: " + ", ".join(f"{k}={v:g}" for k, v in changed.items()))
     non_default = {k: v for k, v in kw.items() if k != "t_end_s"}
@@ -271,14 +276,31 @@ def bench_samples(n: int, seed: int, preset: str = "paper"):
     return pd.DataFrame(cols)
 
 
+def _reference_overshoot(job: tuple[dict[str, float], dict[str, Any], str]) -> tuple[float, float]:
+    """(overshoot_pct, CPU seconds) of one baseline run; a process-pool task."""
+    from gimbal_mc.engine.params import load_preset, make_options
+    from gimbal_mc.engine.reference import reference_run
+
+    values, options, preset = job
+    c0 = time.process_time()
+    res = reference_run(load_preset(preset).replace(**values), make_options(**options),
+                        method="LSODA", rtol=1e-6, atol=1e-9)
+    return float(res.metrics["overshoot_pct"]), time.process_time() - c0
+
+
 def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: int = 0,
               preset: str = "paper", t_end_s: float = 150.0) -> dict[str, Any]:
+    """Throughput of the fast engine against the LSODA reference, both at ``threads``
+    (the engine's Numba threads; the baseline in as many worker processes), as paired runs
+    per second of wall time and as CPU time per paired run (thread-count neutral)."""
+    from concurrent.futures import ProcessPoolExecutor
+
     import numba
     import numpy as np
 
     from gimbal_mc import engine
     from gimbal_mc.engine._jit import set_threads
-    from gimbal_mc.engine.params import load_preset, make_options
+    from gimbal_mc.engine.params import load_preset
 
     if samples < 1:
         raise InputError("samples", f"got {samples}", ">= 1")
@@ -288,6 +310,7 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
     if threads is not None and not 1 <= threads <= max_threads:
         raise InputError("threads", f"got {threads}", f"1..{max_threads}")
     set_threads(threads)
+    n_threads = numba.get_num_threads()
     base = load_preset(preset)
     model = _preset_model_options(preset)
     gains = (0.0, base.K_s)
@@ -300,10 +323,12 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
 
     fast = {}
     per_gain = {}
+    c0 = time.process_time()
     for g in gains:
         t0 = time.perf_counter()
         fast[g] = engine.simulate(fast_df, preset=preset, gain=g, t_end_s=t_end_s, **model)
         per_gain[g] = time.perf_counter() - t0
+    fast_cpu = time.process_time() - c0
     fast_s = sum(per_gain.values())
     events = np.concatenate([fast[g]["event_count"].to_numpy() for g in gains])
     statuses = {}
@@ -317,12 +342,14 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
         "gains": list(gains),
         "t_end_s": t_end_s,
         "seed": seed,
-        "threads": numba.get_num_threads(),
+        "threads": n_threads,
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "cpu_count": os.cpu_count(), "python": platform.python_version()},
         "numba_version": numba.__version__,
         "fast_seconds": fast_s,
         "fast_paired_runs_per_s": samples / fast_s,
+        "fast_cpu_seconds": fast_cpu,
+        "fast_cpu_ms_per_paired_run": 1e3 * fast_cpu / samples,
         "fast_seconds_by_gain": {f"{g:g}": per_gain[g] for g in gains},
         "fast_events_per_run_mean": float(events.mean()),
         "fast_events_per_run_max": int(events.max()),
@@ -331,18 +358,18 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
     if baseline_samples == 0:
         return out
 
-    from gimbal_mc.engine.reference import reference_run
-
-    opts = make_options(t_end_s=t_end_s, **model)
     sub = df.iloc[:baseline_samples]
-    ref_overshoot: dict[float, list[float]] = {g: [] for g in gains}
+    options = {"t_end_s": t_end_s, **model}
+    jobs = [({k: float(v) for k, v in row.items()} | {"K_s": g}, options, preset)
+            for g in gains for _, row in sub.iterrows()]
     t0 = time.perf_counter()
-    for g in gains:
-        for _, row in sub.iterrows():
-            p = base.replace(**{k: float(v) for k, v in row.items()}, K_s=g)
-            res = reference_run(p, opts, method="LSODA", rtol=1e-6, atol=1e-9)
-            ref_overshoot[g].append(float(res.metrics["overshoot_pct"]))
+    # as many single-threaded processes as the engine had threads: the same cores for both
+    with ProcessPoolExecutor(max_workers=n_threads) as pool:
+        results = list(pool.map(_reference_overshoot, jobs))
     base_s = time.perf_counter() - t0
+    base_cpu = sum(c for _, c in results)
+    ref_overshoot = {g: [r[0] for r in results[i * baseline_samples:(i + 1) * baseline_samples]]
+                     for i, g in enumerate(gains)}
     if baseline_samples <= samples:
         fast_sub = {g: fast[g]["overshoot_pct"].to_numpy()[:baseline_samples] for g in gains}
     else:
@@ -352,9 +379,13 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
     out.update({
         "baseline": "engine.reference.reference_run(method='LSODA', rtol=1e-6, atol=1e-9)",
         "baseline_samples": baseline_samples,
+        "baseline_processes": n_threads,
         "baseline_seconds": base_s,
         "baseline_paired_runs_per_s": baseline_samples / base_s,
+        "baseline_cpu_seconds": base_cpu,
+        "baseline_cpu_ms_per_paired_run": 1e3 * base_cpu / baseline_samples,
         "speedup": (samples / fast_s) / (baseline_samples / base_s),
+        "cpu_speedup": (base_cpu / baseline_samples) / (fast_cpu / samples),
         "max_abs_overshoot_diff_pct": float(np.nanmax(diffs)) if np.isfinite(diffs).any() else math.nan,
     })
     return out
@@ -372,6 +403,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         ("threads", str(res["threads"])),
         ("samples (fast)", f"{res['samples']} x gains {res['gains']}"),
         ("fast engine throughput", f"{res['fast_paired_runs_per_s']:.1f} paired runs/s ({res['fast_seconds']:.2f} s)"),
+        ("fast engine CPU", f"{res['fast_cpu_ms_per_paired_run']:.3f} ms per paired run"),
         ("fast time by gain", ", ".join(f"K_s={k}: {v:.2f} s" for k, v in res["fast_seconds_by_gain"].items())),
         ("events per run (mean / max)", f"{res['fast_events_per_run_mean']:.1f} / {res['fast_events_per_run_max']}"),
         ("fast statuses", ", ".join(f"{k}: {v}" for k, v in res["fast_status_counts"].items())),
@@ -380,8 +412,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         rows += [
             ("baseline model", res["baseline"]),
             ("samples (baseline)", f"{res['baseline_samples']} (first of the same set)"),
-            ("baseline throughput", f"{res['baseline_paired_runs_per_s']:.3f} paired runs/s ({res['baseline_seconds']:.2f} s)"),
-            ("speedup (fast / baseline)", f"{res['speedup']:.0f}x"),
+            ("baseline throughput", f"{res['baseline_paired_runs_per_s']:.3f} paired runs/s ({res['baseline_seconds']:.2f} s, "
+                                    f"{res['baseline_processes']} processes)"),
+            ("baseline CPU", f"{res['baseline_cpu_ms_per_paired_run']:.1f} ms per paired run"),
+            ("speedup (fast / baseline)", f"{res['speedup']:.0f}x wall at {res['threads']} threads each, "
+                                          f"{res['cpu_speedup']:.0f}x in CPU time"),
             ("max |overshoot diff| fast vs baseline", f"{res['max_abs_overshoot_diff_pct']:.3g} %-points"),
         ]
     width = max(len(k) for k, _ in rows)

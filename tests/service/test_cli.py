@@ -106,4 +106,8 @@ def test_bench_json():
     assert doc["baseline_paired_runs_per_s"] > 0
     assert doc["speedup"] > 0
     assert doc["threads"] >= 1 and doc["machine"]["cpu_count"] >= 1
+    # CPU time per paired run, both sides, and the baseline on as many processes as threads
+    assert doc["fast_cpu_ms_per_paired_run"] > 0 and doc["baseline_cpu_ms_per_paired_run"] > 0
+    assert doc["baseline_processes"] == doc["threads"]
+    assert doc["cpu_speedup"] == pytest.approx(doc["baseline_cpu_ms_per_paired_run"] / doc["fast_cpu_ms_per_paired_run"])
     assert doc["max_abs_overshoot_diff_pct"] < 0.5
