@@ -191,3 +191,26 @@ def test_summary_tables_are_plain_sql(small_campaign):
     row = con.execute(f"SELECT q_diff FROM '{out / 'summary_quantile_diff.parquet'}' "
                       "WHERE metric = 'settling_time_2pct_s' AND quantile = 'p95'").fetchone()
     assert row is not None
+
+
+def test_cli_tables_fit_80_columns_and_json_has_the_verdict(small_campaign, capsys):
+    from rich.console import Console
+
+    from gimbal_mc.service.cli import main
+    from gimbal_mc.service.cli_summary import HEADLINE, print_summary
+
+    _, out = small_campaign
+    console = Console(width=80, record=True, force_terminal=False)
+    print_summary(out, console)
+    text = console.export_text()
+    assert max(len(line) for line in text.splitlines()) <= 80
+    assert "…" not in text
+    for metric in HEADLINE:
+        assert metric in text  # whole, never cut
+    assert "p95" in text and "paired bootstrap" in text  # the verdict's tail sentence
+    capsys.readouterr()  # the recorded console printed too
+    assert main(["summarize", str(out), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    q = doc["verdict"]["gains"][0]["quantile_diffs"]
+    assert set(q) == {"p50", "p90", "p95", "p99"}
+    assert all({"estimate", "ci_low", "ci_high"} <= set(v) for v in q.values())
