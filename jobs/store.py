@@ -22,7 +22,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-import math
 import os
 from importlib import metadata
 from pathlib import Path
@@ -32,6 +31,8 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from gimbal_mc.jobs.jsonable import to_jsonable
 
 PARTS = "parts"
 ROW_GROUP_ROWS = 65536
@@ -84,20 +85,12 @@ def _common_dir(git: Path) -> Path:
     return (git / common.read_text().strip()).resolve() if common.is_file() else git
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, float) and not math.isfinite(value):
-        return None  # v_limit_V = inf (no limit): JSON has no infinity
-    if isinstance(value, (tuple, list)):
-        return [_jsonable(v) for v in value]
-    return value
-
-
 def parameters_json(spec: Any) -> str:
     """Every nominal parameter value (the preset's) and every simulation option actually used
     (SimOptions, defaults included; infinity as null), as canonical JSON."""
     import dataclasses
 
-    options = {k: _jsonable(v) for k, v in dataclasses.asdict(spec.sim_options()).items()}
+    options = {k: to_jsonable(v) for k, v in dataclasses.asdict(spec.sim_options()).items()}
     return json.dumps({"nominal": {k: float(v) for k, v in spec.nominal().items()}, "options": options},
                       sort_keys=True, allow_nan=False)
 

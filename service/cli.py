@@ -19,6 +19,8 @@ import sys
 import time
 from typing import Any, Sequence
 
+from gimbal_mc.jobs.jsonable import to_jsonable
+
 EXIT_USAGE = 2
 #: 128 + SIGINT, the shell's convention for a command stopped by Ctrl-C
 EXIT_INTERRUPTED = 130
@@ -35,27 +37,8 @@ class InputError(ValueError):
 
 # --------------------------------------------------------------------------- helpers
 
-def _jsonable(value: Any) -> Any:
-    """Plain JSON types; NaN, infinities and pandas NA become null."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if value is None or isinstance(value, (bool, str)):
-        return value
-    if not isinstance(value, (int, float)) and hasattr(value, "item"):  # numpy scalar
-        value = value.item()
-    if isinstance(value, bool):
-        return value
-    if isinstance(value, int):
-        return value
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    import pandas as pd
-
-    if value is pd.NA:
-        return None
-    return str(value)
+#: plain JSON for --json output (the same conversion the REST routes use)
+_jsonable = to_jsonable
 
 
 def _option_value(name: str, raw: str, default: Any) -> Any:

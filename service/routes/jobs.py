@@ -189,7 +189,7 @@ def results(request: Request, job_id: str):
 def summary_json(request: Request, job_id: str):
     import pandas as pd
 
-    from gimbal_mc.service.cli import _jsonable
+    from gimbal_mc.jobs.jsonable import to_jsonable
 
     job = _get_job(request, job_id)
     _require_results(request, job)
@@ -197,7 +197,7 @@ def summary_json(request: Request, job_id: str):
     path = job_dir / "summary.parquet"
     if path.is_symlink() or not path.is_file() or not _inside(path, job_dir):
         raise Problem(404, f"job {job.id} has no summary.parquet", title="No such result")
-    return {"jobID": job.id, "records": _jsonable(pd.read_parquet(path).to_dict("records"))}
+    return {"jobID": job.id, "records": to_jsonable(pd.read_parquet(path).to_dict("records"))}
 
 
 def _file(request: Request, path: Path, media_type: str, filename: str | None = None) -> Response:
