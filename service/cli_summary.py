@@ -60,7 +60,7 @@ def summary_document(out: Path) -> dict:
     """What ``summarize --json`` prints: the verdict (per gain: the mean difference, the paired
     ``quantile_diffs`` p50..p99 {estimate, ci_low, ci_high}, ...) and the headline tables."""
     from gimbal_mc.jobs import store
-    from gimbal_mc.service.cli import _jsonable
+    from gimbal_mc.jobs.jsonable import to_jsonable as _jsonable
 
     tables = store.read_summaries(out)
     doc: dict[str, Any] = {"verdict": store.read_verdict(out)}
