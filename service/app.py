@@ -25,6 +25,7 @@ import re
 import signal
 import threading
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
@@ -153,12 +154,23 @@ class ExposureGuard:
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         server = scope.get("server") if scope["type"] == "http" else None
-        if server and server[0] and not is_loopback(str(server[0])) and scope["path"] != "/health":
+        if server and _is_ip(str(server[0])) and not is_loopback(str(server[0])) and scope["path"] != "/health":
             response = problem_response(
                 403, f"this server has no bearer token and was reached on {server[0]}, which is not a loopback "
                      f"address; set {ENV_PREFIX}TOKEN", title="Token required off loopback")
             return await response(scope, receive, send)
         await self.app(scope, receive, send)
+
+
+def _is_ip(text: str) -> bool:
+    """A socket's address (an in-process test transport names a host, "testserver", instead)."""
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return False
+    return True
 
 
 def launcher_host(argv: list[str] | None = None, environ: dict[str, str] | None = None) -> str | None:
@@ -437,15 +449,112 @@ class WorkerSupervisor:
             self.degraded_since = None
 
 
+PROBLEM_SCHEMA = {
+    "type": "object", "title": "Problem", "required": ["type", "title", "status", "detail"],
+    "description": "RFC 9457 problem details; errors names each offending field",
+    "properties": {"type": {"type": "string"}, "title": {"type": "string"}, "status": {"type": "integer"},
+                   "detail": {"type": "string"}, "correlation_id": {"type": "string"},
+                   "errors": {"type": "array", "items": {"type": "object", "properties": {
+                       "field": {"type": "string"}, "message": {"type": "string"}, "type": {"type": "string"},
+                       "allowed": {"type": "object"}}}}},
+}
+_PROBLEM_CONTENT = {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}
+_PARQUET = "application/vnd.apache.parquet"
+_FILE = {"200": ("the file", None), "206": ("a byte range (Range)", None),
+         "304": ("not modified (If-None-Match)", ()), "400": ("malformed Range", "problem"),
+         "409": ("the job did not succeed", "problem"), "416": ("Range beyond the end", "problem")}
+#: what each route can answer besides its 200 and the common 403/404/422/500 (and 401
+#: with a token): status -> (description, media types; "problem"; () for no body)
+ROUTE_RESPONSES: dict[tuple[str, str], dict[str, tuple[str, Any]]] = {
+    ("get", "/"): {"200": ("JSON links, or HTML for a browser", ("application/json", "text/html"))},
+    ("post", "/processes/dispersion-campaign/execution"): {
+        "400": ("the body is not JSON", "problem"), "413": ("body too large", "problem"),
+        "415": ("not application/json", "problem"), "429": ("too many queued jobs (Retry-After)", "problem"),
+        "503": ("the queue is unavailable (Retry-After)", "problem"),
+        "507": ("the server's disk is full (Retry-After)", "problem")},
+    ("get", "/jobs/{job_id}/results"): {"409": ("the job did not succeed; its finished chunks", "problem")},
+    ("get", "/jobs/{job_id}/results/summary"): {"409": ("the job did not succeed", "problem")},
+    ("get", "/health"): {"503": ("degraded: the worker is down and being restarted", ("application/json",))},
+    ("get", "/metrics"): {"200": ("Prometheus text", ("text/plain",))},
+}
+for _method in ("get", "head"):
+    ROUTE_RESPONSES[(_method, "/jobs/{job_id}/results/parts/{name}")] = {
+        k: (d, t if t is not None else (_PARQUET,)) for k, (d, t) in _FILE.items()}
+    ROUTE_RESPONSES[(_method, "/jobs/{job_id}/results/{name}")] = {
+        k: (d, t if t is not None else (_PARQUET,)) for k, (d, t) in _FILE.items()}
+    ROUTE_RESPONSES[(_method, "/jobs/{job_id}/report")] = {
+        k: (d, t if t is not None else ("text/html",)) for k, (d, t) in _FILE.items()}
+ROUTE_RESPONSES[("get", "/ui")] = ROUTE_RESPONSES[("get", "/ui/")] = {"200": ("the web page", ("text/html",))}
+ROUTE_RESPONSES[("get", "/ui/jobs/{job_id}")] = {"200": ("the job's web page", ("text/html",))}
+ROUTE_RESPONSES[("get", "/ui/static/{name}")] = {
+    "200": ("script or style sheet", ("application/javascript", "text/javascript", "text/css"))}
+
+
+def _declare_responses(schema: dict[str, Any], token: bool) -> None:
+    """Every status code and media type each route can answer, in the OpenAPI document:
+    FastAPI declares only the 200 (as JSON) and a 422 of its own shape."""
+    for path, item in schema.get("paths", {}).items():
+        for method, op in item.items():
+            if method not in ("get", "head", "post", "put", "patch", "delete"):
+                continue
+            responses = op.setdefault("responses", {})
+            extra = dict(ROUTE_RESPONSES.get((method, path), {}))
+            common = {"403": "refused: a cross-origin change, or no token off loopback",
+                      "500": "internal error (the log has the correlation_id)"}
+            if "{" in path:
+                common["404"] = "no such job or file"
+            if op.get("parameters") or "requestBody" in op:
+                common["422"] = "invalid input; errors names each field"
+            if token and path != "/health" and not path.startswith("/ui"):
+                common["401"] = "the bearer token is missing or wrong"
+            for status, text in common.items():
+                extra.setdefault(status, (text, "problem"))
+            for status, (text, media) in extra.items():
+                if media == "problem":
+                    content = _PROBLEM_CONTENT
+                elif media == ():
+                    content = None
+                else:
+                    content = {m: {"schema": responses.get(status, {}).get("content", {})
+                                   .get("application/json", {}).get("schema", {})}
+                               if m == "application/json" else
+                               {"schema": {"type": "string", **({} if m.startswith("text/") or m.endswith("json")
+                                                                 else {"format": "binary"})}}
+                               for m in media}
+                entry = {"description": text}
+                if content is not None:
+                    entry["content"] = content
+                responses[status] = entry
+    # the created job's id leads to every job route (clients and fuzzers follow these)
+    created = schema["paths"].get("/processes/dispersion-campaign/execution", {}).get("post", {}) \
+        .get("responses", {}).get("201")
+    if created is not None:
+        links = {}
+        for path, item in schema["paths"].items():
+            if path.startswith("/jobs/{job_id}"):
+                for method in item:
+                    name = f"{method.upper()} {path}"
+                    ref = "#/paths/" + path.replace("~", "~0").replace("/", "~1") + f"/{method}"
+                    params = {"job_id": "$response.body#/jobID"}
+                    if "{name}" in path:
+                        params["name"] = "runs.parquet" if path.endswith("/results/{name}") else \
+                            "runs-0000000000-0000000050.parquet"
+                    links[name] = {"operationRef": ref, "parameters": params}
+        created["links"] = links
+
+
 def _openapi(app: FastAPI):
     """The generated schema plus the campaign spec's models, which the execution route
-    reads from the raw body (to accept the OGC ``inputs`` wrapper) and so does not declare."""
+    reads from the raw body (to accept the OGC ``inputs`` wrapper) and so does not declare,
+    and every response each route can give (:func:`_declare_responses`)."""
     if app.openapi_schema is None:
         schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
         spec = CampaignSpec.model_json_schema(ref_template="#/components/schemas/{model}")
         components = schema.setdefault("components", {}).setdefault("schemas", {})
         components.update(spec.pop("$defs", {}))
         components["CampaignSpec"] = spec
+        components["Problem"] = PROBLEM_SCHEMA
+        _declare_responses(schema, bool(app.state.settings.token))
         app.openapi_schema = schema
     return app.openapi_schema
 

@@ -85,9 +85,30 @@ def install_problem_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         detail = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        headers = getattr(exc, "headers", None)
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no resource at {request.url.path}"
-        return problem_response(exc.status_code, detail, headers=getattr(exc, "headers", None))
+        if exc.status_code == 405:
+            # the router names only the first route on the path; Allow must list them all
+            from starlette.routing import Match
+
+            def leaves(routes):  # included routers nest their routes
+                for route in routes:
+                    inner = getattr(route, "routes", None)
+                    if inner is None:  # FastAPI's wrapper of an included router
+                        inner = getattr(getattr(route, "original_router", None), "routes", None)
+                    if inner is not None and not hasattr(route, "path"):
+                        yield from leaves(inner)
+                    else:
+                        yield route
+
+            allowed = sorted({m for route in leaves(request.app.router.routes)
+                              if hasattr(route, "matches") and route.matches(request.scope)[0] is not Match.NONE
+                              for m in (getattr(route, "methods", None) or ())})
+            if allowed:
+                headers = {**(headers or {}), "Allow": ", ".join(allowed)}
+                detail = f"{request.method} is not allowed on {request.url.path} (allowed: {', '.join(allowed)})"
+        return problem_response(exc.status_code, detail, headers=headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -1,0 +1,40 @@
+"""Property-based fuzzing of the whole API (schemathesis, every check) against a real
+uvicorn server and its worker: no 5xx, every status code and media type answered is
+declared in the OpenAPI document, every schema-invalid request is refused.
+
+Fixed seed and example count: the run is reproducible and takes a minute or two on
+2 cores. One check is left out: ``positive_data_acceptance`` (a schema-valid body
+must be accepted). The campaign spec has rules JSON Schema cannot state (a level sweep
+needs random dispersions, a design's n_samples is its size, each parameter's physical
+range at the preset's nominal value, the server's work limits), so a generated spec
+that the schema allows is rightly refused with a 422 naming the rule."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import pytest
+
+SEED = 1
+MAX_EXAMPLES = 100
+EXCLUDED_CHECKS = ("positive_data_acceptance",)
+
+pytestmark = pytest.mark.slow
+
+
+def test_fuzz_the_api_with_every_check(server_factory, tmp_path):
+    st = shutil.which("schemathesis") or shutil.which("st")
+    if st is None:
+        pytest.skip("schemathesis is not installed (pip install '.[test]')")
+    # small jobs only: what the fuzzer gets accepted runs in the worker meanwhile
+    server = server_factory(max_samples_per_job=200, max_work_steps=2e7, chunk_samples=50)
+    proc = subprocess.run(
+        [st, "run", f"{server.url}/openapi.json", "--checks", "all",
+         "--exclude-checks", ",".join(EXCLUDED_CHECKS), "--max-examples", str(MAX_EXAMPLES), "--seed", str(SEED),
+         "--workers", "1", "--request-timeout", "30", "--no-color"],
+        capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out[-6000:]
+    assert "5xx" not in out and "Server error" not in out
+    print(out[-1500:])
