@@ -119,12 +119,7 @@ def _saltelli_design(seed: int, n: int, names: tuple[str, ...], bounds: tuple[tu
 
 def uniform_bounds(spec: CampaignSpec, name: str) -> tuple[float, float]:
     """Support of a uniform dispersion (after truncation to the physical range)."""
-    d = spec.dispersions[name]
-    nom = spec.nominal()[name]
-    lo, hi = nom * (1 - d.pct / 100), nom * (1 + d.pct / 100)
-    if d.truncate:
-        lo = max(lo, SPEC_BY_NAME[name].lower)
-    return lo, hi
+    return spec.uniform_bounds(name)
 
 
 def _guard(name: str, x: np.ndarray) -> np.ndarray:

@@ -790,12 +790,19 @@ class CampaignSpec(BaseModel):
         """The most rows that may be drawn: adaptive.max_samples with adaptive stopping, else design_size()."""
         return self.adaptive.max_samples if self.adaptive is not None else self.design_size()
 
+    def uniform_bounds(self, name: str) -> tuple[float, float]:
+        """Support of parameter ``name``'s uniform dispersion (after truncation to the physical range)."""
+        d = self.dispersions[name]
+        nom = self.nominal()[name]
+        lo, hi = nom * (1 - d.pct / 100), nom * (1 + d.pct / 100)
+        if d.truncate:
+            lo = max(lo, SPEC_BY_NAME[name].lower)
+        return lo, hi
+
     def saltelli_problem(self) -> dict[str, Any]:
         """SALib's problem dict (names and bounds of the uniform dispersions)."""
-        from gimbal_mc.jobs.sampling import uniform_bounds
-
         names = list(self.dispersed_params())
-        return {"num_vars": len(names), "names": names, "bounds": [list(uniform_bounds(self, p)) for p in names]}
+        return {"num_vars": len(names), "names": names, "bounds": [list(self.uniform_bounds(p)) for p in names]}
 
 
 # --------------------------------------------------------------------------- files
