@@ -109,21 +109,38 @@ class Parameters:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], base: "Parameters | None" = None) -> "Parameters":
-        """Build from a mapping of symbols; missing symbols come from ``base``."""
+        """Build from a mapping of symbols; missing symbols come from ``base``.
+
+        K_BEMF follows K_T (energy consistency, :func:`consistent_K_BEMF`) when it is not
+        given and either there is no base or the base is consistent; a preset's
+        ``K_BEMF_free`` flag is accepted and dropped (:func:`preset_parameters` checks it).
+        """
+        values = {k: v for k, v in values.items() if k != K_BEMF_FREE}
         check_names(values.keys())
         merged = dataclasses.asdict(base) if base is not None else {}
-        merged.update(values)
+        merged.update(_with_consistent_K_BEMF(values, base))
         missing = [n for n in PARAMETER_NAMES if n not in merged and n != "n_D"]
         if missing:
             raise ParameterError(missing[0], "missing")
         return cls(**merged)
 
     def replace(self, **changes: Any) -> "Parameters":
+        """A copy with ``changes``; a consistent motor keeps K_BEMF = 0.112985*K_T when only K_T changes."""
         check_names(changes.keys())
-        return dataclasses.replace(self, **changes)
+        return dataclasses.replace(self, **_with_consistent_K_BEMF(changes, self))
 
     def as_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)
+
+    @property
+    def K_BEMF_ratio(self) -> float:
+        """K_BEMF / (0.112985*K_T): 1 for an energy-consistent motor (see :func:`energy_consistency`)."""
+        return self.K_BEMF / consistent_K_BEMF(self.K_T)
+
+    @property
+    def energy_consistent(self) -> bool:
+        """True when the motor converts power without loss or gain: K_BEMF = 0.112985*K_T."""
+        return is_energy_consistent(self.K_BEMF, self.K_T)
 
 
 def check_names(names: Iterable[str]) -> None:
@@ -143,6 +160,9 @@ def parameter_table(samples: Any, base: Parameters) -> np.ndarray:
     else:
         columns = {str(k): np.atleast_1d(np.asarray(v)) for k, v in dict(samples).items()}
     check_names(columns)
+    if "K_T" in columns and "K_BEMF" not in columns and base.energy_consistent:
+        # a consistent motor stays consistent when K_T is dispersed (engineering the same motor)
+        columns["K_BEMF"] = consistent_K_BEMF(np.asarray(columns["K_T"], dtype=np.float64))
     lengths = {len(v) for v in columns.values()}
     if len(lengths) > 1:
         raise ParameterError("samples", f"columns have different lengths {sorted(lengths)}")
@@ -320,4 +340,86 @@ def make_options(**options: Any) -> SimOptions:
 # --------------------------------------------------------------------------- presets
 
 def load_preset(name: str = "paper") -> Parameters:
-    return Parameters.from_mapping(preset_document(name)["parameters"])
+    return preset_parameters(preset_document(name))
+
+
+# --------------------------------------------------------------------------- motor energy consistency
+#
+# A DC motor converts electrical power K_BEMF*beta_dot*I_M into mechanical power
+# K_T*I_M*beta_dot without loss or gain only if its torque constant in N·m/A equals its
+# back-EMF constant in V·s/rad. In the paper's units (in-lbf) that is
+# K_BEMF [V·s/rad] = 0.112985 * K_T [in-lbf/A] (1 in-lbf = 0.112985 N·m). A gear train
+# scales both constants alike, so it cannot change the ratio. A preset therefore states
+# K_BEMF only when it frees it (``K_BEMF_free = true`` in its [parameters], with the
+# value); otherwise K_BEMF is derived from K_T. A freed, inconsistent value is allowed
+# (the paper-fit's effective damping), and every result using it says so through
+# :func:`energy_consistency`.
+
+#: V·s/rad of back-EMF per in-lbf/A of torque constant: 1 in-lbf = 0.112985 N·m
+K_BEMF_PER_K_T = 0.112985
+#: relative tolerance of the consistency test (what a value written with fewer digits keeps)
+ENERGY_CONSISTENCY_RTOL = 1e-6
+#: the preset key that frees K_BEMF from K_T
+K_BEMF_FREE = "K_BEMF_free"
+
+
+def consistent_K_BEMF(K_T: Any) -> Any:
+    """The energy-consistent back-EMF constant, V·s/rad, of a torque constant K_T in in-lbf/A
+    (a float or an array)."""
+    return K_BEMF_PER_K_T * K_T
+
+
+def is_energy_consistent(K_BEMF: float, K_T: float) -> bool:
+    return bool(abs(K_BEMF - consistent_K_BEMF(K_T)) <= ENERGY_CONSISTENCY_RTOL * consistent_K_BEMF(K_T))
+
+
+def energy_consistency(params: "Parameters | Mapping[str, Any]") -> dict[str, Any]:
+    """Whether a parameter set's motor is energy-consistent, for reports and metadata.
+
+    ``params``: Parameters, or a mapping with ``K_BEMF`` and ``K_T`` (floats). Returns
+    ``{"energy_consistent": bool, "K_BEMF_ratio": K_BEMF / (0.112985*K_T),
+    "K_BEMF_V_s_rad": K_BEMF, "K_BEMF_consistent_V_s_rad": 0.112985*K_T, "note": str}``;
+    the note is "" when consistent, else one line saying by how much it is not.
+    """
+    get = params.get if isinstance(params, Mapping) else (lambda k: getattr(params, k))
+    k_bemf, k_t = float(get("K_BEMF")), float(get("K_T"))
+    ok = is_energy_consistent(k_bemf, k_t)
+    ratio = k_bemf / consistent_K_BEMF(k_t)
+    note = "" if ok else (f"motor not energy-consistent: K_BEMF = {k_bemf:.6g} V-s/rad is {ratio:.4g} x "
+                          f"0.112985*K_T = {consistent_K_BEMF(k_t):.6g} (a freed, effective value)")
+    return {"energy_consistent": ok, "K_BEMF_ratio": ratio, "K_BEMF_V_s_rad": k_bemf,
+            "K_BEMF_consistent_V_s_rad": consistent_K_BEMF(k_t), "note": note}
+
+
+def _with_consistent_K_BEMF(values: Mapping[str, Any], base: "Parameters | None") -> dict[str, Any]:
+    """``values`` plus K_BEMF = 0.112985*K_T when K_T is given, K_BEMF is not, and there is
+    no base or the base's motor is consistent (a freed base keeps its K_BEMF)."""
+    out = dict(values)
+    if "K_T" in out and "K_BEMF" not in out and (base is None or base.energy_consistent):
+        try:
+            out["K_BEMF"] = consistent_K_BEMF(float(out["K_T"]))
+        except (TypeError, ValueError):
+            pass  # Parameters' own check names K_T
+    return out
+
+
+def preset_parameters(doc: Mapping[str, Any]) -> Parameters:
+    """The Parameters of a preset document's [parameters], with the K_BEMF rule enforced.
+
+    Without ``K_BEMF_free = true``, K_BEMF may be left out (it is then 0.112985*K_T) or
+    given equal to it; an inconsistent K_BEMF is refused. With it, K_BEMF must be given and
+    is kept as it is.
+    """
+    values = dict(doc["parameters"])
+    free = values.pop(K_BEMF_FREE, False)
+    if not isinstance(free, bool):
+        raise ParameterError(K_BEMF_FREE, f"got {free!r}", "true or false")
+    if free and "K_BEMF" not in values:
+        raise ParameterError("K_BEMF", f"missing: {K_BEMF_FREE} = true keeps a stated K_BEMF", "a value in V-s/rad")
+    if not free and "K_BEMF" in values and "K_T" in values:
+        k_bemf, k_t = float(values["K_BEMF"]), float(values["K_T"])
+        if not is_energy_consistent(k_bemf, k_t):
+            raise ParameterError("K_BEMF", f"{k_bemf:g} V-s/rad is {k_bemf / consistent_K_BEMF(k_t):.4g} x "
+                                 f"0.112985*K_T = {consistent_K_BEMF(k_t):g}",
+                                 f"0.112985*K_T (or leave it out), or {K_BEMF_FREE} = true to keep it")
+    return Parameters.from_mapping(values)

@@ -520,7 +520,8 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
     options = {"settling_band_pct": int(fit.choice.band_pct), "derivative": str(fit.choice.derivative),
                "v_limit_V": float(fit.choice.v_limit_V), "stick_band_rad_s": float(fit.choice.stick_band_rad_s)}
     doc = {"provenance": provenance, "options": options,
-           "parameters": {name: float(params[name]) for name in engine.PARAMETER_NAMES},
+           # the fit chooses K_BEMF apart from K_T: freed, not energy-consistent (engine.params)
+           "parameters": {**{name: float(params[name]) for name in engine.PARAMETER_NAMES}, "K_BEMF_free": True},
            "units": {s.symbol: s.unit for s in engine.params.PARAMETER_SPECS if s.unit}}
     return "\n".join(header) + tomli_w.dumps(doc)
 
@@ -539,7 +540,7 @@ def preset_residuals(doc: Mapping | None = None) -> tuple[np.ndarray, float]:
     parameters and options (the check that the published residuals are reproducible)."""
     doc = engine.preset_document("paper") if doc is None else doc
     choice, _ = preset_options(doc)
-    p = Parameters.from_mapping(doc["parameters"])
+    p = engine.params.preset_parameters(doc)
     values = evaluate({k: getattr(p, k) for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A", "K_s")}, choice, base=p)
     return values - paper_values(), float(objective_of_values(values))
 

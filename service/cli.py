@@ -7,6 +7,7 @@ its allowed range to stderr and returns exit code 2; it never prints a traceback
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import importlib.util
 from pathlib import Path
@@ -506,6 +507,26 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"{result.n_samples} samples x {len(spec.gains)} gains -> {result.out / 'runs.parquet'} "
           f"({result.chunks_run} chunks run in {result.seconds:.1f} s)")
     return cmd_summarize(argparse.Namespace(dir=args.out, json=False))
+
+
+@contextlib.contextmanager
+def sample_progress(description: str, quiet: bool = False):
+    """A progress bar on stderr for a study: yields ``progress(done, total)`` (samples), or
+    None when quiet. The bar is transient: the command's own output follows it."""
+    if quiet:
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("samples"),
+                  TimeElapsedColumn(), console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task(description, total=None)
+
+        def progress(done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        yield progress
 
 
 def _chunks_saved(spec, out: Path, chunk: int) -> tuple[int, int]:

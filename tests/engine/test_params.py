@@ -72,3 +72,63 @@ def test_bad_options_name_the_field(option, value):
 def test_parameters_from_mapping_requires_all_without_base():
     with pytest.raises(ParameterError, match="missing"):
         Parameters.from_mapping({"K_V": 1.0})
+
+
+# ------------------------------------------------------------------ motor energy consistency
+
+def test_consistent_K_BEMF_is_K_T_converted_to_SI():
+    """K_T in N·m/A equals K_BEMF in V·s/rad for a lossless motor: check the constant
+    against the inch-pound definition (1 lbf = 4.4482216152605 N, 1 in = 0.0254 m)."""
+    from gimbal_mc.engine.params import consistent_K_BEMF
+
+    n_m_per_in_lbf = 4.4482216152605 * 0.0254
+    assert consistent_K_BEMF(9.024) == pytest.approx(9.024 * n_m_per_in_lbf, rel=1e-5)
+
+
+def _preset_doc(**parameters):
+    doc = engine.preset_document("paper")
+    values = {k: v for k, v in doc["parameters"].items() if k not in ("K_BEMF", "K_BEMF_free")}
+    return {**doc, "parameters": {**values, **parameters}}
+
+
+def test_a_preset_derives_K_BEMF_from_K_T_unless_it_frees_it():
+    from gimbal_mc.engine.params import consistent_K_BEMF, energy_consistency, preset_parameters
+
+    derived = preset_parameters(_preset_doc())
+    assert derived.K_BEMF == consistent_K_BEMF(derived.K_T) and derived.energy_consistent
+    assert energy_consistency(derived)["note"] == "" and derived.K_BEMF_ratio == pytest.approx(1.0)
+    # a stated consistent value is accepted; an inconsistent one only when freed
+    assert preset_parameters(_preset_doc(K_BEMF=consistent_K_BEMF(derived.K_T))).energy_consistent
+    with pytest.raises(ParameterError) as err:
+        preset_parameters(_preset_doc(K_BEMF=5.0))
+    assert err.value.field == "K_BEMF" and "K_BEMF_free" in err.value.allowed
+    freed = preset_parameters(_preset_doc(K_BEMF=5.0, K_BEMF_free=True))
+    assert freed.K_BEMF == 5.0 and not freed.energy_consistent
+    info = energy_consistency(freed)
+    assert info["K_BEMF_ratio"] == pytest.approx(5.0 / consistent_K_BEMF(freed.K_T), rel=1e-15)
+    assert "not energy-consistent" in info["note"]
+    with pytest.raises(ParameterError):
+        preset_parameters(_preset_doc(K_BEMF_free=True))  # freed, but no value to keep
+
+
+def test_the_paper_preset_frees_its_inconsistent_K_BEMF_and_says_so():
+    doc = engine.preset_document("paper")
+    assert doc["parameters"]["K_BEMF_free"] is True
+    p = load_preset("paper")
+    assert not p.energy_consistent
+    assert p.K_BEMF_ratio == pytest.approx(p.K_BEMF / (0.112985 * p.K_T), rel=1e-15)
+
+
+def test_a_consistent_motor_stays_consistent_when_K_T_changes():
+    from gimbal_mc.engine.params import consistent_K_BEMF
+
+    p = load_preset().replace(K_BEMF=consistent_K_BEMF(load_preset().K_T))
+    assert p.replace(K_T=10.0).K_BEMF == consistent_K_BEMF(10.0)
+    assert Parameters.from_mapping({"K_T": 11.0}, p).K_BEMF == consistent_K_BEMF(11.0)
+    table = parameter_table({"K_T": [9.0, 10.0]}, p)
+    np.testing.assert_array_equal(table[:, PARAMETER_NAMES.index("K_BEMF")], consistent_K_BEMF(np.array([9.0, 10.0])))
+    # a stated K_BEMF wins, and a freed motor keeps its own K_BEMF when K_T moves
+    assert p.replace(K_T=10.0, K_BEMF=3.0).K_BEMF == 3.0
+    paper = load_preset()
+    assert paper.replace(K_T=10.0).K_BEMF == paper.K_BEMF
+    assert (parameter_table({"K_T": [9.0, 10.0]}, paper)[:, PARAMETER_NAMES.index("K_BEMF")] == paper.K_BEMF).all()
