@@ -10,7 +10,16 @@
   samples, uniform +-level on every friction parameter, run W and W/O); the benefit is
   settling(W/O) - settling(W), mean with a Student t interval. An unsettled run counts as
   settling at the horizon.
-* :func:`run_paper` writes both tables as Parquet and a PNG of each.
+* :func:`band_margins` -- how far each case's stuck angles sit from the settling band's
+  edge (rad): the final one, and the one nearest the edge. The settling time is
+  discontinuous where a stuck angle crosses the edge (inside: the run has settled;
+  outside: it settles only after the next breakaway), so a margin of micro-radians next
+  to a settling time says that number is a knife edge. :func:`paper_tables` carries both
+  margins on its model rows.
+* :func:`robustness` -- the four acceptance criteria with each fitted constant (K_T, J_A,
+  K_BEMF, K_s) moved by +-1 %: a criterion that flips there is held by the calibration
+  only on a knife edge. It reports; it does not recalibrate.
+* :func:`run_paper` writes the tables as Parquet and a PNG of the first two.
 """
 
 from __future__ import annotations
@@ -35,29 +44,127 @@ def preset_setup():
     """(Parameters, SimOptions kwargs, settling band in %) of the `paper` preset."""
     doc = engine.preset_document("paper")
     choice, options = cal.preset_options(doc)
-    return engine.Parameters.from_mapping(doc["parameters"]), options, choice.band_pct
+    return engine.params.preset_parameters(doc), options, choice.band_pct
+
+
+def case_parameters(p: engine.Parameters, case: str, feedback: str) -> engine.Parameters:
+    """The preset with a case's multipliers applied; K_s = 0 for W/O."""
+    changes = {name: getattr(p, name) * mult for name, mult in cal.CASES[case].items()}
+    return p.replace(K_s=p.K_s if feedback == "W" else 0.0, **changes)
+
+
+def stuck_angles(p: engine.Parameters, options: dict, t_end_s: float = cal.T_END_S) -> tuple[np.ndarray, np.ndarray]:
+    """(times s, angles rad) of the grid points at which the gimbal is stuck, shape (k,) each.
+
+    While stuck the engine holds beta_dot at exactly 0.0 and beta frozen, so a grid point
+    with beta_dot == 0 is a stuck point and its beta is that stick's angle exactly (a
+    slipping rate is never exactly 0 on the grid). The rest at t = 0 is included.
+    """
+    tr = engine.trajectory(p, t_end_s=t_end_s, dt_out_s=engine.SimOptions().dt_s, sensitivity=None, **options)
+    stuck = tr["beta_dot_rad_s"].to_numpy() == 0.0
+    return tr["t_s"].to_numpy()[stuck], tr["beta_rad"].to_numpy()[stuck]
+
+
+def band_margins(t_end_s: float = cal.T_END_S, cases: Sequence[str] = tuple(cal.CASES)) -> pd.DataFrame:
+    """Distance of each case's stuck angles from the settling band's edge, rad.
+
+    One row per (case, feedback): ``final_angle_rad`` (beta at t_end_s),
+    ``band_margin_rad`` = band*|r| - |r - beta(t_end_s)| (> 0: inside the band; the final
+    stuck angle when the run ends stuck), ``nearest_stuck_angle_rad`` and
+    ``nearest_band_margin_rad``: the stuck angle, after the first breakaway, whose signed
+    margin is smallest in magnitude, and ``nearest_stick_t_s``, when that stick began
+    (to the output grid). A settling time whose nearest margin is micro-radians flips
+    with a change of the plant that moves that angle by as much.
+    """
+    p, options, band = preset_setup()
+    r = engine.SimOptions().step_rad
+    edge = band / 100.0 * abs(r)
+    rows = []
+    for case in cases:
+        for fb in cal.FEEDBACK:
+            q = case_parameters(p, case, fb)
+            t, beta = stuck_angles(q, options, t_end_s)
+            m = engine.simulate(None, preset=q, t_end_s=t_end_s, **options).iloc[0]
+            final = r - float(m["steady_state_error_rad"])
+            moved = t > 0.0  # the rest before the t = 0 breakaway is not a stick
+            margins = edge - np.abs(r - beta[moved])
+            row = {"case": case, "feedback": fb, "final_angle_rad": final,
+                   "band_margin_rad": edge - abs(r - final),
+                   "nearest_stuck_angle_rad": math.nan, "nearest_band_margin_rad": math.nan,
+                   "nearest_stick_t_s": math.nan}
+            if margins.size:
+                k = int(np.argmin(np.abs(margins)))
+                start = np.flatnonzero(beta[moved] == beta[moved][k])[0]
+                row.update(nearest_stuck_angle_rad=float(beta[moved][k]), nearest_band_margin_rad=float(margins[k]),
+                           nearest_stick_t_s=float(t[moved][start]))
+            rows.append(row)
+    return pd.DataFrame(rows)
 
 
 def paper_tables(t_end_s: float = cal.T_END_S) -> pd.DataFrame:
     """Columns: case, source ('paper'/'model'), feedback ('W'/'W/O'), overshoot_pct,
-    settling_time_s, note. 36 rows (9 cases x 2 sources x 2 feedbacks)."""
+    settling_time_s, band_margin_rad, nearest_band_margin_rad (model rows; see
+    :func:`band_margins`), K_BEMF_ratio (model rows: K_BEMF / (0.112985*K_T), 1 for an
+    energy-consistent motor, engine.params.energy_consistency), note. 36 rows (9 cases x
+    2 sources x 2 feedbacks)."""
     p, options, band = preset_setup()
     cases = tuple(cal.CASES)
     frame = pd.DataFrame({k: [getattr(p, k)] for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A")})
     metrics = cal.case_metrics(frame, np.array([p.K_s]), options, cases=cases, base=p, t_end_s=t_end_s)
+    margins = band_margins(t_end_s, cases).set_index(["case", "feedback"])
     rows = []
     for case in cases:
         note = PAPER_NOTES.get(case.split("+")[0].split("-")[0], "")
         for fb in cal.FEEDBACK:
             paper = cal.PAPER_TABLE.get((case, fb), (math.nan, math.nan))
             rows.append({"case": case, "source": "paper", "feedback": fb, "overshoot_pct": paper[0],
-                         "settling_time_s": paper[1], "note": note})
+                         "settling_time_s": paper[1], "band_margin_rad": math.nan,
+                         "nearest_band_margin_rad": math.nan, "K_BEMF_ratio": math.nan, "note": note})
         for fb in cal.FEEDBACK:
             m = metrics[(case, fb)].iloc[0]
             s = float(m[cal.settling_column(band)])
+            mg = margins.loc[(case, fb)]
             rows.append({"case": case, "source": "model", "feedback": fb, "overshoot_pct": float(m["overshoot_pct"]),
                          "settling_time_s": s if math.isfinite(s) else math.nan,
+                         "band_margin_rad": float(mg["band_margin_rad"]),
+                         "nearest_band_margin_rad": float(mg["nearest_band_margin_rad"]),
+                         "K_BEMF_ratio": p.K_BEMF_ratio,
                          "note": "" if math.isfinite(s) else f"unsettled at {t_end_s:g} s"})
+    return pd.DataFrame(rows)
+
+
+#: the constants the calibration fits (K_s stands for its K_s_scale)
+FITTED_CONSTANTS: tuple[str, ...] = ("K_T", "J_A", "K_BEMF", "K_s")
+
+
+def robustness(change_pct: float = 1.0, t_end_s: float = cal.T_END_S) -> pd.DataFrame:
+    """The acceptance criteria with each fitted constant moved by -change_pct and +change_pct %.
+
+    One row per perturbation, the unperturbed preset first (constant ``"none"``):
+    ``constant``, ``change_pct``, ``value`` (the constant's value in that run),
+    ``K_BEMF_ratio`` (K_BEMF / (0.112985*K_T) in that run), one bool
+    column per criterion of :func:`jobs.calibration.acceptance`, ``criteria_met`` (of 4),
+    and the settling times (s) the criteria turn on: ``T_C+20%_W_s``, ``T_C+20%_WO_s``,
+    ``T_C-20%_W_s``, ``T_C-20%_WO_s``.
+    """
+    doc = engine.preset_document("paper")
+    choice, _ = cal.preset_options(doc)
+    p, _, _ = preset_setup()
+    runs = [("none", 0.0)] + [(c, sgn * change_pct) for c in FITTED_CONSTANTS for sgn in (-1.0, 1.0)]
+    rows = []
+    for constant, pct in runs:
+        fitted = {k: getattr(p, k) for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A", "K_s")}
+        if constant != "none":
+            fitted[constant] *= 1.0 + pct / 100.0
+        values = cal.evaluate(fitted, choice, base=p, t_end_s=t_end_s)
+        crit = cal.acceptance(values)
+        v = {t: values[i] for i, t in enumerate(cal.TARGETS)}
+        rows.append({"constant": constant, "change_pct": pct,
+                     "value": fitted[constant] if constant != "none" else math.nan,
+                     "K_BEMF_ratio": fitted["K_BEMF"] / engine.params.consistent_K_BEMF(fitted["K_T"]), **crit,
+                     "criteria_met": int(sum(crit.values())),
+                     **{f"{c}_{fb.replace('/', '')}_s": float(v[(c, fb, "settling_time_s")])
+                        for c in ("T_C+20%", "T_C-20%") for fb in cal.FEEDBACK}})
     return pd.DataFrame(rows)
 
 
@@ -136,15 +243,19 @@ def benefit_png(curve: pd.DataFrame) -> bytes:
 
 def run_paper(out: Path | str, *, samples: int = 400, seed: int = 0,
               levels_pct: Sequence[float] = LEVELS_PCT) -> dict[str, Path]:
-    """Write paper_tables.parquet/.png and benefit_vs_level.parquet/.png under ``out``."""
+    """Write paper_tables.parquet/.png, benefit_vs_level.parquet/.png and robustness.parquet
+    under ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tables = paper_tables()
     curve = benefit_vs_level(levels_pct, samples=samples, seed=seed)
+    robust = robustness()
     paths = {"paper_tables": out / "paper_tables.parquet", "benefit_vs_level": out / "benefit_vs_level.parquet",
+             "robustness": out / "robustness.parquet",
              "paper_tables_png": out / "paper_tables.png", "benefit_vs_level_png": out / "benefit_vs_level.png"}
     tables.to_parquet(paths["paper_tables"], index=False)
     curve.to_parquet(paths["benefit_vs_level"], index=False)
+    robust.to_parquet(paths["robustness"], index=False)
     paths["paper_tables_png"].write_bytes(tables_png(tables))
     paths["benefit_vs_level_png"].write_bytes(benefit_png(curve))
     return paths

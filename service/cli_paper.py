@@ -112,11 +112,33 @@ def cmd_paper(args: argparse.Namespace) -> int:
     paths = paper.run_paper(args.out, samples=args.samples, seed=args.seed, levels_pct=levels)
     import pandas as pd
 
+    from gimbal_mc.engine.params import energy_consistency
+
+    motor = energy_consistency(paper.preset_setup()[0])
+    print(f"preset motor: {motor['note'] or 'energy-consistent, K_BEMF = 0.112985*K_T'}")
+
     tables = pd.read_parquet(paths["paper_tables"])
     wide = tables.pivot_table(index="case", columns=["source", "feedback"], values=["overshoot_pct", "settling_time_s"],
                               sort=False, dropna=False)
     pd.set_option("display.width", 200)
     print(wide.round(1).to_string())
+    # the settling time beside the distance of the stuck angles from the band edge: a
+    # margin of micro-radians says that settling time sits on a knife edge
+    model = tables[tables["source"] == "model"]
+    print("\nmodel settling time and band-edge margin of the stuck angle (rad; > 0 inside the band): "
+          "final, and nearest the edge")
+    print(model[["case", "feedback", "settling_time_s", "band_margin_rad", "nearest_band_margin_rad"]]
+          .to_string(index=False, formatters={"settling_time_s": "{:.2f}".format,
+                                              "band_margin_rad": "{:+.2e}".format,
+                                              "nearest_band_margin_rad": "{:+.2e}".format}))
+    robust = pd.read_parquet(paths["robustness"])
+    criteria = [c for c in robust.columns if robust[c].dtype == bool]
+    print("\nacceptance criteria with each fitted constant moved by +-1 % (no recalibration):")
+    for i, c in enumerate(criteria, 1):
+        print(f"  C{i}: {c}")
+    shown = robust[["constant", "change_pct", *criteria, "criteria_met"]].rename(
+        columns={c: f"C{i}" for i, c in enumerate(criteria, 1)})
+    print(shown.replace({True: "PASS", False: "FAIL"}).to_string(index=False))
     curve = pd.read_parquet(paths["benefit_vs_level"])
     print(curve[["level_pct", "benefit_mean_s", "benefit_ci_low_s", "benefit_ci_high_s", "win_rate"]]
           .round(2).to_string(index=False))

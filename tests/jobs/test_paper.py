@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -12,6 +13,7 @@ from gimbal_mc import engine
 from gimbal_mc.jobs import calibration as cal
 from gimbal_mc.jobs import paper
 from gimbal_mc.jobs.gain_sweep import dispersed_samples, gain_sweep
+from gimbal_mc.engine.reference import reference_run
 from gimbal_mc.service.cli import main
 
 
@@ -40,10 +42,59 @@ def test_paper_command_reduced_size(tmp_path, capsys):
     row = tables[(tables["case"] == "T_S-20%") & (tables["source"] == "model") & (tables["feedback"] == "W/O")].iloc[0]
     assert row["overshoot_pct"] == pytest.approx(m["overshoot_pct"], rel=1e-12)
     assert row["settling_time_s"] == pytest.approx(m[f"settling_time_{band}pct_s"], rel=1e-12, nan_ok=True)
+    # the band-edge margins beside the settling times, and the robustness table, printed and written
+    assert "band-edge margin" in printed and "+-1 %" in printed
+    assert "preset motor: motor not energy-consistent" in printed  # the paper-fit's freed K_BEMF
+    p_preset = paper.preset_setup()[0]
+    assert (tables.loc[tables["source"] == "model", "K_BEMF_ratio"] == p_preset.K_BEMF_ratio).all()
+    model_rows = tables[tables["source"] == "model"]
+    assert model_rows["band_margin_rad"].notna().all() and model_rows["nearest_band_margin_rad"].notna().all()
+    robust = pd.read_parquet(out / "robustness.parquet")
+    assert len(robust) == 1 + 2 * len(paper.FITTED_CONSTANTS)
     curve = pd.read_parquet(out / "benefit_vs_level.parquet")
     assert list(curve["level_pct"]) == [0.0, 10.0, 25.0]
     assert (curve["benefit_ci_low_s"] <= curve["benefit_mean_s"] + 1e-12).all()
     assert (curve["benefit_mean_s"] <= curve["benefit_ci_high_s"] + 1e-12).all()
+
+
+def test_band_margins_are_the_stuck_angles_distance_from_the_band_edge():
+    """Each margin against an independent run: the final one from the run's own
+    steady-state error, the nearest stuck angle from the reference model at that stick;
+    and a stuck angle outside the band (margin < 0) comes before the settling time."""
+    p, options, band = paper.preset_setup()
+    edge = band / 100.0
+    cases = ("T_C+20%", "K_V-20%")
+    margins = paper.band_margins(cases=cases)
+    assert len(margins) == 2 * len(cases)
+    for _, row in margins.iterrows():
+        q = paper.case_parameters(p, row["case"], row["feedback"])
+        m = engine.simulate(None, preset=q, **options).iloc[0]
+        assert row["band_margin_rad"] == pytest.approx(edge - abs(m["steady_state_error_rad"]), abs=1e-15)
+        ref = reference_run(q, engine.make_options(**options), t_out=np.array([row["nearest_stick_t_s"]]))
+        # to the engine's accuracy at dt_s = 0.05 s after several sticks (measured: up to 3e-6 rad)
+        assert row["nearest_stuck_angle_rad"] == pytest.approx(ref.states["beta_rad"][0], abs=1e-5)
+        assert ref.states["mode"][0] == 0  # the reference is stuck there too
+        assert row["nearest_band_margin_rad"] == pytest.approx(edge - abs(1.0 - row["nearest_stuck_angle_rad"]))
+        if row["nearest_band_margin_rad"] < 0:
+            assert m[f"settling_time_{band}pct_s"] > row["nearest_stick_t_s"]
+
+
+def test_robustness_moves_one_fitted_constant_by_one_percent():
+    robust = paper.robustness()
+    p, options, band = paper.preset_setup()
+    assert list(robust["constant"]) == ["none"] + [c for c in paper.FITTED_CONSTANTS for _ in (0, 1)]
+    criteria = list(cal.acceptance(np.zeros(len(cal.TARGETS))).keys())
+    # the unperturbed row is the preset's own published acceptance
+    residuals, _ = cal.preset_residuals()
+    nominal = cal.acceptance(residuals + cal.paper_values())
+    assert {c: bool(robust.iloc[0][c]) for c in criteria} == nominal
+    for _, row in robust.iloc[1:].iterrows():
+        assert row["value"] == pytest.approx(getattr(p, row["constant"]) * (1 + row["change_pct"] / 100), rel=1e-14)
+        assert row["criteria_met"] == sum(bool(row[c]) for c in criteria)
+        # the settling time a criterion turns on, from an independent run of that case
+        q = paper.case_parameters(p.replace(**{row["constant"]: row["value"]}), "T_C+20%", "W/O")
+        m = engine.simulate(None, preset=q, **options).iloc[0]
+        assert row["T_C+20%_WO_s"] == pytest.approx(m[f"settling_time_{band}pct_s"], rel=1e-12)
 
 
 def test_benefit_at_level_zero_is_the_nominal_difference():
