@@ -8,7 +8,7 @@
 # prints the image name on stdout and the timings on stderr. Everything it keeps lives
 # in GIMBAL_MC_IMAGE_CACHE (default: the checkout's parent's .cache/gimbal-mc-image),
 # outside the repository:
-#   storage.conf, storage/, run/  buildah's storage; other commands use the same one
+#   storage.conf, storage-D/, run-D/ buildah's storage; other commands use it
 #                                 with CONTAINERS_STORAGE_CONF=$cache/storage.conf;
 #   the base image                kept in that storage, named by a hash of base.sh
 #                                 and the CA bundle, so it is made once;
@@ -23,16 +23,17 @@ tag=${1:-localhost/gimbal-mc:test}
 repo=$(cd "$(dirname "$0")/../.." && pwd)
 cache=${GIMBAL_MC_IMAGE_CACHE:-$(dirname "$repo")/.cache/gimbal-mc-image}
 python=${PYTHON:-python}
-mkdir -p "$cache/storage" "$cache/run" "$cache/build"
+mkdir -p "$cache/build"
 cache=$(cd "$cache" && pwd)
 
-# overlay: containers and layers share files instead of copying the whole tree (vfs);
-# BUILDAH_DRIVER=vfs where the filesystem cannot hold overlay mounts
+# overlay: containers and layers share files instead of copying the whole tree (vfs,
+# the fallback where the kernel has no overlay filesystem; BUILDAH_DRIVER chooses)
+driver=${BUILDAH_DRIVER:-$(grep -qw overlay /proc/filesystems 2>/dev/null && echo overlay || echo vfs)}
 cat > "$cache/storage.conf" <<EOF
 [storage]
-driver = "${BUILDAH_DRIVER:-overlay}"
-graphroot = "$cache/storage"
-runroot = "$cache/run"
+driver = "$driver"
+graphroot = "$cache/storage-$driver"
+runroot = "$cache/run-$driver"
 EOF
 export CONTAINERS_STORAGE_CONF=$cache/storage.conf
 
@@ -71,5 +72,5 @@ buildah bud --isolation chroot --layers=false --quiet \
     -t "$tag" "$repo" >&2
 echo "build.sh: image $tag built in $(elapsed "$t1") s (total $(elapsed "$t0") s)" >&2
 # the previous build's image, now untagged, only takes space
-buildah images --quiet --filter dangling=true | xargs -r buildah rmi >/dev/null 2>&1 || true
+buildah rmi --prune >/dev/null 2>&1 || true
 echo "$tag"
