@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -148,11 +148,13 @@ def validity_report(levels: Sequence[float] = DEFAULT_LEVELS, samples: int = 300
                     gains: Sequence[float] | None = None,
                     seed: int = 0, preset: str = "paper", t_end_s: float = 150.0,
                     params: Sequence[str] = SENSITIVITY_PARAMS, threshold: float = DEFAULT_THRESHOLD,
-                    nominal: dict[str, float] | None = None, **options) -> ValidityResult:
+                    nominal: dict[str, float] | None = None,
+                    progress: Callable[[int, int], None] | None = None, **options) -> ValidityResult:
     """Paired Monte Carlo of simulated against predicted responses at each level (see
     the module docstring). ``gains`` default: 0 (W/O) and the preset's K_s. ``nominal``:
     parameter values that replace the preset's (e.g. ``{"T_S": 0.0}``: no static
-    friction above Coulomb's, so nothing sticks at nominal)."""
+    friction above Coulomb's, so nothing sticks at nominal). ``progress(done, total)``
+    hears of the samples simulated, after each (gain, level)."""
     base = load_preset(preset)
     if nominal:
         base = base.replace(**nominal)
@@ -160,11 +162,15 @@ def validity_report(levels: Sequence[float] = DEFAULT_LEVELS, samples: int = 300
     levels = sorted(float(v) for v in levels)
     u = draws(samples, len(params), seed)
     rows = []
+    total, done = len(gains) * len(levels) * samples, 0
     for gain in gains:
         basis = prediction_basis(base, gain=gain, t_end_s=t_end_s, sensitivity_params=params, order=2,
                                  dt_out_s=engine.make_options(t_end_s=t_end_s, **options).dt_s, **options)
         for level in levels:
             rows.extend(level_rows(basis, gain, level, u, t_end_s, options))
+            done += samples
+            if progress is not None:
+                progress(done, total)
     table = pd.DataFrame(rows, columns=COLUMNS)
     return ValidityResult(table, findings(table, threshold))
 

@@ -85,8 +85,12 @@ def cmd_validity(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError("out", f"{out} exists and is not a directory", "a directory")
-    result = validity_report(levels, args.samples, gains=gains, seed=args.seed, t_end_s=args.t_end,
-                             params=params, threshold=args.threshold, nominal=parse_set(args.set))
+    from gimbal_mc.service.cli import sample_progress
+
+    nominal = parse_set(args.set)  # every input checked before the progress bar starts
+    with sample_progress("validity", quiet=args.quiet) as progress:
+        result = validity_report(levels, args.samples, gains=gains, seed=args.seed, t_end_s=args.t_end,
+                                 params=params, threshold=args.threshold, nominal=nominal, progress=progress)
     paths = write_report(result, out)
     if not args.quiet:
         for line in summary_lines(result):

@@ -119,3 +119,11 @@ def test_cli_bad_input_exits_2_naming_the_field(tmp_path, capsys, argv, field):
     assert rc == 2
     assert err.startswith(f"gimbal-mc: error: {field}:") and "Traceback" not in err
     assert err.count("\n") == 1
+
+
+def test_progress_counts_samples_up_to_the_total():
+    calls = []
+    result = validity_report((5.0, 10.0), 8, gains=[0.0], t_end_s=30.0, nominal={"T_S": 0.0, **EARLIER},
+                             progress=lambda done, total: calls.append((done, total)), **EXACT)
+    assert calls == [(8, 16), (16, 16)]
+    assert len(result.table) > 0
