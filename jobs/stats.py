@@ -122,44 +122,54 @@ def sign_test_median_ci(values, confidence: float = 0.95) -> tuple[float, float,
     """Distribution-free CI of the median: (low, high, exact coverage) from order statistics.
 
     [X_(k), X_(n-k+1)] with the largest k such that P(Binomial(n, 1/2) <= k - 1) <=
-    (1 - confidence)/2; its coverage 1 - 2 P(Bin <= k - 1) is >= ``confidence`` (for
-    continuous data). NaNs when n is too small (n < 6 at 95%).
+    (1 - confidence)/2 (:func:`scipy.stats.quantile_test`, the sign test's interval); its
+    coverage 1 - 2 P(Bin <= k - 1), from the sign test's one-sided p-value of k - 1
+    (:func:`scipy.stats.binomtest`), is >= ``confidence`` for continuous data. NaNs when n is
+    too small (n < 6 at 95%).
     """
     x = np.sort(finite(values))
     n = x.size
     if n == 0:
         return math.nan, math.nan, math.nan
-    cdf = sps.binom.cdf(np.arange(n), n, 0.5)
-    ok = np.flatnonzero(cdf <= (1.0 - confidence) / 2.0)
-    if not ok.size:
+    # The interval's ends are order statistics whose ranks depend on n only: scipy's interval of
+    # the distinct ranks 0..n-1 is (k - 1, n - k), which picks them out of x whatever its ties.
+    ranks = sps.quantile_test(np.arange(n, dtype=float), q=(n - 1) / 2.0, p=0.5).confidence_interval(confidence)
+    if not (math.isfinite(ranks.low) and math.isfinite(ranks.high)):
         return math.nan, math.nan, math.nan
-    k = int(ok[-1]) + 1
-    return float(x[k - 1]), float(x[n - k]), float(1.0 - 2.0 * cdf[k - 1])
+    k = int(ranks.low) + 1
+    tail = sps.binomtest(k - 1, n, 0.5, alternative="less").pvalue  # P(Bin(n, 1/2) <= k - 1)
+    return float(x[k - 1]), float(x[n - k]), float(1.0 - 2.0 * tail)
 
 
 # ----------------------------------------------------------------------------- binomial CIs
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval of a proportion (no continuity correction); NaNs when n = 0."""
+    """Wilson score interval of a proportion (no continuity correction), by
+    ``scipy.stats.binomtest(k, n).proportion_ci(method="wilson")``: exactly 0 at k = 0 and 1
+    at k = n; NaNs when n = 0.
+
+    One interval per call, about 2 ms (binomtest computes its p-value too; the formula alone
+    took 0.15 ms): a campaign's statistics ask for one per (gain, metric) and per worse-by
+    threshold, a few hundred at most.
+    """
     if n <= 0:
         return math.nan, math.nan
-    z = sps.norm.ppf(0.5 + confidence / 2.0)
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z / denom * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n))
-    return max(0.0, centre - half), min(1.0, centre + half)
+    ci = sps.binomtest(int(successes), int(n)).proportion_ci(confidence, method="wilson")
+    return float(ci.low), float(ci.high)
 
 
 def clopper_pearson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Exact (Clopper-Pearson) interval of a proportion from beta quantiles; NaNs when n = 0."""
+    """Exact (Clopper-Pearson) interval of a proportion, by ``scipy.stats.binomtest(k,
+    n).proportion_ci(method="exact")``: exactly 0 at k = 0 and 1 at k = n; NaNs when n = 0.
+
+    About 8 ms a call (root finding on the binomial CDF; the beta quantiles took 0.4 ms),
+    one per (gain, requirement).
+    """
     if n <= 0:
         return math.nan, math.nan
-    a = 1.0 - confidence
-    low = 0.0 if successes == 0 else float(sps.beta.ppf(a / 2, successes, n - successes + 1))
-    high = 1.0 if successes == n else float(sps.beta.ppf(1 - a / 2, successes + 1, n - successes))
-    return low, high
+    ci = sps.binomtest(int(successes), int(n)).proportion_ci(confidence, method="exact")
+    return float(ci.low), float(ci.high)
 
 
 # ----------------------------------------------------------------------------- bootstrap
@@ -253,12 +263,16 @@ def bootstrap_mean_p95(columns: Sequence[np.ndarray], *, confidence: float = 0.9
 
 
 def t_interval(values, confidence: float = 0.95) -> tuple[float, float]:
-    """Student t interval of the mean of the finite values; NaNs when fewer than 2."""
+    """Student t interval of the mean of the finite values (their unit), by
+    :func:`scipy.stats.ttest_1samp`'s ``confidence_interval``: (mean, mean) for constant
+    values, NaNs when fewer than 2."""
     x = finite(values)
     if x.size < 2:
         return math.nan, math.nan
-    half = sps.t.ppf(0.5 + confidence / 2.0, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
-    return float(x.mean() - half), float(x.mean() + half)
+    with warnings.catch_warnings():  # constant values: scipy warns of the zero variance
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ci = sps.ttest_1samp(x, 0.0).confidence_interval(confidence)
+    return float(ci.low), float(ci.high)
 
 
 # ----------------------------------------------------------------------------- requirements

@@ -76,12 +76,79 @@ def test_clopper_pearson_textbook():
     assert stats.clopper_pearson_interval(10, 10) == (pytest.approx(0.025 ** 0.1), 1.0)
 
 
-def test_intervals_match_scipy_binomtest():
-    for k, n in [(0, 7), (3, 7), (50, 51), (400, 1000)]:
-        ci = sps.binomtest(k, n).proportion_ci(0.9, method="wilson")
-        assert stats.wilson_interval(k, n, 0.9) == pytest.approx((ci.low, ci.high))
-        ci = sps.binomtest(k, n).proportion_ci(0.9, method="exact")
-        assert stats.clopper_pearson_interval(k, n, 0.9) == pytest.approx((ci.low, ci.high))
+# The formulas jobs.stats computed by hand before it called scipy: the numbers must not move.
+
+def old_wilson(k, n, confidence):
+    z = sps.norm.ppf(0.5 + confidence / 2.0)
+    p = k / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def old_clopper_pearson(k, n, confidence):
+    a = 1.0 - confidence
+    low = 0.0 if k == 0 else float(sps.beta.ppf(a / 2, k, n - k + 1))
+    high = 1.0 if k == n else float(sps.beta.ppf(1 - a / 2, k + 1, n - k))
+    return low, high
+
+
+def old_t(x, confidence):
+    half = sps.t.ppf(0.5 + confidence / 2.0, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)
+    return x.mean() - half, x.mean() + half
+
+
+def old_sign(x, confidence):
+    x = np.sort(x)
+    n = x.size
+    cdf = sps.binom.cdf(np.arange(n), n, 0.5)
+    ok = np.flatnonzero(cdf <= (1.0 - confidence) / 2.0)
+    if not ok.size:
+        return math.nan, math.nan, math.nan
+    k = int(ok[-1]) + 1
+    return x[k - 1], x[n - k], 1.0 - 2.0 * cdf[k - 1]
+
+
+CASES = [(k, n) for n in (1, 2, 7, 51, 1000, 20000) for k in sorted({0, 1, n // 3, n - 1, n})]
+
+
+@pytest.mark.parametrize("confidence", [0.9, 0.95, 0.99])
+def test_binomial_intervals_unchanged_by_scipy(confidence):
+    for k, n in CASES:
+        # Wilson: the same closed form, to round-off
+        np.testing.assert_allclose(stats.wilson_interval(k, n, confidence), old_wilson(k, n, confidence),
+                                   rtol=1e-12, atol=1e-15)
+        # exact: scipy finds the beta quantiles by brentq (absolute tolerance 2e-12)
+        np.testing.assert_allclose(stats.clopper_pearson_interval(k, n, confidence),
+                                   old_clopper_pearson(k, n, confidence), rtol=1e-9, atol=1e-11)
+    # the edges are exact, not rounded: a campaign where every run complies reports 1
+    assert stats.wilson_interval(0, 9)[0] == 0.0 and stats.wilson_interval(9, 9)[1] == 1.0
+    assert stats.clopper_pearson_interval(0, 9)[0] == 0.0 and stats.clopper_pearson_interval(9, 9)[1] == 1.0
+    assert all(math.isnan(v) for v in stats.wilson_interval(0, 0) + stats.clopper_pearson_interval(0, 0))
+
+
+def test_t_interval_unchanged_by_scipy():
+    rng = np.random.default_rng(8)
+    for x in (rng.normal(3.0, 2.0, 2), rng.normal(-1.0, 0.1, 30), rng.exponential(5.0, 5000)):
+        for confidence in (0.9, 0.95):
+            np.testing.assert_allclose(stats.t_interval(x, confidence), old_t(x, confidence), rtol=1e-12)
+    assert stats.t_interval(np.full(10, -5.0)) == (-5.0, -5.0)  # no spread: the mean itself
+    assert stats.t_interval(np.r_[1.0, np.nan, np.inf, 2.0]) == pytest.approx(old_t(np.r_[1.0, 2.0], 0.95))
+    assert all(math.isnan(v) for v in stats.t_interval([1.0, np.nan]))
+
+
+def test_sign_test_interval_unchanged_by_scipy():
+    rng = np.random.default_rng(9)
+    for n in [*range(1, 80), 101, 1000, 20001]:
+        x = np.round(rng.normal(0.0, 1.0, n), 1)  # ties: the ranks, not the values, pick the ends
+        for confidence in (0.9, 0.95):
+            got, want = stats.sign_test_median_ci(x, confidence), old_sign(x, confidence)
+            if math.isnan(want[0]):
+                assert all(math.isnan(v) for v in got), n
+            else:
+                assert got[:2] == want[:2], n
+                assert got[2] == pytest.approx(want[2], rel=1e-12, abs=1e-15), n
 
 
 def test_sign_test_median_ci_textbook():
