@@ -156,8 +156,9 @@ def test_the_calibrated_model_agrees_with_the_reference_on_the_paper_cases():
             run = reference_run(p, opts)
             ref = run.metrics
             assert fast.event_count == len(run.events)  # the t = 0 breakaway of the impulse included
-            assert abs(fast.overshoot_pct - ref["overshoot_pct"]) < 0.01
+            # measured 6e-5 pp and 4e-4 s; before the Dahl step cap overshoot was 2.4e-3 pp off
+            assert abs(fast.overshoot_pct - ref["overshoot_pct"]) < 1e-3
             for col in ("settling_time_2pct_s", "settling_time_5pct_s"):
-                assert abs(fast[col] - ref[col]) < 0.05, col
+                assert abs(fast[col] - ref[col]) < 0.01, col
             assert fast.stick_count == ref["stick_count"]
             assert abs(fast.time_stuck_s - ref["time_stuck_s"]) < 0.1
