@@ -1,4 +1,4 @@
-"""The two hand-written bootstraps of jobs.stats against scipy.stats.bootstrap: CPU time and agreement.
+"""The hand-written bootstrap of jobs.stats against scipy.stats.bootstrap: CPU time and agreement.
 
     python benchmarks/bootstrap_vs_scipy.py [--samples 10000] [--metrics 14] [--resamples 2000]
 
@@ -9,11 +9,9 @@ samples with ``--metrics`` metric columns, ``--resamples`` resamples (the defaul
   (stats.summarize). scipy: one ``scipy.stats.bootstrap`` per column, vectorized, batch 100.
 * ``bootstrap_mean_p95(with_p95=False)``: the mean only, of every metric's paired difference
   (stats.paired_benefit). scipy: one ``scipy.stats.bootstrap`` of the stacked columns (axis 0).
-* ``paired_quantile_bootstrap``: paired percentile CIs of q_p(W) - q_p(W/O) for p50/p90/p95/p99
-  of one metric (stats.quantile_differences, once per metric). scipy: ``bootstrap((g, b),
-  paired=True)``, vectorized over the quantiles, batch 100.
 
-Both sides draw the same resamples (the same generator, the same batches), so the CIs are
+(The paired quantile bootstrap, measured here too in commit fef094b, was 1.1x faster than
+scipy's and has been replaced by it.) Both sides draw the same resamples (the same generator, the same batches), so the CIs are
 compared to round-off: the number printed is the largest difference relative to the width.
 CPU seconds (process_time) as well as wall seconds, since the machine may be shared.
 """
@@ -78,21 +76,6 @@ def mean_only(columns, n_boot):
     return w_fast, c_fast, w_ref, c_ref, err
 
 
-def paired_quantiles(g, b, n_boot):
-    probs = np.array(list(stats.QUANTILES.values()))
-    fast, w_fast, c_fast = timed(lambda: stats.paired_quantile_bootstrap(g, b, probs, n_boot=n_boot, rng=1))
-
-    def stat(x, y, axis=-1):
-        return np.quantile(x, probs, axis=axis) - np.quantile(y, probs, axis=axis)
-
-    ref, w_ref, c_ref = timed(lambda: sps.bootstrap((g, b), stat, paired=True, vectorized=True, n_resamples=n_boot,
-                                                    batch=100, method="percentile",
-                                                    rng=np.random.default_rng(1)).confidence_interval)
-    width = np.asarray(ref.high) - np.asarray(ref.low)
-    err = float(np.max(np.maximum(np.abs(fast[1] - ref.low), np.abs(fast[2] - ref.high)) / width))
-    return w_fast, c_fast, w_ref, c_ref, err
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=10000)
@@ -101,7 +84,6 @@ def main() -> None:
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     columns = [rng.lognormal(1.0, 0.5, args.samples) for _ in range(args.metrics)]
-    g = columns[0] - rng.normal(0.5, 1.0, args.samples)
     print(f"machine: {platform.platform()}, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; "
           f"{args.samples} samples, {args.metrics} metrics, {args.resamples} resamples", flush=True)
     w_f, c_f, w_r, c_r, err = mean_p95(columns, args.resamples)
@@ -111,9 +93,6 @@ def main() -> None:
     print(f"mean of {args.metrics} paired differences: bootstrap_mean_p95(with_p95=False) {w_f:.2f} s ({c_f:.2f} "
           f"CPU s), scipy {w_r:.2f} s ({c_r:.2f} CPU s): {c_r / c_f:.1f}x in CPU time; largest CI difference "
           f"{err:.1e} of the width", flush=True)
-    w_f, c_f, w_r, c_r, err = paired_quantiles(g, columns[0], args.resamples)
-    print(f"paired p50/p90/p95/p99 of 1 metric: paired_quantile_bootstrap {w_f:.2f} s ({c_f:.2f} CPU s), scipy "
-          f"{w_r:.2f} s ({c_r:.2f} CPU s): {c_r / c_f:.1f}x in CPU time; largest CI difference {err:.1e} of the width")
 
 
 if __name__ == "__main__":

@@ -212,13 +212,19 @@ def bootstrap_mean_p95(columns: Sequence[np.ndarray], *, confidence: float = 0.9
                        with_p95: bool = True) -> list[tuple[np.ndarray, np.ndarray]]:
     """Percentile-bootstrap CIs of the mean and the p95 of several columns at once.
 
-    ``columns``: finite value arrays. Columns of equal length share their resamples
-    (drawn as index counts on each column's sorted values), which makes the cost one
-    resampling plan per distinct length plus one matrix product per batch, instead of
-    one scipy bootstrap (sort-bound) per column: 20x faster on a 10,000-sample campaign.
-    The p95 of a resample uses numpy's default linear interpolation, as np.percentile.
-    Returns, per column, (low, high) arrays of shape (2,) = (mean, p95); NaN below 2 values
-    (and for the p95 when ``with_p95`` is False: the mean only, for paired differences).
+    ``columns``: finite value arrays (metric units). Columns of equal length share their
+    resamples (drawn as index counts on each column's sorted values), which makes the cost
+    one resampling plan per distinct length plus one matrix product per batch. The p95 of a
+    resample uses numpy's default linear interpolation, as np.percentile. Returns, per
+    column, (low, high) arrays of shape (2,) = (mean, p95); NaN below 2 values (and for the
+    p95 when ``with_p95`` is False: the mean only, for paired differences).
+
+    Why not scipy.stats.bootstrap: this is the same bootstrap (the same index draws for the
+    same generator and batch, equal to scipy's on the sorted columns to 1e-12 of the
+    interval's width, tests/jobs/test_stats.py), measured faster in CPU time at 10,000
+    samples, 14 metrics and 2000 resamples (``python benchmarks/bootstrap_vs_scipy.py``,
+    BENCHMARKS.md): mean and p95 0.77 s against scipy's 4.94 s (6.4x), the mean of the
+    paired differences 0.52 s against 1.45 s (2.8x); per gain and per dispersion level.
     """
     rng = np.random.default_rng(rng)
     out: list = [None] * len(columns)
@@ -568,12 +574,14 @@ def paired_quantile_bootstrap(g: np.ndarray, b: np.ndarray, probs: Sequence[floa
                               confidence: float = 0.95, rng: np.random.Generator | int = 0,
                               batch: int = 100) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Paired percentile bootstrap of q_p(g) - q_p(b) for every p in ``probs`` (quantiles linear,
-    numpy's default): resample the pair indices, so that both sides keep their samples together.
+    numpy's default): :func:`scipy.stats.bootstrap` with ``paired=True`` (the pair indices are
+    resampled, so both sides keep their samples together), ``method="percentile"``, vectorized
+    over the quantiles, ``batch`` resamples at a time (memory 2 x batch x n floats).
 
-    ``g``, ``b``: shape (n,) finite values of the same samples. Returns (estimate, low, high),
-    each shape (len(probs),). The resampling is scipy.stats.bootstrap's with ``paired=True``
-    and ``method="percentile"`` (the same index draws, batch by batch, for the same generator),
-    vectorized over the quantiles (tested equal to round-off). NaN below 2 pairs.
+    ``g``, ``b``: shape (n,) finite values of the same samples (metric unit). Returns
+    (estimate, low, high), each shape (len(probs),), in the metric's unit. NaN below 2 pairs.
+    A hand-written count-based version was only 1.1x-1.8x faster in CPU time
+    (benchmarks/bootstrap_vs_scipy.py, BENCHMARKS.md), so scipy's is used.
     """
     probs = np.asarray(probs, dtype=float)
     g = np.asarray(g, dtype=float)
@@ -582,32 +590,16 @@ def paired_quantile_bootstrap(g: np.ndarray, b: np.ndarray, probs: Sequence[floa
     est = np.quantile(g, probs) - np.quantile(b, probs) if n else np.full(probs.size, np.nan)
     if n < 2:
         return est, np.full(probs.size, np.nan), np.full(probs.size, np.nan)
-    rng = np.random.default_rng(rng)
-    theta = np.empty((probs.size, n_boot))
-    # A resample's quantile from index counts on each side's sorted values, as in
-    # bootstrap_mean_p95: no sort per resample (5x faster than np.quantile of x[i]).
-    h = probs * (n - 1)
-    k0 = np.floor(h).astype(np.int64)
-    k1 = np.minimum(k0 + 1, n - 1)
-    frac = h - k0
-    sides = []
-    for x in (g, b):
-        order = np.argsort(x, kind="stable")
-        sides.append((order, x[order]))
-    for start in range(0, n_boot, batch):
-        k = min(batch, n_boot - start)
-        i = rng.integers(0, n, (k, n))
-        counts = np.bincount((i + (np.arange(k) * n)[:, None]).ravel(), minlength=k * n).reshape(k, n)
-        q = []
-        for order, xs in sides:
-            cum = np.cumsum(counts[:, order], axis=1)
-            j0 = np.stack([np.minimum((cum <= a).sum(axis=1), n - 1) for a in k0])
-            j1 = np.stack([np.minimum((cum <= a).sum(axis=1), n - 1) for a in k1])
-            q.append(xs[j0] + frac[:, None] * (xs[j1] - xs[j0]))
-        theta[:, start:start + k] = q[0] - q[1]
-    alpha = (1.0 - confidence) / 2.0
-    low, high = np.quantile(theta, [alpha, 1.0 - alpha], axis=-1)
-    return est, low, high
+
+    def q_diff(x, y, axis=-1):  # shape (len(probs), resamples)
+        return np.quantile(x, probs, axis=axis) - np.quantile(y, probs, axis=axis)
+
+    with warnings.catch_warnings(), np.errstate(all="ignore"):
+        warnings.simplefilter("ignore")  # constant differences: a degenerate, not a wrong, interval
+        ci = sps.bootstrap((g, b), q_diff, paired=True, vectorized=True, n_resamples=n_boot, batch=batch,
+                           confidence_level=confidence, method="percentile",
+                           rng=np.random.default_rng(rng)).confidence_interval
+    return est, np.asarray(ci.low, dtype=float), np.asarray(ci.high, dtype=float)
 
 
 QUANTILE_DIFF_COLUMNS = ["gain", "metric", "direction", "compared_on", "quantile", "q", "n_pairs_compared",

@@ -332,19 +332,25 @@ def test_paired_benefit_needs_baseline_and_unique_rows():
         stats.paired_benefit(pd.concat([runs, runs.iloc[:1]]))
 
 
-def test_shared_resample_bootstrap_agrees_with_scipy():
-    """The fast shared-resample bootstrap of (mean, p95) against scipy.stats.bootstrap.
-
-    The p95's bootstrap distribution is discrete (its values are order statistics), so
-    the samples are large enough that neighbouring order statistics are close."""
-    import scipy.stats as sps
-
+def test_shared_resample_bootstrap_equals_scipy():
+    """The shared-resample bootstrap of (mean, p95), kept for its speed (BENCHMARKS.md), is
+    scipy.stats.bootstrap's percentile bootstrap: the same index draws, batch by batch, on each
+    column's sorted values (a permutation of the column, so the same bootstrap distribution)."""
     rng = np.random.default_rng(4)
-    cols = [rng.normal(30.0, 4.0, 3000), rng.lognormal(1.0, 0.5, 3000), rng.uniform(0, 1, 3000)]
-    fast = stats.bootstrap_mean_p95(cols, n_boot=4000, rng=1)
-    for x, (low, high) in zip(cols, fast):
-        ref = sps.bootstrap((x,), lambda v, axis: np.stack([v.mean(axis=axis), np.percentile(v, 95, axis=axis)]),
-                            n_resamples=4000, vectorized=True, method="percentile", rng=2).confidence_interval
-        width = np.asarray(ref.high) - np.asarray(ref.low)
-        np.testing.assert_allclose(low, ref.low, atol=0.1 * width.max())
-        np.testing.assert_allclose(high, ref.high, atol=0.1 * width.max())
+    cols = [np.round(rng.normal(30.0, 4.0, 301), 1), rng.lognormal(1.0, 0.5, 301), rng.uniform(0, 1, 301)]
+
+    def mean_p95(v, axis):
+        return np.stack([v.mean(axis=axis), np.percentile(v, 95, axis=axis)])
+
+    for with_p95 in (True, False):
+        fast = stats.bootstrap_mean_p95(cols, n_boot=999, rng=1, batch=100, with_p95=with_p95)
+        for x, (low, high) in zip(cols, fast):
+            ref = sps.bootstrap((np.sort(x),), mean_p95, n_resamples=999, batch=100, vectorized=True,
+                                method="percentile", rng=np.random.default_rng(1)).confidence_interval
+            width = np.asarray(ref.high) - np.asarray(ref.low)
+            k = 2 if with_p95 else 1
+            np.testing.assert_allclose(low[:k], np.asarray(ref.low)[:k], rtol=0, atol=1e-12 * width.max())
+            np.testing.assert_allclose(high[:k], np.asarray(ref.high)[:k], rtol=0, atol=1e-12 * width.max())
+            assert with_p95 or (math.isnan(low[1]) and math.isnan(high[1]))
+    one = stats.bootstrap_mean_p95([np.array([1.0])])[0]
+    assert np.isnan(one[0]).all() and np.isnan(one[1]).all()

@@ -1,8 +1,8 @@
 """The tail of the paired comparison and the verdict built on it.
 
 Paired quantile differences against a direct numpy computation (on a real campaign's
-runs.parquet and on synthetic data), the paired bootstrap against scipy's, the
-direction-aware win rate, and a verdict whose conclusion follows the data's tail.
+runs.parquet and on synthetic data), the paired bootstrap (scipy's) against the count-based
+one it replaced, the direction-aware win rate, and a verdict whose conclusion follows the data's tail.
 """
 
 import json
@@ -11,7 +11,6 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
-from scipy import stats as sps
 
 from gimbal_mc.jobs import metric_info, stats, store
 from gimbal_mc.jobs.run import run_campaign, summary_tables
@@ -28,20 +27,44 @@ def _runs(base, with_fb, metric="settling_time_2pct_s"):
                      ignore_index=True)
 
 
-def test_paired_bootstrap_equals_scipy_paired_percentile():
+def count_based_paired_quantile_bootstrap(g, b, probs, n_boot, rng, batch=100):
+    """The hand-written bootstrap jobs.stats used before scipy's: the same index draws, a
+    resample's quantiles from index counts on each side's sorted values. Returns (low, high)."""
+    n = g.size
+    rng = np.random.default_rng(rng)
+    h = probs * (n - 1)
+    k0 = np.floor(h).astype(np.int64)
+    k1 = np.minimum(k0 + 1, n - 1)
+    frac = h - k0
+    sides = [(np.argsort(x, kind="stable"), np.sort(x, kind="stable")) for x in (g, b)]
+    theta = np.empty((probs.size, n_boot))
+    for start in range(0, n_boot, batch):
+        k = min(batch, n_boot - start)
+        i = rng.integers(0, n, (k, n))
+        counts = np.bincount((i + (np.arange(k) * n)[:, None]).ravel(), minlength=k * n).reshape(k, n)
+        q = []
+        for order, xs in sides:
+            cum = np.cumsum(counts[:, order], axis=1)
+            j0 = np.stack([np.minimum((cum <= a).sum(axis=1), n - 1) for a in k0])
+            j1 = np.stack([np.minimum((cum <= a).sum(axis=1), n - 1) for a in k1])
+            q.append(xs[j0] + frac[:, None] * (xs[j1] - xs[j0]))
+        theta[:, start:start + k] = q[0] - q[1]
+    return np.quantile(theta, [0.025, 0.975], axis=-1)
+
+
+def test_paired_bootstrap_unchanged_by_scipy():
     rng = np.random.default_rng(4)
-    g = np.round(rng.gamma(3.0, 10.0, 400), 1)  # ties: the count-based quantiles must still agree
+    g = np.round(rng.gamma(3.0, 10.0, 400), 1)  # ties: both ways of taking quantiles must still agree
     b = g * 0.9 + rng.normal(0.0, 3.0, 400)
     est, low, high = stats.paired_quantile_bootstrap(g, b, PROBS, n_boot=999, batch=100, rng=11)
-
-    def stat(x, y, axis=-1):
-        return np.quantile(x, PROBS, axis=axis) - np.quantile(y, PROBS, axis=axis)
-
-    ref = sps.bootstrap((g, b), stat, paired=True, vectorized=True, n_resamples=999, batch=100,
-                        method="percentile", rng=np.random.default_rng(11))
-    np.testing.assert_allclose(low, ref.confidence_interval.low, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(high, ref.confidence_interval.high, rtol=0, atol=1e-12)
+    ref_low, ref_high = count_based_paired_quantile_bootstrap(g, b, np.asarray(PROBS), 999, 11)
+    np.testing.assert_allclose(low, ref_low, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(high, ref_high, rtol=0, atol=1e-12)
     np.testing.assert_allclose(est, np.quantile(g, PROBS) - np.quantile(b, PROBS), rtol=0, atol=1e-12)
+    assert np.all(low < est) and np.all(est < high)
+    # pairs stay together: with b = g + 1 every resample's difference is exactly -1
+    _, low, high = stats.paired_quantile_bootstrap(g, g + 1.0, PROBS, n_boot=200)
+    np.testing.assert_allclose(np.r_[low, high], -1.0, atol=1e-12)
 
 
 def test_unsettled_runs_are_censored_at_the_horizon_and_counted():
