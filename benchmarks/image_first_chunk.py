@@ -74,6 +74,7 @@ def main() -> int:
     args = ap.parse_args()
 
     import tempfile
+    import warnings
 
     import distributed
     import yaml
@@ -81,6 +82,8 @@ def main() -> int:
     from gimbal_mc.jobs.run import simulate_chunk
     from gimbal_mc.jobs.spec import CampaignSpec
 
+    # this Python against the image's (3.11.x against 3.11.2): dask warns, nothing differs
+    warnings.filterwarnings("ignore", category=distributed.versions.VersionMismatchWarning)
     reason = bi.unavailable()
     if reason:
         print(f"image_first_chunk: {reason}", file=sys.stderr)

@@ -31,7 +31,12 @@ import pytest
 import buildah_image as bi
 from test_compose import COMPOSE, _by_command, _command, _environment, _interpolate
 
-pytestmark = [pytest.mark.docker, pytest.mark.slow]
+pytestmark = [
+    pytest.mark.docker, pytest.mark.slow,
+    # this Python (the client) against the image's Debian 3.11.2: a micro version apart,
+    # which dask reports; the bitwise comparison is what says whether anything differs
+    pytest.mark.filterwarnings("ignore::distributed.versions.VersionMismatchWarning"),
+]
 
 #: the campaign every test submits: all five friction parameters dispersed, the default
 #: gains (0 and the preset's K_s), the full 150 s; 60 samples are 6 chunks of 10
