@@ -9,6 +9,11 @@ Self-contained: the plots are PNGs (matplotlib, Agg, fixed size and dpi, no "Sof
 metadata) embedded as base64 data URIs, the style sheet is inline, and nothing refers to
 the network. The same directory gives the same bytes on every build.
 
+The page is the Jinja2 template ``templates/report.html.j2`` (autoescape on: the campaign's
+name, the spec and every caption are the user's or the data's text). This module computes
+the content: sections of blocks (a paragraph, a table, a figure, ...), plain text and data;
+only the tables arrive as HTML, from pandas' ``to_html(escape=True)``.
+
 Missing values: an unsettled response has a NaN settling time. Every table and plot
 counts such runs and says so; histograms leave them out; the empirical CDFs are over all
 runs, so a curve ends at the settled fraction.
@@ -18,7 +23,6 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import html
 import io
 import json
 import math
@@ -29,6 +33,8 @@ from typing import Any, Sequence
 
 import numpy as np
 import pandas as pd
+
+from markupsafe import Markup
 
 from gimbal_mc.jobs import store
 from gimbal_mc.jobs.spec import CampaignSpec
@@ -57,27 +63,8 @@ COUNT_COLUMNS = ("n", "n_nan", "n_pairs", "n_wins", "n_ties", "n_losses", "succe
 BASELINE_COLOR = "#4d4d4d"
 GAIN_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#17becf")
 
-CSS = """
-body { font-family: sans-serif; margin: 2em auto; max-width: 1100px; color: #222; line-height: 1.4; }
-h1 { border-bottom: 2px solid #444; padding-bottom: 0.2em; }
-h2 { border-bottom: 1px solid #aaa; margin-top: 2em; }
-table { border-collapse: collapse; margin: 0.8em 0; font-size: 0.85em; }
-th, td { border: 1px solid #bbb; padding: 0.2em 0.5em; text-align: right; }
-th { background: #eee; overflow-wrap: anywhere; min-width: 3.5em; }
-.tbl-wrap { max-width: 100%; overflow-x: auto; }
-#verdict { border: 2px solid #444; background: #f7f7f2; padding: 0.4em 1em; margin: 1em 0; }
-#verdict h2 { margin-top: 0.3em; border: 0; }
-#verdict li { margin: 0.25em 0; }
-#verdict .conclusion { font-weight: bold; }
-figure { margin: 1em 0; }
-figure img { max-width: 100%; height: auto; }
-figcaption { font-size: 0.9em; color: #444; }
-pre { background: #f6f6f6; border: 1px solid #ddd; padding: 0.8em; overflow-x: auto; font-size: 0.85em; }
-.note { color: #8a4b00; }
-dl.facts { display: grid; grid-template-columns: max-content auto; gap: 0.1em 1em; }
-dl.facts dt { font-weight: bold; }
-dl.facts dd { margin: 0; }
-"""
+#: the page's template and style sheet (package data, gimbal_mc.jobs/templates)
+TEMPLATES = Path(__file__).resolve().parent / "templates"
 
 
 # --------------------------------------------------------------------------- inputs
@@ -136,20 +123,24 @@ def _fmt(v: Any) -> str:
     return f"{float(v):.4g}"
 
 
-def _esc(text: Any) -> str:
-    return html.escape(str(text), quote=True)
-
-
-def table_html(frame: pd.DataFrame) -> str:
-    """A DataFrame as an HTML table: counts as integers, other numbers to 5 significant
-    digits, missing values as n/a."""
+def table_html(frame: pd.DataFrame) -> dict:
+    """A table block: the DataFrame as an HTML table (escaped by pandas), counts as integers,
+    other numbers to 5 significant digits, missing values as n/a."""
     frame = frame.copy()
     for col in frame.columns:
         if col in COUNT_COLUMNS and pd.api.types.is_numeric_dtype(frame[col]):
             frame[col] = frame[col].round().astype("Int64")
     html_text = frame.to_html(index=False, na_rep="n/a", float_format=lambda x: f"{x:.5g}", border=0,
                               classes="tbl", escape=True)
-    return f'<div class="tbl-wrap">\n{html_text}\n</div>\n'
+    return {"kind": "table", "html": Markup(html_text)}
+
+
+def _p(text: str, note: bool = False) -> dict:
+    return {"kind": "p", "text": text, "note": note}
+
+
+def _h3(text: str) -> dict:
+    return {"kind": "h3", "text": text}
 
 
 
@@ -237,15 +228,13 @@ class Figures:
             yield
 
 
-def img_html(png: bytes, alt: str, caption: str) -> str:
-    data = base64.b64encode(png).decode("ascii")
-    return (f'<figure><img alt="{_esc(alt)}" src="data:image/png;base64,{data}">'
-            f"<figcaption>{caption}</figcaption></figure>\n")
-
-
 # --------------------------------------------------------------------------- plots
 
-def distribution_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], metric: str) -> tuple[bytes, str]:
+#: a figure: (PNG bytes, caption, a note on missing values or None), both texts plain (the template escapes)
+FigureResult = tuple[bytes, str, "str | None"]
+
+
+def distribution_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], metric: str) -> FigureResult:
     """Histogram and empirical CDF of one metric, gain 0 and every other gain overlaid."""
     fig, (hist, ecdf) = figs.new(ncols=2)
     label = LABELS.get(metric, metric)
@@ -288,15 +277,13 @@ def distribution_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float
     ecdf.set_ylim(-0.02, 1.02)
     ecdf.set_title(f"{label}: empirical CDF (over all runs)")
     ecdf.legend(loc="lower right")
-    caption = f"{_esc(label)}: histogram (left) and empirical CDF (right), per gain."
-    if notes:
-        caption += (' <span class="note">Runs without a value (unsettled or failed) are left out of the '
-                    "histogram, and the CDF ends at the fraction of runs that have one. Without a value: "
-                    f"{_esc('; '.join(notes))}.</span>")
-    return figs.png(fig), caption
+    caption = f"{label}: histogram (left) and empirical CDF (right), per gain."
+    note = ("Runs without a value (unsettled or failed) are left out of the histogram, and the CDF ends at the "
+            f"fraction of runs that have one. Without a value: {'; '.join(notes)}.") if notes else None
+    return figs.png(fig), caption, note
 
 
-def paired_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], metric: str) -> tuple[bytes, str]:
+def paired_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], metric: str) -> FigureResult:
     """Histogram of the paired difference metric(gain) - metric(0) per non-zero gain."""
     others = [g for g in gains if g != 0]
     wide = runs.pivot(index="sample", columns="gain", values=metric)
@@ -327,18 +314,17 @@ def paired_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], met
         ax.legend(loc="best")
         if d.size - ok.size:
             notes.append(f"K_s = {g:g}: {d.size - ok.size} of {d.size} pairs")
-    caption = (f"Paired difference of the {_esc(label)} (same samples at both gains), with the mean (solid) "
+    caption = (f"Paired difference of the {label} (same samples at both gains), with the mean (solid) "
                "and zero (dashed); the mean is over every pair with both values.")
     if notes_range:
-        caption += f" {_esc('; '.join(notes_range))}."
-    if notes:
-        caption += (' <span class="note">Pairs where either run has no value (unsettled or failed) are left out: '
-                    f"{_esc('; '.join(notes))}.</span>")
-    return figs.png(fig), caption
+        caption += f" {'; '.join(notes_range)}."
+    note = (f"Pairs where either run has no value (unsettled or failed) are left out: {'; '.join(notes)}."
+            if notes else None)
+    return figs.png(fig), caption, note
 
 
 def level_figure(figs: Figures, tables: dict[str, pd.DataFrame], gains: Sequence[float],
-                 metric: str) -> tuple[bytes, str]:
+                 metric: str) -> FigureResult:
     """A level sweep: the mean of ``metric`` per gain against the dispersion level (left) and
     the paired differences gain minus W/O, mean (t CI) and p95 (paired bootstrap CI), with
     their bands (right): the benefit and its tail at each level."""
@@ -379,11 +365,11 @@ def level_figure(figs: Figures, tables: dict[str, pd.DataFrame], gains: Sequence
     left.legend(loc="best")
     if len(gains) > 1:
         right.legend(loc="best")
-    caption = (f"Benefit of sensitivity feedback against the dispersion level, {_esc(label)}: every level runs "
+    caption = (f"Benefit of sensitivity feedback against the dispersion level, {label}: every level runs "
                "the same draws (common random numbers across levels and gains), so the curves are paired. Right: "
                "the mean paired difference (solid) and the paired p95 difference (dotted, hatched band), "
                "negative = better with feedback.")
-    return figs.png(fig), caption
+    return figs.png(fig), caption, None
 
 
 def level_table(tables: dict[str, pd.DataFrame], metric: str) -> pd.DataFrame:
@@ -401,7 +387,7 @@ def level_table(tables: dict[str, pd.DataFrame], metric: str) -> pd.DataFrame:
     return out.sort_values(["feedback", "level_pct"], kind="stable")
 
 
-def tornado_figure(figs: Figures, sens: pd.DataFrame, gains: Sequence[float]) -> tuple[bytes, str] | None:
+def tornado_figure(figs: Figures, sens: pd.DataFrame, gains: Sequence[float]) -> FigureResult | None:
     """|Spearman rho| of each parameter: settling time at gain 0 and its benefit per non-zero gain."""
     panels = [(0.0, SETTLING, f"{LABELS[SETTLING]}, W/O (K_s = 0)")]
     panels += [(g, f"benefit:{SETTLING}", f"benefit ({gain_label(g, gains)} − W/O) in settling time, 2 % band")
@@ -444,10 +430,10 @@ def tornado_figure(figs: Figures, sens: pd.DataFrame, gains: Sequence[float]) ->
     caption = ("Tornado chart: the magnitude of the Spearman rank correlation of each dispersed parameter with the "
                "settling time (2 % band) without feedback and with its paired benefit; the signed value is "
                "printed at each bar.")
-    return figs.png(fig), caption
+    return figs.png(fig), caption, None
 
 
-def envelope_figure(figs: Figures, traj: pd.DataFrame, gains: Sequence[float], step_rad: float) -> tuple[bytes, str]:
+def envelope_figure(figs: Figures, traj: pd.DataFrame, gains: Sequence[float], step_rad: float) -> FigureResult:
     """p05 / p50 / p95 of beta over the samples at each t, per gain, with the 2 % band."""
     fig, (full, zoom) = figs.new(ncols=2, height=4.2)
     band = sorted((step_rad * 0.98, step_rad * 1.02))
@@ -484,18 +470,19 @@ def envelope_figure(figs: Figures, traj: pd.DataFrame, gains: Sequence[float], s
     full.legend(loc="lower right")
     caption = ("Percentile envelope (5th to 95th percentile, shaded; median, line, dashed for W/O) of the step "
                "response over "
-               f"the first samples of the campaign ({_esc('; '.join(counts))}), re-simulated with their "
+               f"the first samples of the campaign ({'; '.join(counts)}), re-simulated with their "
                "trajectories; the green band is ±2 % of the commanded step.")
-    return figs.png(fig), caption
+    return figs.png(fig), caption, None
 
 
 # --------------------------------------------------------------------------- sections
 
-def _section(ident: str, title: str, body: str) -> str:
-    return f'<section id="{ident}">\n<h2>{_esc(title)}</h2>\n{body}</section>\n'
+def _section(ident: str, title: str, blocks: list[dict]) -> dict:
+    """A section of the page: its anchor id, its heading and its blocks (see templates/report.html.j2)."""
+    return {"id": ident, "title": title, "blocks": blocks}
 
 
-def _runs_section(runs: pd.DataFrame, gains: Sequence[float]) -> str:
+def _runs_section(runs: pd.DataFrame, gains: Sequence[float]) -> dict:
     from gimbal_mc import engine
 
     rows = []
@@ -512,74 +499,73 @@ def _runs_section(runs: pd.DataFrame, gains: Sequence[float]) -> str:
         if other:
             row["status other"] = other
         rows.append(row)
-    body = ("<p>Runs per gain, how many have no settling time (the response did not stay in the band before "
-            "the horizon: NaN, left out of the histograms and of the paired differences), and the engine's "
-            "status counts.</p>\n")
-    return _section("runs", "Runs and unsettled responses", body + table_html(pd.DataFrame(rows)))
+    intro = _p("Runs per gain, how many have no settling time (the response did not stay in the band before "
+               "the horizon: NaN, left out of the histograms and of the paired differences), and the engine's "
+               "status counts.")
+    return _section("runs", "Runs and unsettled responses", [intro, table_html(pd.DataFrame(rows))])
 
 
-def _headline_section(tables: dict[str, pd.DataFrame]) -> str:
+def _headline_section(tables: dict[str, pd.DataFrame]) -> dict:
     parts = []
     marginal = tables["marginal"][tables["marginal"]["metric"].isin(HEADLINE)]
     cols = [c for c in ("level_pct", "feedback", "metric", "n", "n_nan", "mean", "p50", "p95", "max", "tolerance_upper",
                         "p_comply") if c in marginal and (c != "p_comply" or marginal[c].notna().any())]
-    parts.append("<h3>Per gain (marginal)</h3>\n<p>n: runs with a value; n_nan: runs without one (unsettled or "
-                 "failed); tolerance_upper: Wilks one-sided 95 %/95 % upper tolerance bound.</p>\n")
-    parts.append(table_html(marginal[cols]))
+    parts += [_h3("Per gain (marginal)"),
+              _p("n: runs with a value; n_nan: runs without one (unsettled or failed); tolerance_upper: Wilks "
+                 "one-sided 95 %/95 % upper tolerance bound."),
+              table_html(marginal[cols])]
     paired = tables.get("paired")
     if paired is not None and not paired.empty:
         paired = paired[paired["metric"].isin(HEADLINE)]
         cols = [c for c in ("level_pct", "feedback", "metric", "n_pairs", "mean_diff", "mean_diff_t_ci_low",
                             "mean_diff_t_ci_high", "win_rate", "win_wilson_ci_low", "win_wilson_ci_high",
                             "n_only_gain_settled", "n_only_baseline_settled") if c in paired]
-        parts.append("<h3>Paired against W/O (negative difference = better with feedback)</h3>\n"
-                     "<p>mean_diff: mean of metric(W) − metric(W/O) over the samples where both have a "
-                     "value, with its 95 % t interval; win_rate: share of pairs where W is better, with "
-                     "its Wilson 95 % interval; n_only_*: pairs where only one side has a value.</p>\n")
-        parts.append(table_html(paired[cols]))
+        parts += [_h3("Paired against W/O (negative difference = better with feedback)"),
+                  _p("mean_diff: mean of metric(W) − metric(W/O) over the samples where both have a value, with "
+                     "its 95 % t interval; win_rate: share of pairs where W is better, with its Wilson 95 % "
+                     "interval; n_only_*: pairs where only one side has a value."),
+                  table_html(paired[cols])]
     qd = tables.get("quantile_diff")
     if qd is not None and not qd.empty:
         cols = [c for c in ("level_pct", "feedback", "metric", "quantile", "q_gain", "q_baseline", "q_diff",
                             "q_diff_boot_ci_low", "q_diff_boot_ci_high", "n_censored_gain", "n_censored_baseline",
                             "censored") if c in qd]
-        parts.append("<h3>The tail, paired: quantile differences W − W/O</h3>\n<p>q_gain, q_baseline: the p50 to "
-                     "p99 of W and of W/O on the same samples; q_diff their difference with its 95 % paired "
-                     "bootstrap interval (pair indices resampled). A run without a settling time counts as the "
-                     "horizon t_end (n_censored_*); censored = the quantile falls on such runs, so it is a bound. "
-                     "|x| for the signed steady-state error.</p>\n")
-        parts.append(table_html(qd[cols]))
+        parts += [_h3("The tail, paired: quantile differences W − W/O"),
+                  _p("q_gain, q_baseline: the p50 to p99 of W and of W/O on the same samples; q_diff their "
+                     "difference with its 95 % paired bootstrap interval (pair indices resampled). A run without "
+                     "a settling time counts as the horizon t_end (n_censored_*); censored = the quantile falls "
+                     "on such runs, so it is a bound. |x| for the signed steady-state error."),
+                  table_html(qd[cols])]
     wb = tables.get("worse_by")
     if wb is not None and not wb.empty:
         cols = [c for c in ("level_pct", "feedback", "metric", "threshold", "n_pairs_compared", "n_worse", "p_worse",
                             "p_worse_wilson_ci_low", "p_worse_wilson_ci_high", "worst_diff") if c in wb]
-        parts.append("<h3>How often W is worse on the same sample</h3>\n<p>p_worse: share of pairs where W is "
-                     "worse than W/O by more than the threshold (Wilson 95 % interval); worst_diff: the worst "
-                     "pair.</p>\n")
-        parts.append(table_html(wb[cols]))
+        parts += [_h3("How often W is worse on the same sample"),
+                  _p("p_worse: share of pairs where W is worse than W/O by more than the threshold (Wilson 95 % "
+                     "interval); worst_diff: the worst pair."),
+                  table_html(wb[cols])]
     compliance = tables.get("compliance")
     if compliance is not None and not compliance.empty:
         cols = [c for c in ("level_pct", "feedback", "requirement", "n", "successes", "probability", "cp_ci_low",
                             "cp_ci_high") if c in compliance]
-        parts.append("<h3>Requirements</h3>\n<p>Probability of meeting each requirement (a run without a value "
-                     "fails it), with the Clopper-Pearson 95 % interval.</p>\n")
-        parts.append(table_html(compliance[cols]))
-    return _section("headline", "Headline statistics", "".join(parts))
+        parts += [_h3("Requirements"),
+                  _p("Probability of meeting each requirement (a run without a value fails it), with the "
+                     "Clopper-Pearson 95 % interval."),
+                  table_html(compliance[cols])]
+    return _section("headline", "Headline statistics", parts)
 
 
-def _verdict_section(verdict: dict | None) -> str:
+def _verdict_section(verdict: dict | None) -> dict:
     if verdict is None:
-        return _section("verdict", "Verdict", '<p class="note">No verdict.json: rerun the campaign\'s statistics '
-                        "(gimbal-mc run DIR --resume) to compute it.</p>\n")
-    items = []
-    for entry in verdict["gains"]:
-        first, *rest = entry["sentences"]
-        items.append(f'<li><span class="conclusion">{_esc(first)}</span> ' + " ".join(_esc(x) for x in rest) + "</li>")
+        return _section("verdict", "Verdict", [_p("No verdict.json: rerun the campaign's statistics "
+                                                  "(gimbal-mc run DIR --resume) to compute it.", note=True)])
+    # per (level, gain): its first sentence (the conclusion) in bold, then the others
+    items = [(e["sentences"][0], e["sentences"][1:]) for e in verdict["gains"]]
     tail = verdict["sentences"][sum(len(e["sentences"]) for e in verdict["gains"]):]
-    items += [f"<li>{_esc(x)}</li>" for x in tail]
-    body = ("<p>Computed from the statistics below: better or worse means the 95 % interval of the paired "
-            "difference excludes 0; the tail is the paired p95 difference.</p>\n<ul>\n" + "\n".join(items)
-            + "\n</ul>\n")
-    return _section("verdict", "Verdict", body)
+    items += [(None, [x]) for x in tail]
+    intro = _p("Computed from the statistics below: better or worse means the 95 % interval of the paired "
+               "difference excludes 0; the tail is the paired p95 difference.")
+    return _section("verdict", "Verdict", [intro, {"kind": "verdict", "items": items}])
 
 
 def provenance(path: Path) -> dict[str, str]:
@@ -591,32 +577,31 @@ def provenance(path: Path) -> dict[str, str]:
             if k.startswith(b"gimbal_mc.") and k not in (b"gimbal_mc.spec", b"gimbal_mc.verdict")}
 
 
-def _provenance_section(prov: dict[str, str]) -> str:
+def _provenance_section(prov: dict[str, str]) -> dict:
     from gimbal_mc.engine.params import SPEC_BY_NAME
 
-    items = [(k, prov[k]) for k in ("version", "git_commit", "preset", "preset_sha256", "seed") if k in prov]
-    body = "<dl class=\"facts\">\n" + "".join(f"<dt>{_esc(k)}</dt><dd><code>{_esc(v or 'none')}</code></dd>\n"
-                                               for k, v in items) + "</dl>\n"
+    items = [(k, prov[k] or "none") for k in ("version", "git_commit", "preset", "preset_sha256", "seed") if k in prov]
+    blocks = [{"kind": "facts", "items": items, "code": True}]
     if "parameters" in prov:
         params = json.loads(prov["parameters"])
         nominal = pd.DataFrame([{"parameter": k, "value": v, "unit": SPEC_BY_NAME[k].unit if k in SPEC_BY_NAME else ""}
                                 for k, v in params["nominal"].items()])
         options = "; ".join(f"{k} = {v}" for k, v in sorted(params["options"].items()))
-        body += ("<p>Nominal parameters (the preset's; dispersed ones vary around them):</p>\n"
-                 + table_html(nominal.set_index("parameter").T.reset_index(drop=True))
-                 + f"<p>Options used: {_esc(options)} (v_limit_V null: no limit).</p>\n")
-    return _section("provenance", "Provenance (as recorded in every Parquet file)", body)
+        blocks += [_p("Nominal parameters (the preset's; dispersed ones vary around them):"),
+                   table_html(nominal.set_index("parameter").T.reset_index(drop=True)),
+                   _p(f"Options used: {options} (v_limit_V null: no limit).")]
+    return _section("provenance", "Provenance (as recorded in every Parquet file)", blocks)
 
 
-def _cases_section(runs: pd.DataFrame) -> str:
+def _cases_section(runs: pd.DataFrame) -> dict:
     cols = ["case", "feedback", "overshoot_pct", "settling_time_2pct_s", "settling_time_5pct_s"]
     frame = runs.sort_values(["sample", "gain"], kind="stable")[[c for c in cols if c in runs]]
-    body = ("<p>One row per case and gain (a design with few cases: the values themselves instead of their "
-            "distributions). n/a: no value (unsettled).</p>\n")
-    return _section("cases", "Cases", body + table_html(frame))
+    intro = _p("One row per case and gain (a design with few cases: the values themselves instead of their "
+               "distributions). n/a: no value (unsettled).")
+    return _section("cases", "Cases", [intro, table_html(frame)])
 
 
-def _facts(spec: CampaignSpec, runs: pd.DataFrame, runs_version: str | None) -> str:
+def _facts(spec: CampaignSpec, runs: pd.DataFrame, runs_version: str | None) -> dict:
     items = [("campaign", spec.name), ("design", spec.design),
              ("sampler", spec.sampler if spec.design == "sampled" else "n/a"),
              ("samples", str(runs["sample"].nunique())),
@@ -626,7 +611,7 @@ def _facts(spec: CampaignSpec, runs: pd.DataFrame, runs_version: str | None) -> 
              ("gimbal-mc version", store.package_version())]
     if runs_version is not None and runs_version != store.package_version():
         items.append(("runs written by version", runs_version))
-    return "<dl class=\"facts\">\n" + "".join(f"<dt>{_esc(k)}</dt><dd>{_esc(v)}</dd>\n" for k, v in items) + "</dl>\n"
+    return {"kind": "facts", "items": items, "code": False}
 
 
 # --------------------------------------------------------------------------- the report
@@ -654,11 +639,9 @@ def build_report(out_dir: Path | str) -> Path:
         sections = _sections(spec, spec_text, runs, summary, sens, traj, figs)
     sections.insert(len(sections) - 1, _provenance_section(prov))
     # the verdict first, above the fold: it is what the campaign was run to find out
-    doc = ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
-           f"<title>{_esc(spec.name)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n"
-           f"<h1>{_esc(spec.name)}</h1>\n{_verdict_section(verdict)}{_facts(spec, runs, runs_version)}"
-           + "".join(sections)
-           + f"<footer><p>gimbal-mc {_esc(store.package_version())}</p></footer>\n</body>\n</html>\n")
+    doc = template().render(name=spec.name, verdict=_verdict_section(verdict),
+                            facts=_facts(spec, runs, runs_version), sections=sections,
+                            version=store.package_version())
     path = out / REPORT
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(doc, encoding="utf-8")
@@ -666,9 +649,18 @@ def build_report(out_dir: Path | str) -> Path:
     return path
 
 
+def template():
+    """The page's Jinja2 template; autoescape on, so that no text of the spec or the data is markup."""
+    import jinja2
+
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES), autoescape=True, trim_blocks=True,
+                             lstrip_blocks=True, keep_trailing_newline=True, undefined=jinja2.StrictUndefined)
+    return env.get_template("report.html.j2")
+
+
 def _sections(spec: CampaignSpec, spec_text: str, runs: pd.DataFrame, summary: dict[str, pd.DataFrame],
               sens: pd.DataFrame,
-              traj: pd.DataFrame, figs: Figures) -> list[str]:
+              traj: pd.DataFrame, figs: Figures) -> list[dict]:
     gains = sorted(float(g) for g in spec.gains)
     others = [g for g in gains if g != 0]
     n_samples = int(runs["sample"].nunique())
@@ -676,38 +668,40 @@ def _sections(spec: CampaignSpec, spec_text: str, runs: pd.DataFrame, summary: d
     sections = [_runs_section(runs, gains), _headline_section(summary)]
     levels = spec.sweep_levels()
     if levels is not None:
-        body = "".join(_fig(level_figure(figs, summary, gains, m), f"{m} against the dispersion level")
-                       for m in (SETTLING, "overshoot_pct") if m in runs)
-        body += (f"<p>{_esc(SETTLING)}: the paired mean and p95 differences W − W/O at each level, with their "
-                 "95 % intervals (t; paired bootstrap).</p>\n" + table_html(level_table(summary, SETTLING)))
-        sections.append(_section("levels", "Benefit against the dispersion level", body))
+        blocks = [_fig(level_figure(figs, summary, gains, m), f"{m} against the dispersion level")
+                  for m in (SETTLING, "overshoot_pct") if m in runs]
+        blocks += [_p(f"{SETTLING}: the paired mean and p95 differences W − W/O at each level, with their "
+                      "95 % intervals (t; paired bootstrap)."), table_html(level_table(summary, SETTLING))]
+        sections.append(_section("levels", "Benefit against the dispersion level", blocks))
         # the distributions and the paired histogram below are of the widest level
         runs = runs[runs["level_pct"].to_numpy() == max(levels)]
     if case_table:
         sections.append(_cases_section(runs))
     else:
-        body = "".join(_fig(distribution_figure(figs, runs, gains, m), f"distribution of {m}")
-                       for m in (SETTLING, "overshoot_pct") if m in runs)
+        blocks = [_fig(distribution_figure(figs, runs, gains, m), f"distribution of {m}")
+                  for m in (SETTLING, "overshoot_pct") if m in runs]
         title = "Distributions: settling time and overshoot, W versus W/O"
         if levels is not None:
             title += f" (the widest level, ±{max(levels):g} %)"
-        sections.append(_section("distributions", title, body))
+        sections.append(_section("distributions", title, blocks))
         if others:
             sections.append(_section("paired", "Paired differences of the settling time",
-                                     _fig(paired_figure(figs, runs, gains, SETTLING),
-                                          "paired difference of settling_time_2pct_s")))
+                                     [_fig(paired_figure(figs, runs, gains, SETTLING),
+                                           "paired difference of settling_time_2pct_s")]))
     tornado = tornado_figure(figs, sens, gains)
     sections.append(_section("drivers", "Drivers: Spearman rank correlation",
-                             _fig(tornado, "tornado chart") if tornado is not None else
-                             '<p class="note">No dispersed parameter: no rank correlations.</p>\n'))
+                             [_fig(tornado, "tornado chart") if tornado is not None else
+                              _p("No dispersed parameter: no rank correlations.", note=True)]))
     step_rad = spec.sim_options().step_rad
     sections.append(_section("envelope", "Step-response envelope",
-                             _fig(envelope_figure(figs, traj, gains, step_rad), "step response envelope")))
+                             [_fig(envelope_figure(figs, traj, gains, step_rad), "step response envelope")]))
     pretty = json.dumps(json.loads(spec_text), indent=2, sort_keys=True, ensure_ascii=False)
-    sections.append(_section("spec", "Campaign spec", f"<pre>{_esc(pretty)}</pre>\n"))
+    sections.append(_section("spec", "Campaign spec", [{"kind": "pre", "text": pretty}]))
     return sections
 
 
-def _fig(result: tuple[bytes, str], alt: str) -> str:
-    png, caption = result
-    return img_html(png, alt, caption)
+def _fig(result: FigureResult, alt: str) -> dict:
+    """A figure block: the PNG as base64 (a data URI in the page), its alt text, caption and note."""
+    png, caption, note = result
+    return {"kind": "figure", "png_base64": base64.b64encode(png).decode("ascii"), "alt": alt, "caption": caption,
+            "note": note}
