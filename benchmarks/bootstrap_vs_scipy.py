@@ -10,10 +10,10 @@ samples with ``--metrics`` metric columns, ``--resamples`` resamples (the defaul
 * ``bootstrap_mean_p95(with_p95=False)``: the mean only, of every metric's paired difference
   (stats.paired_benefit). scipy: one ``scipy.stats.bootstrap`` of the stacked columns (axis 0).
 
-(The paired quantile bootstrap, measured here too in commit fef094b, was 1.1x faster than
-scipy's and has been replaced by it.) Both sides draw the same resamples (the same generator, the same batches), so the CIs are
+Both sides draw the same resamples (the same generator, the same batches), so the CIs are
 compared to round-off: the number printed is the largest difference relative to the width.
-CPU seconds (process_time) as well as wall seconds, since the machine may be shared.
+(The paired quantile bootstrap, measured here too at commit fef094b, was 1.1x faster than
+scipy's and has been replaced by it.) CPU seconds (process_time) as well as wall seconds, since the machine may be shared.
 """
 
 from __future__ import annotations

@@ -115,14 +115,6 @@ def gain_color(gains: Sequence[float], gain: float) -> str:
     return GAIN_COLORS[others.index(gain) % len(GAIN_COLORS)]
 
 
-def _fmt(v: Any) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "n/a"
-    if isinstance(v, (int, np.integer)):
-        return str(int(v))
-    return f"{float(v):.4g}"
-
-
 def table_html(frame: pd.DataFrame) -> dict:
     """A table block: the DataFrame as an HTML table (escaped by pandas), counts as integers,
     other numbers to 5 significant digits, missing values as n/a."""
@@ -231,7 +223,7 @@ class Figures:
 # --------------------------------------------------------------------------- plots
 
 #: a figure: (PNG bytes, caption, a note on missing values or None), both texts plain (the template escapes)
-FigureResult = tuple[bytes, str, "str | None"]
+FigureResult = tuple[bytes, str, str | None]
 
 
 def distribution_figure(figs: Figures, runs: pd.DataFrame, gains: Sequence[float], metric: str) -> FigureResult:

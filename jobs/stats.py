@@ -27,7 +27,9 @@ Documented choices
 * Bootstrap: :func:`scipy.stats.bootstrap`, ``method="percentile"`` by default (BCa needs a
   jackknife, O(n^2), ~10x slower at n = 20000 and undefined for constant data; pass
   ``method="BCa"`` for small tables), vectorized, ``n_boot`` resamples, seeded per
-  (gain, metric) so a result does not depend on which other metrics are asked for. When a
+  (gain, metric) so a result does not depend on which other metrics are asked for. The
+  marginal (mean, p95) and the paired mean differences use :func:`bootstrap_mean_p95`, the
+  same percentile bootstrap on shared resamples, kept for its measured speed. When a
   group has more than ``max_boot_values`` (20000) finite values the bootstrap runs on a
   seeded subsample of that size, without replacement: the interval is then slightly wider
   (conservative) than the full-data one; ``n_boot_values`` reports the size used.

@@ -232,7 +232,8 @@ def test_report_shows_what_the_campaign_files_say(campaign):
     assert_table_shows(tables[1], paired[["feedback", "metric", "n_pairs", "mean_diff", "mean_diff_t_ci_low",
                                           "mean_diff_t_ci_high", "win_rate", "win_wilson_ci_low",
                                           "win_wilson_ci_high", "n_only_gain_settled", "n_only_baseline_settled"]])
-    assert tables[2][0][:3] == ["feedback", "metric", "quantile"] and len(tables[2]) == len(summary["quantile_diff"]) + 1
+    assert tables[2][0][:3] == ["feedback", "metric", "quantile"]
+    assert len(tables[2]) == len(summary["quantile_diff"]) + 1
     assert_table_shows(tables[-1], summary["compliance"][["feedback", "requirement", "n", "successes", "probability",
                                                           "cp_ci_low", "cp_ci_high"]])
     runs = pq.read_table(campaign / "runs.parquet").to_pandas()
