@@ -19,6 +19,6 @@ def test_a_non_utf8_spec_file_is_exit_2_naming_the_file(tmp_path, command):
     args = [a.replace("OUT", str(tmp_path / "out")) for a in command]
     proc = subprocess.run([sys.executable, "-m", "gimbal_mc.service.cli", args[0], str(spec), *args[1:]], cwd=ROOT,
                           capture_output=True, text=True, timeout=120,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+                          env={**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")})
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr and "latin1.toml" in proc.stderr and "UTF-8" in proc.stderr

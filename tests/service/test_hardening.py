@@ -101,6 +101,7 @@ def test_numbers_stay_numbers(client, change, field):
 @pytest.mark.parametrize("change, field", [
     ({"options": {"step_rad": 1e308}}, "options.step_rad"),
     ({"options": {"max_events": 1e30}}, "options.max_events"),
+    ({"options": {"max_events": 10**30}}, "options.max_events"),
     ({"options": {"max_events": 2**63}}, "options.max_events"),
     ({"dispersions": {"T_C": {"kind": "normal", "sigma_pct": 1e308, "truncate": True}}},
      "dispersions.T_C.normal.sigma_pct"),
@@ -225,7 +226,8 @@ def test_a_full_disk_on_submit_is_a_problem_detail(tmp_path):
 
 def test_the_factory_refuses_an_exposed_bind_without_a_real_token(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("GIMBAL_MC_")}
-    env.update(PYTHONPATH=str(ROOT), GIMBAL_MC_DATA_DIR=str(tmp_path / "d"))
+    env.update(PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               GIMBAL_MC_DATA_DIR=str(tmp_path / "d"))
     factory = [sys.executable, "-m", "uvicorn", "--factory", "gimbal_mc.service.app:create_app",
                "--port", str(free_port())]
     for extra, extra_env in (([ "--host", "0.0.0.0"], {}), ([f"--host=::"], {}),
