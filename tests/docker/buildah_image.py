@@ -190,7 +190,9 @@ def parquet_difference(a: bytes, b: bytes) -> dict[bytes, tuple[bytes, bytes]] |
 
     (body_a, meta_a), (body_b, meta_b) = split(a), split(b)
     assert body_a == body_b, "the data pages differ (not only the footer)"
-    assert meta_a.to_dict() == meta_b.to_dict(), "the row groups or column chunks differ"
+    # serialized_size is the footer's own length, which the longer commit changes
+    layout_a, layout_b = ({k: v for k, v in m.to_dict().items() if k != "serialized_size"} for m in (meta_a, meta_b))
+    assert layout_a == layout_b, "the row groups or column chunks differ"
     schema_a, schema_b = (pq.read_schema(pa.BufferReader(x)) for x in (a, b))
     assert schema_a.remove_metadata().equals(schema_b.remove_metadata(), check_metadata=True), \
         "the Arrow schemas (types or field metadata) differ"
