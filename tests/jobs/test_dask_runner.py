@@ -12,7 +12,6 @@ import pytest
 from gimbal_mc.jobs.dask_runner import DaskRunner, SchedulerError, make_runner
 from gimbal_mc.jobs.queue import JobQueue, JobStatus
 from gimbal_mc.jobs.run import LocalRunner, run_campaign
-from gimbal_mc.jobs.spec import CampaignSpec
 from gimbal_mc.jobs.worker import Worker
 
 SPEC = {
@@ -22,14 +21,6 @@ SPEC = {
     "requirements": ["settling_time_5pct_s <= 40"],
 }
 FILES = ("runs.parquet", "summary.parquet", "sensitivity.parquet")
-
-
-def spec(**changes):
-    return CampaignSpec.from_mapping({**SPEC, **changes})
-
-
-def contents(out):
-    return {name: (out / name).read_bytes() for name in FILES}
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +60,7 @@ def _scheduler_tasks(dask_scheduler):
     return len(dask_scheduler.tasks)
 
 
-def test_dask_results_are_bitwise_identical_to_the_local_runner(client, tmp_path):
+def test_dask_results_are_bitwise_identical_to_the_local_runner(spec, contents, client, tmp_path):
     local = tmp_path / "local"
     run_campaign(spec(), local, chunk=36, runner=LocalRunner())
     runner = DaskRunner(client)
@@ -86,7 +77,7 @@ def test_dask_results_are_bitwise_identical_to_the_local_runner(client, tmp_path
     assert len(per_worker) == 2 and min(per_worker.values()) >= 2, per_worker
 
 
-def test_chunks_in_flight_are_bounded_and_closing_cancels_them(client):
+def test_chunks_in_flight_are_bounded_and_closing_cancels_them(spec, client):
     runner = DaskRunner(client, in_flight_per_thread=2)
     assert runner.in_flight_limit() == 4  # 2 workers x 1 thread x 2
     segments = [(a, a + 2) for a in range(0, 36, 2)]
@@ -102,7 +93,7 @@ def test_chunks_in_flight_are_bounded_and_closing_cancels_them(client):
     assert client.run_on_scheduler(_scheduler_tasks) == 0  # nothing left running or held
 
 
-def test_a_queued_job_through_dask_equals_a_direct_run(client, tmp_path):
+def test_a_queued_job_through_dask_equals_a_direct_run(spec, contents, client, tmp_path):
     reference = tmp_path / "reference"
     run_campaign(spec(seed=22), reference, chunk=36)
     queue = JobQueue(tmp_path / "data")
@@ -121,7 +112,7 @@ def test_a_queued_job_through_dask_equals_a_direct_run(client, tmp_path):
     queue.close()
 
 
-def test_a_runner_made_from_the_scheduler_address(client, tmp_path):
+def test_a_runner_made_from_the_scheduler_address(spec, contents, client, tmp_path):
     runner = make_runner(client.scheduler.address)
     try:
         assert isinstance(runner, DaskRunner)

@@ -7,7 +7,6 @@ import pyarrow.parquet as pq
 import pytest
 
 from gimbal_mc.jobs.run import CampaignError, run_campaign
-from gimbal_mc.jobs.spec import CampaignSpec
 from gimbal_mc.service.cli import main
 
 SPEC = {
@@ -20,16 +19,8 @@ FILES = ("runs.parquet", "summary.parquet", "sensitivity.parquet", "summary_marg
          "summary_quantile_diff.parquet", "summary_worse_by.parquet", "verdict.json")
 
 
-def spec(**changes):
-    return CampaignSpec.from_mapping({**SPEC, **changes})
-
-
-def contents(out):
-    return {name: (out / name).read_bytes() for name in FILES}
-
-
 @pytest.fixture(scope="module")
-def reference_run(tmp_path_factory):
+def reference_run(spec, contents, tmp_path_factory):
     out = tmp_path_factory.mktemp("one_chunk")
     run_campaign(spec(), out, chunk=30)
     return out, contents(out)
@@ -50,7 +41,7 @@ def test_results_are_complete_and_carry_provenance(reference_run):
     assert json.loads((out / "spec.json").read_text())["seed"] == 11
 
 
-def test_bitwise_identical_across_chunk_sizes_and_threads(reference_run, tmp_path):
+def test_bitwise_identical_across_chunk_sizes_and_threads(spec, contents, reference_run, tmp_path):
     _, expected = reference_run
     run_campaign(spec(), tmp_path / "chunk7", chunk=7)
     assert contents(tmp_path / "chunk7") == expected
@@ -63,7 +54,7 @@ def test_bitwise_identical_across_chunk_sizes_and_threads(reference_run, tmp_pat
     assert contents(tmp_path / "one_thread") == expected
 
 
-def test_interrupted_then_resumed_run_is_identical_and_loses_nothing(reference_run, tmp_path):
+def test_interrupted_then_resumed_run_is_identical_and_loses_nothing(spec, contents, reference_run, tmp_path):
     _, expected = reference_run
     out = tmp_path / "interrupted"
     partial = run_campaign(spec(), out, chunk=8, stop_after_chunks=2)
@@ -74,7 +65,7 @@ def test_interrupted_then_resumed_run_is_identical_and_loses_nothing(reference_r
     assert contents(out) == expected
 
 
-def test_directory_guards(reference_run, tmp_path):
+def test_directory_guards(spec, reference_run, tmp_path):
     out, _ = reference_run
     with pytest.raises(CampaignError, match="--resume"):
         run_campaign(spec(), out, chunk=30)
@@ -112,17 +103,17 @@ def test_cli_run_and_summarize(tmp_path, capsys):
     assert main(["summarize", str(tmp_path / "missing")]) == 2
 
 
-def adaptive_spec(target):
+def adaptive_spec(spec, target):
     return spec(n_samples=8, adaptive={"target_halfwidth_s": target, "max_samples": 24,
                                        "metric": "settling_time_5pct_s"})
 
 
-def test_adaptive_stopping_stops_at_a_checkpoint_whatever_the_chunk(tmp_path):
-    loose = run_campaign(adaptive_spec(1e6), tmp_path / "loose", chunk=5)
+def test_adaptive_stopping_stops_at_a_checkpoint_whatever_the_chunk(spec, contents, tmp_path):
+    loose = run_campaign(adaptive_spec(spec, 1e6), tmp_path / "loose", chunk=5)
     assert loose.n_samples == 8 and loose.n_rows == 16
-    tight = run_campaign(adaptive_spec(1e-12), tmp_path / "tight", chunk=5)
+    tight = run_campaign(adaptive_spec(spec, 1e-12), tmp_path / "tight", chunk=5)
     assert tight.n_samples == 24 and tight.n_rows == 48  # never narrow enough: the cap
-    other = run_campaign(adaptive_spec(1e-12), tmp_path / "tight3", chunk=3)
+    other = run_campaign(adaptive_spec(spec, 1e-12), tmp_path / "tight3", chunk=3)
     assert contents(tmp_path / "tight3") == contents(tmp_path / "tight")
     # samples are the same as a fixed-size run's first samples
     fixed = run_campaign(spec(n_samples=24), tmp_path / "fixed", chunk=24)
@@ -131,7 +122,7 @@ def test_adaptive_stopping_stops_at_a_checkpoint_whatever_the_chunk(tmp_path):
     assert other.n_samples == fixed.n_samples == 24
 
 
-def test_saltelli_campaign_writes_sobol_indices(tmp_path):
+def test_saltelli_campaign_writes_sobol_indices(spec, tmp_path):
     s = spec(n_samples=8, sampler="saltelli")
     run_campaign(s, tmp_path / "sobol", chunk=13)
     sens = pq.read_table(tmp_path / "sobol" / "sensitivity.parquet").to_pandas()
@@ -144,7 +135,7 @@ def test_saltelli_campaign_writes_sobol_indices(tmp_path):
     assert (sens[sens.method == "spearman"].shape[0]) > 0
 
 
-def test_level_sweep_runs_every_level_on_the_same_draws(tmp_path):
+def test_level_sweep_runs_every_level_on_the_same_draws(spec, contents, tmp_path):
     import numpy as np
     import pandas as pd
 
@@ -189,7 +180,7 @@ def test_level_sweep_runs_every_level_on_the_same_draws(tmp_path):
     assert contents(tmp_path / "one_chunk") == contents(out)
 
 
-def test_level_sweep_errors_name_the_field():
+def test_level_sweep_errors_name_the_field(spec):
     from pydantic import ValidationError
 
     with pytest.raises(ValidationError, match=r"levels_pct: at the 125% level, dispersions.K_V: .*outside the physical range"):
@@ -202,7 +193,7 @@ def test_level_sweep_errors_name_the_field():
         spec(levels_pct=[-5])
 
 
-def test_adaptive_stopping_with_several_gains_waits_for_the_widest_interval(tmp_path):
+def test_adaptive_stopping_with_several_gains_waits_for_the_widest_interval(spec, tmp_path):
     import numpy as np
     import pandas as pd
 
@@ -229,7 +220,7 @@ def test_adaptive_stopping_with_several_gains_waits_for_the_widest_interval(tmp_
     assert result.n_samples == expected
 
 
-def test_progress_moves_by_samples_within_a_chunk_and_finalizing_is_announced(tmp_path, monkeypatch):
+def test_progress_moves_by_samples_within_a_chunk_and_finalizing_is_announced(spec, contents, tmp_path, monkeypatch):
     """With the default runner the bar hears of every sub-batch of a chunk, not only of
     the chunk, then of the finalizing phase; the result is the same bytes as a run
     without progress (one batch per chunk)."""

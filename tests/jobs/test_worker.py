@@ -11,7 +11,6 @@ import pytest
 from gimbal_mc.jobs import store
 from gimbal_mc.jobs.queue import JobQueue, JobStatus
 from gimbal_mc.jobs.run import LocalRunner, run_campaign, simulate_chunk
-from gimbal_mc.jobs.spec import CampaignSpec
 from gimbal_mc.jobs.worker import Worker, default_chunk
 
 SPEC = {
@@ -22,16 +21,8 @@ FILES = ("runs.parquet", "summary.parquet", "sensitivity.parquet")
 FAST = dict(heartbeat_s=0.1, stale_after_s=1.0, poll_s=0.05)
 
 
-def spec(**changes):
-    return CampaignSpec.from_mapping({**SPEC, **changes})
-
-
-def contents(out):
-    return {name: (out / name).read_bytes() for name in FILES}
-
-
 @pytest.fixture(scope="module")
-def reference(tmp_path_factory):
+def reference(spec, contents, tmp_path_factory):
     out = tmp_path_factory.mktemp("reference")
     run_campaign(spec(), out, chunk=24)
     return contents(out)
@@ -72,13 +63,13 @@ def parts(queue, job_id):
     return sorted(store.completed_segments(queue.job_dir(job_id)))
 
 
-def test_default_chunk_depends_on_the_spec_alone():
+def test_default_chunk_depends_on_the_spec_alone(spec):
     assert default_chunk(spec()) == 10
     assert default_chunk(spec(n_samples=1000)) == 50
     assert default_chunk(spec(n_samples=10**6)) == 2000
 
 
-def test_a_job_runs_to_the_same_bytes_as_a_direct_run(tmp_path, reference):
+def test_a_job_runs_to_the_same_bytes_as_a_direct_run(spec, contents, tmp_path, reference):
     queue = JobQueue(tmp_path)
     worker = Worker(queue, **FAST)
     job = queue.submit(spec())[0]
@@ -97,7 +88,7 @@ def test_a_job_runs_to_the_same_bytes_as_a_direct_run(tmp_path, reference):
     queue.close()
 
 
-def test_a_failing_job_is_failed_with_its_message_and_the_worker_goes_on(tmp_path, reference):
+def test_a_failing_job_is_failed_with_its_message_and_the_worker_goes_on(spec, contents, tmp_path, reference):
     queue = JobQueue(tmp_path)
     bad = queue.submit(spec())[0]
     good = queue.submit(spec())[0]
@@ -117,7 +108,7 @@ def test_a_failing_job_is_failed_with_its_message_and_the_worker_goes_on(tmp_pat
     queue.close()
 
 
-def test_cancel_while_running_stops_after_the_chunk_in_flight(tmp_path):
+def test_cancel_while_running_stops_after_the_chunk_in_flight(spec, tmp_path):
     queue = JobQueue(tmp_path)
     runner = GatedRunner()
     worker = Worker(queue, runner=runner, chunk=6, **FAST)
@@ -151,7 +142,7 @@ def test_cancel_while_running_stops_after_the_chunk_in_flight(tmp_path):
     queue.close()
 
 
-def test_a_clean_stop_requeues_and_another_worker_finishes_identically(tmp_path, reference):
+def test_a_clean_stop_requeues_and_another_worker_finishes_identically(spec, contents, tmp_path, reference):
     queue = JobQueue(tmp_path)
     runner = GatedRunner()
     first = Worker(queue, runner=runner, chunk=6, name="first", **FAST)
@@ -180,7 +171,7 @@ def test_a_clean_stop_requeues_and_another_worker_finishes_identically(tmp_path,
     queue.close()
 
 
-def test_start_up_recovers_a_dead_workers_job(tmp_path, reference):
+def test_start_up_recovers_a_dead_workers_job(spec, contents, tmp_path, reference):
     queue = JobQueue(tmp_path)
     job = queue.submit(spec())[0]
     queue.claim("killed")
@@ -230,7 +221,7 @@ time.sleep(600)
 """
 
 
-def test_a_worker_process_killed_mid_job_loses_nothing(tmp_path, reference):
+def test_a_worker_process_killed_mid_job_loses_nothing(spec, contents, tmp_path, reference):
     """kill -9 of the process running a job: the job stays RUNNING until its heartbeat
     goes stale, then another worker requeues and resumes it, to the same bytes."""
     import signal
@@ -262,7 +253,7 @@ def test_a_worker_process_killed_mid_job_loses_nothing(tmp_path, reference):
     queue.close()
 
 
-def test_a_job_requeued_under_a_live_worker_is_finished_once(tmp_path, reference):
+def test_a_job_requeued_under_a_live_worker_is_finished_once(spec, contents, tmp_path, reference):
     """The worker looked dead (its job was requeued) but was not: it claims the job
     back, and the job still ends SUCCESSFUL with the uninterrupted run's bytes."""
     queue = JobQueue(tmp_path)
