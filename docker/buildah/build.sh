@@ -36,6 +36,17 @@ graphroot = "$cache/storage-$driver"
 runroot = "$cache/run-$driver"
 EOF
 export CONTAINERS_STORAGE_CONF=$cache/storage.conf
+# overlay needs a filesystem under graphroot that takes overlay mounts (not every one
+# does, e.g. an overlay itself): mount an empty container once, and fall back to vfs
+if [ "$driver" = overlay ] && [ -z "${BUILDAH_DRIVER:-}" ]; then
+    probe=$(buildah from scratch 2>/dev/null) && buildah mount "$probe" >/dev/null 2>&1 \
+        && ok=1 || ok=0
+    [ -n "${probe:-}" ] && buildah rm "$probe" >/dev/null 2>&1
+    if [ "$ok" = 0 ]; then
+        echo "build.sh: overlay mounts fail under $cache; using the vfs driver" >&2
+        exec env BUILDAH_DRIVER=vfs bash "$0" "$@"
+    fi
+fi
 
 now() { date +%s.%N; }
 elapsed() { awk -v a="$1" -v b="$(now)" 'BEGIN { printf "%.1f", b - a }'; }
