@@ -3,6 +3,7 @@
 #
 #   docker build -f docker/Dockerfile -t gimbal-mc .        (from the repository root)
 #   docker run --rm -p 8000:8000 -e GIMBAL_MC_TOKEN=... gimbal-mc
+#   docker/buildah/build.sh        (no daemon, no registry: buildah on a Debian-made base)
 FROM python:3.11-slim
 
 # NUMBA_CACHE_DIR: the kernels compiled below are written here, a directory the
