@@ -46,7 +46,9 @@ def test_the_wheel_has_one_top_level_package(wheel):
     assert top - dist_info == {"gimbal_mc"}, sorted(top)
     # the three folders are mapped into it, with their data files
     for needed in ("gimbal_mc/engine/__init__.py", "gimbal_mc/jobs/run.py", "gimbal_mc/service/cli.py",
-                   "gimbal_mc/service/routes/jobs.py", "gimbal_mc/engine/presets/paper.toml"):
+                   "gimbal_mc/service/routes/jobs.py", "gimbal_mc/engine/presets/paper.toml",
+                   "gimbal_mc/service/templates/jobs.html", "gimbal_mc/service/static/app.js",
+                   "gimbal_mc/jobs/templates/report.html.j2", "gimbal_mc/examples/dispersion-25pct.toml"):
         assert needed in names, needed
     assert not any(n.startswith("gimbal_mc/") and "tests/" in n for n in names)
     with zipfile.ZipFile(wheel) as zf:
@@ -61,7 +63,7 @@ def test_installing_beside_pypis_service_leaves_it_working(wheel, tmp_path):
     # system site packages give the venv gimbal-mc's dependencies without a second download
     subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True, timeout=120)
     python = venv / "bin" / "python"
-    _pip(python, "install", "--no-deps", "service==0.6.0")
+    _pip(python, "install", "service==0.6.0")  # with its own dependencies (python-daemon, ...)
 
     def service_file() -> str:
         proc = subprocess.run([str(python), "-c", "import service, pathlib; print(pathlib.Path(service.__file__).read_bytes().hex())"],
