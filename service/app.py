@@ -36,7 +36,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from gimbal_mc.jobs.queue import JobQueue
 from gimbal_mc.jobs.spec import CampaignSpec
 from gimbal_mc.service.routes import Problem, install_problem_handlers, problem_response
-from gimbal_mc.service.routes.jobs import status_json
+from gimbal_mc.service.routes.documents import status_json
 from gimbal_mc.service.routes.processes import _prefers_html
 from gimbal_mc.service.settings import ENV_PREFIX, Settings, is_loopback
 
@@ -191,7 +191,7 @@ def launcher_host(argv: list[str] | None = None, environ: dict[str, str] | None 
     return environ.get("UVICORN_HOST")
 
 
-#: ``GET /jobs/{id}`` with an id of the queue's alphabet (routes.jobs.JOB_ID)
+#: ``GET /jobs/{id}`` with an id of the queue's alphabet (routes.documents.JOB_ID)
 STATUS_PATH = re.compile(r"^/jobs/([A-Za-z0-9_-]{1,64})$")
 
 
@@ -203,7 +203,7 @@ class JobStatusFastPath:
     middleware cost more than the query and the encoding themselves: 0.16-0.24 ms per
     request in the app through the router against 0.07 ms here; under uvicorn 0.7-0.8 ms
     of server CPU per request against 0.43 ms (measured on the 2-core machine). The body
-    is the route's own (``routes.jobs.status_json``); everything else, an unknown id (the
+    is the route's own (``routes.documents.status_json``); everything else, an unknown id (the
     route's 404 problem) included, goes on to the app."""
 
     def __init__(self, app: ASGIApp, queue: JobQueue):

@@ -8,7 +8,6 @@ ever joined to a file system path, so a download cannot leave the data directory
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import stat as stat_mod
@@ -20,59 +19,15 @@ from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Res
 
 from gimbal_mc.jobs.queue import Job, JobStatus
 from gimbal_mc.service.routes import OGC_EXCEPTION, Problem
-from gimbal_mc.service.routes.processes import PARQUET, PROCESS_ID, _link
+from gimbal_mc.service.routes.documents import JOB_ID, PARQUET, RESULT_FILES, job_status, link as _link, status_json
 
 router = APIRouter()
 
-#: ids the queue hands out are token_urlsafe: this alphabet, and never long
-JOB_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-#: the downloadable files of a finished job: URL name -> (file in the job dir, media type)
-RESULT_FILES = {
-    "runs.parquet": ("runs.parquet", PARQUET),
-    "summary.parquet": ("summary.parquet", PARQUET),
-    "sensitivity.parquet": ("sensitivity.parquet", PARQUET),
-}
 #: chunk files of an unfinished job (jobs.store.part_path's names)
 PART_NAME = re.compile(r"^runs-\d{10}-\d{10}\.parquet$")
 FINISHED = (JobStatus.SUCCESSFUL, JobStatus.FAILED, JobStatus.DISMISSED)
 #: the largest list offset (SQLite's OFFSET is a signed 64-bit integer; no queue is near it)
 MAX_OFFSET = 2**53
-
-
-def _iso(value) -> str | None:
-    return None if value is None else value.isoformat().replace("+00:00", "Z")
-
-
-def job_links(job: Job) -> list[dict[str, str]]:
-    base = f"/jobs/{job.id}"
-    links = [_link(base, "self", title="status"), _link(base, "monitor", title="status")]
-    if job.status is JobStatus.SUCCESSFUL:
-        links += [_link(f"{base}/results", "http://www.opengis.net/def/rel/ogc/1.0/results", title="results"),
-                  _link(f"{base}/results/runs.parquet", "enclosure", PARQUET, "runs.parquet"),
-                  _link(f"{base}/results/summary.parquet", "enclosure", PARQUET, "summary.parquet"),
-                  _link(f"{base}/results/sensitivity.parquet", "enclosure", PARQUET, "sensitivity.parquet"),
-                  _link(f"{base}/results/summary", "describedby", title="summary (JSON)"),
-                  _link(f"{base}/report", "alternate", "text/html", "report")]
-    return links
-
-
-def job_status(job: Job) -> dict[str, Any]:
-    """OGC statusInfo of ``job``, with the campaign's sample counts."""
-    return {"jobID": job.id, "processID": PROCESS_ID, "type": "process", "name": job.name,
-            "status": job.status.value, "message": job.message, "progress": job.progress,
-            "samples_done": job.samples_done, "samples_total": job.samples_total, "priority": job.priority,
-            "created": _iso(job.created), "started": _iso(job.started), "finished": _iso(job.finished),
-            "updated": _iso(job.updated), "links": job_links(job)}
-
-
-def status_json(queue, job_id: str) -> bytes | None:
-    """The body of ``GET /jobs/{job_id}`` (what JSONResponse would encode), or None for
-    an unknown or malformed id. Shared by the route and by service.app.JobStatusFastPath."""
-    job = queue.get(job_id) if JOB_ID.match(job_id) else None
-    if job is None:
-        return None
-    return json.dumps(job_status(job), ensure_ascii=False, allow_nan=False, indent=None,
-                      separators=(",", ":")).encode("utf-8")
 
 
 def _get_job(request: Request, job_id: str) -> Job:

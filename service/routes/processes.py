@@ -20,8 +20,8 @@ from pydantic import ValidationError
 
 from gimbal_mc.jobs.spec import CampaignSpec
 from gimbal_mc.service.routes import OGC_EXCEPTION, Problem, field_errors, summarize_errors
+from gimbal_mc.service.routes.documents import PARQUET, PROCESS_ID, job_status, link as _link
 
-PROCESS_ID = "dispersion-campaign"
 PROCESS_PATH = f"/processes/{PROCESS_ID}"
 EXECUTION_PATH = f"{PROCESS_PATH}/execution"
 #: wrapper members of an OGC execute request besides ``inputs``; accepted and ignored
@@ -31,7 +31,6 @@ RESULT_OUTPUTS = {
     "summary": ("summary.parquet", "statistics per gain and metric, paired benefit, compliance"),
     "sensitivity": ("sensitivity.parquet", "parameter drivers: Spearman ranking, Sobol indices for saltelli"),
 }
-PARQUET = "application/vnd.apache.parquet"
 
 router = APIRouter()
 
@@ -39,13 +38,6 @@ router = APIRouter()
 @functools.cache
 def spec_schema() -> dict[str, Any]:
     return CampaignSpec.model_json_schema()
-
-
-def _link(href: str, rel: str, type_: str = "application/json", title: str | None = None) -> dict[str, str]:
-    link = {"href": href, "rel": rel, "type": type_}
-    if title:
-        link["title"] = title
-    return link
 
 
 def _prefers_html(accept: str) -> bool:
@@ -296,7 +288,6 @@ async def execute(request: Request,
                                                        description="same key, same job (200 on replay)"),
                   priority: int = Query(0, ge=-100, le=100, description="higher runs first; FIFO within one")):
     from gimbal_mc.jobs.queue import QueueFull
-    from gimbal_mc.service.routes.jobs import job_status
 
     import sqlite3
 
