@@ -290,18 +290,25 @@ class JobQueue:
             row = db.execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
         return None if row is None else Job._from_row(row)
 
-    def list(self, *, status: JobStatus | None = None, limit: int = 50, offset: int = 0) -> list[Job]:
-        """Newest first; ``status`` filters."""
-        where, args = _status_filter(status)
-        with self._snapshot() as db:
-            rows = db.execute(f"SELECT * FROM jobs {where} ORDER BY seq DESC LIMIT ? OFFSET ?",
-                              (*args, int(limit), int(offset))).fetchall()
-        return [Job._from_row(r) for r in rows]
+    def list(self, *, status: JobStatus | None = None, limit: int = 50, offset: int = 0,
+             where: "JobFilter | None" = None) -> list[Job]:
+        """Newest first; ``status`` or ``where`` filters."""
+        return self.page(where or JobFilter.of(status), limit=limit, offset=offset)[0]
 
-    def count(self, status: JobStatus | None = None) -> int:
-        where, args = _status_filter(status)
+    def count(self, status: JobStatus | None = None, where: "JobFilter | None" = None) -> int:
+        sql, args = (where or JobFilter.of(status)).sql(time.time())
         with self._snapshot() as db:
-            return db.execute(f"SELECT count(*) FROM jobs {where}", args).fetchone()[0]
+            return db.execute(f"SELECT count(*) FROM jobs {sql}", args).fetchone()[0]
+
+    def page(self, where: "JobFilter", *, limit: int = 50, offset: int = 0) -> tuple[list[Job], int]:
+        """(the jobs ``where`` selects, newest first, from ``offset``; how many it selects
+        in all), both from one read transaction, so the page and its count agree."""
+        sql, args = where.sql(time.time())
+        with self._snapshot() as db:
+            rows = db.execute(f"SELECT * FROM jobs {sql} ORDER BY seq DESC LIMIT ? OFFSET ?",
+                              (*args, int(limit), int(offset))).fetchall()
+            matched = db.execute(f"SELECT count(*) FROM jobs {sql}", args).fetchone()[0]
+        return [Job._from_row(r) for r in rows], matched
 
     def counts(self) -> dict[JobStatus, int]:
         """Jobs per status; every status is a key (0 when none)."""
@@ -463,7 +470,45 @@ def valid_id(job_id: Any) -> bool:
     return isinstance(job_id, str) and ID_PATTERN.fullmatch(job_id) is not None
 
 
-def _status_filter(status: JobStatus | str | None) -> tuple[str, tuple]:
-    if status is None:
-        return "", ()
-    return "WHERE status = ?", (JobStatus(status).value,)
+@dataclass(frozen=True)
+class JobFilter:
+    """Which jobs a listing selects; every field given must hold (AND), and an empty
+    ``statuses`` selects nothing. Times are UTC epoch seconds.
+
+    ``created_from``/``created_to``: the creation time, both ends inclusive (None: open).
+    ``min_duration_s``/``max_duration_s``: seconds from start to finish, or to now for a
+    running job; a job that has not started has no duration and is not selected."""
+
+    statuses: tuple[JobStatus, ...] | None = None
+    created_from: float | None = None
+    created_to: float | None = None
+    min_duration_s: float | None = None
+    max_duration_s: float | None = None
+
+    @classmethod
+    def of(cls, status: JobStatus | str | None) -> "JobFilter":
+        return cls(statuses=None if status is None else (JobStatus(status),))
+
+    def sql(self, now: float) -> tuple[str, tuple]:
+        """``WHERE ...`` (or "") and its arguments; every value is a bound parameter."""
+        terms: list[str] = []
+        args: list[Any] = []
+        if self.statuses is not None:
+            if not self.statuses:
+                return "WHERE 0", ()
+            terms.append(f"status IN ({', '.join('?' * len(self.statuses))})")
+            args += [JobStatus(s).value for s in self.statuses]
+        if self.created_from is not None:
+            terms.append("created >= ?")
+            args.append(float(self.created_from))
+        if self.created_to is not None:
+            terms.append("created <= ?")
+            args.append(float(self.created_to))
+        duration = "(coalesce(finished, ?) - started)"
+        if self.min_duration_s is not None:
+            terms.append(f"started IS NOT NULL AND {duration} >= ?")
+            args += [now, float(self.min_duration_s)]
+        if self.max_duration_s is not None:
+            terms.append(f"started IS NOT NULL AND {duration} <= ?")
+            args += [now, float(self.max_duration_s)]
+        return ("WHERE " + " AND ".join(f"({t})" for t in terms) if terms else ""), tuple(args)

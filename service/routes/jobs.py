@@ -19,7 +19,8 @@ from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Res
 
 from gimbal_mc.jobs.queue import Job, JobStatus
 from gimbal_mc.service.routes import OGC_EXCEPTION, Problem
-from gimbal_mc.service.routes.documents import JOB_ID, PARQUET, RESULT_FILES, job_status, link as _link, status_json
+from gimbal_mc.service.routes.documents import (JOB_ID, PARQUET, PROCESS_ID, RESULT_FILES, job_status, link as _link,
+                                                status_json)
 
 router = APIRouter()
 
@@ -39,16 +40,79 @@ def _get_job(request: Request, job_id: str) -> Job:
 
 # --------------------------------------------------------------------------- jobs
 
-@router.get("/jobs", summary="Jobs, newest first (paged; filter by status)")
-def list_jobs(request: Request, status: JobStatus | None = Query(None, description="only jobs with this status"),
+def _instant(text: str, parameter: str) -> float:
+    """An RFC 3339 date-time as UTC epoch seconds (no offset: UTC); a 422 naming ``parameter``."""
+    from datetime import datetime, timezone
+
+    try:
+        value = datetime.fromisoformat(text.strip())
+    except ValueError:
+        raise _bad_query(parameter, f"{text!r} is not an RFC 3339 date-time (e.g. 2025-01-31T12:00:00Z) "
+                                    "nor '..'", "datetime_parsing") from None
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=timezone.utc)
+    return value.timestamp()
+
+
+def _bad_query(parameter: str, message: str, kind: str, **allowed) -> Problem:
+    entry = {"field": f"query.{parameter}", "message": message, "type": kind}
+    if allowed:
+        entry["allowed"] = allowed
+    return Problem(422, f"query.{parameter}: {message}", title="Invalid request", errors=[entry])
+
+
+def _datetime_range(text: str) -> tuple[float | None, float | None]:
+    """OGC's ``datetime``: an instant, or an interval ``start/end`` with either end open
+    (``..`` or empty). An instant selects the jobs created within that second (creation
+    times have sub-second digits no client could match exactly)."""
+    if "/" not in text:
+        t = _instant(text, "datetime")
+        return t, t + 1.0 - 1e-6 if t == int(t) else t
+    start, _, end = text.partition("/")
+    if "/" in end:
+        raise _bad_query("datetime", f"{text!r} has more than one '/' (allowed: START/END, either '..')",
+                         "datetime_interval")
+    lo = None if start.strip() in ("", "..") else _instant(start, "datetime")
+    hi = None if end.strip() in ("", "..") else _instant(end, "datetime")
+    if lo is not None and hi is not None and lo > hi:
+        raise _bad_query("datetime", f"the interval {text!r} ends before it starts", "datetime_interval")
+    return lo, hi
+
+
+@router.get("/jobs", summary="Jobs, newest first (paged; filtered as OGC API - Processes Part 1 defines)")
+def list_jobs(request: Request,
+              process_ids: list[str] | None = Query(None, alias="processID",
+                                                    description="only jobs of these processes (repeatable)"),
+              status: list[JobStatus] | None = Query(None, description="only jobs with these statuses (repeatable)"),
+              datetime: str | None = Query(None, max_length=200, description="created at an instant, or in an "
+                                           "interval START/END (RFC 3339; '..' leaves an end open)"),
+              min_duration: int | None = Query(None, alias="minDuration", ge=0, le=MAX_OFFSET,
+                                               description="only jobs that ran at least this many seconds"),
+              max_duration: int | None = Query(None, alias="maxDuration", ge=0, le=MAX_OFFSET,
+                                               description="only jobs that ran at most this many seconds"),
               limit: int = Query(50, ge=1, le=1000), offset: int = Query(0, ge=0, le=MAX_OFFSET)):
-    queue = request.app.state.queue
-    jobs = queue.list(status=status, limit=limit, offset=offset)
-    matched = queue.count(status)
+    from urllib.parse import urlencode
+
+    from gimbal_mc.jobs.queue import JobFilter
+
+    if min_duration is not None and max_duration is not None and min_duration > max_duration:
+        raise _bad_query("maxDuration", f"{max_duration} is below minDuration = {min_duration}", "greater_than_equal",
+                         ge=min_duration)
+    created_from, created_to = _datetime_range(datetime) if datetime is not None else (None, None)
+    where = JobFilter(statuses=None if status is None else tuple(status), created_from=created_from,
+                      created_to=created_to, min_duration_s=min_duration, max_duration_s=max_duration)
+    if process_ids is not None and PROCESS_ID not in process_ids:
+        # this server runs one process: asking only for others selects nothing (never all)
+        where = JobFilter(statuses=())
+    jobs, matched = request.app.state.queue.page(where, limit=limit, offset=offset)
+
+    filters: list[tuple[str, Any]] = [("processID", p) for p in process_ids or ()]
+    filters += [("status", s.value) for s in status or ()]
+    filters += [(k, v) for k, v in (("datetime", datetime), ("minDuration", min_duration),
+                                    ("maxDuration", max_duration)) if v is not None]
 
     def page(off: int) -> str:
-        query = f"limit={limit}&offset={off}" + (f"&status={status.value}" if status else "")
-        return f"/jobs?{query}"
+        return "/jobs?" + urlencode([("limit", limit), ("offset", off), *filters])
 
     links = [_link(page(offset), "self")]
     if offset + limit < matched:
@@ -214,7 +278,8 @@ def _check_range(request: Request, response: FileResponse, size: int) -> None:
                                "allowed": {"lt": size}}]) from None
 
 
-@router.api_route("/jobs/{job_id}/results/parts/{name}", methods=["GET", "HEAD"], summary="One finished chunk of an unfinished job")
+@router.get("/jobs/{job_id}/results/parts/{name}", summary="One finished chunk of an unfinished job", operation_id="getPartFile")
+@router.head("/jobs/{job_id}/results/parts/{name}", summary="One finished chunk of an unfinished job (headers only)", operation_id="headPartFile")
 def part_file(request: Request, job_id: str, name: str):
     job = _get_job(request, job_id)
     if not PART_NAME.match(name):
@@ -222,7 +287,8 @@ def part_file(request: Request, job_id: str, name: str):
     return _file(request, _job_dir(request, job) / "parts" / name, PARQUET, filename=name)
 
 
-@router.api_route("/jobs/{job_id}/results/{name}", methods=["GET", "HEAD"], summary="A result file (runs, summary or sensitivity Parquet)")
+@router.get("/jobs/{job_id}/results/{name}", summary="A result file (runs, summary, sensitivity or a tidy summary table, Parquet)", operation_id="getResultFile")
+@router.head("/jobs/{job_id}/results/{name}", summary="A result file (runs, summary, sensitivity or a tidy summary table, Parquet) (headers only)", operation_id="headResultFile")
 def result_file(request: Request, job_id: str, name: str):
     job = _get_job(request, job_id)
     if name not in RESULT_FILES:
@@ -233,7 +299,8 @@ def result_file(request: Request, job_id: str, name: str):
     return _file(request, _job_dir(request, job) / fname, media, filename=f"{job.id}-{fname}")
 
 
-@router.api_route("/jobs/{job_id}/report", methods=["GET", "HEAD"], summary="The campaign's HTML report")
+@router.get("/jobs/{job_id}/report", summary="The campaign's HTML report", operation_id="getReport")
+@router.head("/jobs/{job_id}/report", summary="The campaign's HTML report (headers only)", operation_id="headReport")
 def report(request: Request, job_id: str):
     job = _get_job(request, job_id)
     _require_results(request, job)

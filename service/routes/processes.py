@@ -33,6 +33,10 @@ RESULT_OUTPUTS = {
 }
 
 router = APIRouter()
+#: the OGC API - Processes Part 1 conformance classes this service implements
+CONFORMANCE = ("core", "json", "job-list", "dismiss")
+#: the version of the OpenAPI document at /openapi.json (FastAPI's), as its media type names it
+OPENAPI_MEDIA = "application/vnd.oai.openapi+json;version=3.1"
 
 
 @functools.cache
@@ -60,7 +64,7 @@ def _prefers_html(accept: str) -> bool:
 
 LANDING_LINKS = [
     _link("/", "self", title="this document"),
-    _link("/openapi.json", "service-desc", "application/vnd.oai.openapi+json;version=3.0", "the API definition"),
+    _link("/openapi.json", "service-desc", OPENAPI_MEDIA, "the API definition"),
     _link("/docs", "service-doc", "text/html", "the API documentation"),
     _link("/conformance", "http://www.opengis.net/def/rel/ogc/1.0/conformance", title="conformance classes"),
     _link("/processes", "http://www.opengis.net/def/rel/ogc/1.0/processes", title="processes"),
@@ -94,7 +98,10 @@ def landing(request: Request):
 @router.get("/conformance", summary="OGC conformance classes")
 def conformance():
     base = "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/"
-    return {"conformsTo": [base + c for c in ("core", "json", "oas30", "job-list", "dismiss")]}
+    # no oas30: /openapi.json is OpenAPI 3.1 (FastAPI writes the JSON Schema 2020-12 that
+    # pydantic produces), and a 3.0 client reading it on the strength of that claim would
+    # misread its schemas (type lists, const, exclusiveMinimum as a number)
+    return {"conformsTo": [base + c for c in CONFORMANCE]}
 
 
 def process_summary() -> dict[str, Any]:

@@ -351,3 +351,40 @@ def test_purge_waits_until_a_dismissed_jobs_worker_has_let_go(queue):
     time.sleep(0.05)
     assert queue.purge_finished(0.0) == []
     assert queue.purge_finished(0.0, detach_grace_s=0.01) == [other.id]
+
+
+def test_job_filter_selects_in_the_query_by_status_creation_time_and_duration(queue):
+    from gimbal_mc.jobs.queue import JobFilter
+
+    ids = [queue.submit(spec(name=f"j{i}"))[0].id for i in range(5)]
+    # creation 1000 s apart, and known start/finish times, so every bound is exact
+    with queue.transaction() as db:
+        for i, job_id in enumerate(ids):
+            db.execute("UPDATE jobs SET created = ? WHERE id = ?", (1000.0 * (i + 1), job_id))
+    for job_id in ids[:3]:
+        assert queue.claim("w").id == job_id
+    queue.finish(ids[0], "w", JobStatus.SUCCESSFUL)
+    queue.finish(ids[1], "w", JobStatus.FAILED, "boom")
+    with queue.transaction() as db:
+        db.execute("UPDATE jobs SET started = 0, finished = 10 WHERE id = ?", (ids[0],))
+        db.execute("UPDATE jobs SET started = 0, finished = 100 WHERE id = ?", (ids[1],))
+    # ids[2] is running (duration: until now), ids[3], ids[4] have not started
+
+    def sel(**kw):
+        jobs, matched = queue.page(JobFilter(**kw), limit=10)
+        assert matched == len(jobs) == queue.count(where=JobFilter(**kw))
+        return [j.id for j in jobs]
+
+    assert sel() == ids[::-1]
+    assert sel(statuses=(JobStatus.SUCCESSFUL, JobStatus.FAILED)) == [ids[1], ids[0]]
+    assert sel(statuses=()) == []
+    assert sel(created_from=2000.0, created_to=4000.0) == [ids[3], ids[2], ids[1]]
+    assert sel(created_to=1000.0) == [ids[0]]
+    assert sel(min_duration_s=10, max_duration_s=100) == [ids[1], ids[0]]
+    assert sel(max_duration_s=50) == [ids[2], ids[0]]  # the running job started just now
+    assert sel(min_duration_s=101) == []
+    assert sel(min_duration_s=0, statuses=(JobStatus.RUNNING,)) == [ids[2]]
+    assert sel(statuses=(JobStatus.ACCEPTED,), created_from=5000.0) == [ids[4]]
+    # the page and its count come from one snapshot; paging keeps the count
+    jobs, matched = queue.page(JobFilter(), limit=2, offset=1)
+    assert [j.id for j in jobs] == [ids[3], ids[2]] and matched == 5

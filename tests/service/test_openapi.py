@@ -1,0 +1,125 @@
+"""The OpenAPI document and the OGC job list against a real server: unique operationIds,
+conformance classes that match the document, and ``GET /jobs`` filtered by processID,
+status, datetime and duration (OGC API - Processes Part 1), bad values as 422s."""
+
+from __future__ import annotations
+
+import collections
+
+import pytest
+
+from conftest import LiveServer
+from gimbal_mc.jobs.queue import JobQueue, JobStatus
+from gimbal_mc.jobs.spec import CampaignSpec
+
+SPEC = {"name": "listed", "seed": 3, "n_samples": 10, "t_end_s": 5.0, "gains": [0.0],
+        "dispersions": {"K_V": {"kind": "uniform", "pct": 10}}}
+#: creation times of the five jobs (UTC): 2025-01-01T00:00:00Z and then one hour apart
+T0 = 1735689600.0
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    """A server over a queue filled beforehand: two successful, one failed, one dismissed
+    and one running (a worker of another name, whose heartbeat never goes stale here), so
+    the server's own worker finds nothing to run and every status stays as set."""
+    base = tmp_path_factory.mktemp("openapi")
+    # retention far beyond 2025: the purger must not delete the finished jobs dated then
+    srv = LiveServer(base, stale_after_s=86400, heartbeat_s=1, result_retention_days=1e6)
+    queue = JobQueue(srv.data_dir)
+    ids = [queue.submit(CampaignSpec.from_mapping({**SPEC, "name": f"job{i}"}))[0].id for i in range(5)]
+    for job_id in ids:
+        queue.claim("elsewhere")
+    for job_id, status in zip(ids, (JobStatus.SUCCESSFUL, JobStatus.SUCCESSFUL, JobStatus.FAILED)):
+        queue.finish(job_id, "elsewhere", status, "")
+    queue.cancel(ids[3])
+    with queue.transaction() as db:
+        for i, job_id in enumerate(ids):
+            db.execute("UPDATE jobs SET created = ?, started = ?, finished = CASE WHEN finished IS NULL"
+                       " THEN NULL ELSE ? END WHERE id = ?",
+                       (T0 + 3600 * i, T0 + 3600 * i, T0 + 3600 * i + 60 * (i + 1), job_id))
+        db.execute("UPDATE jobs SET heartbeat = 1e12 WHERE id = ?", (ids[4],))
+    queue.close()
+    srv.start()
+    yield srv, ids
+    srv.kill()
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    with server[0].client() as c:
+        yield c
+
+
+def listed(client, **params) -> list[str]:
+    r = client.get("/jobs", params=params)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["numberMatched"] == body["numberReturned"] == len(body["jobs"])
+    return [j["jobID"] for j in body["jobs"]]
+
+
+def test_every_operation_id_is_unique(client):
+    api = client.get("/openapi.json").json()
+    ids = [op["operationId"] for item in api["paths"].values() for method, op in item.items()
+           if method in ("get", "head", "post", "put", "patch", "delete", "options")]
+    assert ids, "no operations"
+    assert [k for k, n in collections.Counter(ids).items() if n > 1] == []
+    head = api["paths"]["/jobs/{job_id}/results/{name}"]
+    assert head["get"]["operationId"] != head["head"]["operationId"]
+
+
+def test_conformance_matches_the_document(client):
+    api = client.get("/openapi.json").json()
+    classes = client.get("/conformance").json()["conformsTo"]
+    base = "http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/"
+    assert {base + c for c in ("core", "json", "job-list", "dismiss")} <= set(classes)
+    # oas30 promises an OpenAPI 3.0 document; this one is 3.1, and says so in the landing link
+    assert api["openapi"].startswith("3.1.")
+    assert base + "oas30" not in classes
+    desc = next(link for link in client.get("/").json()["links"] if link["rel"] == "service-desc")
+    assert desc["type"].endswith(f"version={'.'.join(api['openapi'].split('.')[:2])}")
+
+
+def test_status_and_process_filters(server, client):
+    _, ids = server
+    assert listed(client) == ids[::-1]
+    assert listed(client, status="successful") == [ids[1], ids[0]]
+    assert listed(client, status=["failed", "running"]) == [ids[4], ids[2]]
+    assert listed(client, processID="dispersion-campaign") == ids[::-1]
+    assert listed(client, processID=["other", "dispersion-campaign"], status="dismissed") == [ids[3]]
+    # an unknown process is no match, not "no filter"
+    assert listed(client, processID="no-such-process") == []
+    job = client.get(f"/jobs/{ids[0]}").json()
+    assert job["seed"] == 3 and job["name"] == "job0"
+
+
+def test_datetime_and_duration_filters(server, client):
+    _, ids = server
+    assert listed(client, datetime="2025-01-01T01:00:00Z/2025-01-01T03:00:00Z") == [ids[3], ids[2], ids[1]]
+    assert listed(client, datetime="../2025-01-01T00:30:00Z") == [ids[0]]
+    assert listed(client, datetime="2025-01-01T03:30:00+00:00/..") == [ids[4]]
+    assert listed(client, datetime="2025-01-01T02:00:00Z") == [ids[2]]  # an instant: that second
+    # durations 60, 120, 180, 240 s for the finished jobs; the running one since 2025
+    assert listed(client, minDuration=100, maxDuration=200) == [ids[2], ids[1]]
+    assert listed(client, minDuration=10**6) == [ids[4]]
+    r = client.get("/jobs", params={"status": "successful", "limit": 1})
+    body = r.json()
+    assert body["numberMatched"] == 2 and body["numberReturned"] == 1
+    nxt = next(link["href"] for link in body["links"] if link["rel"] == "next")
+    assert "status=successful" in nxt and [j["jobID"] for j in client.get(nxt).json()["jobs"]] == [ids[0]]
+
+
+@pytest.mark.parametrize("params, field", [
+    ({"status": "done"}, "query.status"),
+    ({"datetime": "yesterday"}, "query.datetime"),
+    ({"datetime": "2025-01-02T00:00:00Z/2025-01-01T00:00:00Z"}, "query.datetime"),
+    ({"datetime": "a/b/c"}, "query.datetime"),
+    ({"minDuration": "-1"}, "query.minDuration"),
+    ({"minDuration": "10", "maxDuration": "5"}, "query.maxDuration"),
+])
+def test_bad_filters_are_422_naming_the_parameter(client, params, field):
+    r = client.get("/jobs", params=params)
+    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
+    fields = [e["field"] for e in r.json()["errors"]]
+    assert fields and all(f == field or f.startswith(field + ".") for f in fields), fields
