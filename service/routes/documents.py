@@ -13,6 +13,7 @@ import re
 from typing import Any
 
 from gimbal_mc.jobs.queue import Job, JobStatus
+from gimbal_mc.jobs.store import SUMMARY_KINDS
 
 PROCESS_ID = "dispersion-campaign"
 PARQUET = "application/vnd.apache.parquet"
@@ -25,9 +26,10 @@ RESULT_FILES = {
     "runs.parquet": ("runs.parquet", PARQUET),
     "summary.parquet": ("summary.parquet", PARQUET),
     "sensitivity.parquet": ("sensitivity.parquet", PARQUET),
-    **{f"summary_{k}.parquet": (f"summary_{k}.parquet", PARQUET)
-       for k in ("marginal", "paired", "quantile_diff", "worse_by", "compliance", "prediction_error")},
+    **{f"summary_{k}.parquet": (f"summary_{k}.parquet", PARQUET) for k in SUMMARY_KINDS},
 }
+#: the tidy summary tables' URL names, by kind (a campaign writes those its spec asks for)
+SUMMARY_FILES = {k: f"summary_{k}.parquet" for k in SUMMARY_KINDS}
 
 
 def link(href: str, rel: str, type_: str = "application/json", title: str | None = None) -> dict[str, str]:

@@ -8,6 +8,7 @@ ever joined to a file system path, so a download cannot leave the data directory
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import stat as stat_mod
@@ -19,8 +20,8 @@ from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Res
 
 from gimbal_mc.jobs.queue import Job, JobStatus
 from gimbal_mc.service.routes import OGC_EXCEPTION, Problem
-from gimbal_mc.service.routes.documents import (JOB_ID, PARQUET, PROCESS_ID, RESULT_FILES, job_status, link as _link,
-                                                status_json)
+from gimbal_mc.service.routes.documents import (JOB_ID, PARQUET, PROCESS_ID, RESULT_FILES, SUMMARY_FILES, job_status,
+                                                link as _link, status_json)
 
 router = APIRouter()
 
@@ -195,16 +196,45 @@ def _require_results(request: Request, job: Job) -> None:
 def results(request: Request, job_id: str):
     job = _get_job(request, job_id)
     _require_results(request, job)
+    job_dir = _job_dir(request, job)
     base = f"/jobs/{job.id}/results"
     out = {key: {"href": f"{base}/{name}", "type": media} for key, (name, media) in
            (("runs", RESULT_FILES["runs.parquet"]), ("summary", RESULT_FILES["summary.parquet"]),
             ("sensitivity", RESULT_FILES["sensitivity.parquet"]))}
+    # the tidy tables the campaign wrote (compliance needs requirements, prediction_error a prediction)
+    for kind, name in SUMMARY_FILES.items():
+        if _regular_file(job_dir / name, job_dir):
+            out[f"summary_{kind}"] = {"href": f"{base}/{name}", "type": PARQUET}
     out["summary_json"] = {"href": f"{base}/summary", "type": "application/json"}
     out["report"] = {"href": f"/jobs/{job.id}/report", "type": "text/html"}
     return out
 
 
-@router.get("/jobs/{job_id}/results/summary", summary="summary.parquet as JSON records (NaN as null)")
+def _regular_file(path: Path, job_dir: Path) -> bool:
+    """A plain file inside the job directory, reached through no symlink."""
+    try:
+        return stat_mod.S_ISREG(os.lstat(path).st_mode) and _inside(path, job_dir)
+    except OSError:
+        return False
+
+
+def _verdict(job_dir: Path, summary: Path) -> Any:
+    """The campaign's verdict: verdict.json, else the summary's ``gimbal_mc.verdict``
+    metadata (the same text), else None (a campaign from before verdicts)."""
+    path = job_dir / "verdict.json"
+    if _regular_file(path, job_dir):
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+        with os.fdopen(fd, "rb") as f:
+            return json.loads(f.read())
+    import pyarrow.parquet as pq
+
+    meta = pq.read_schema(summary).metadata or {}
+    text = meta.get(b"gimbal_mc.verdict")
+    return None if text is None else json.loads(text)
+
+
+@router.get("/jobs/{job_id}/results/summary",
+            summary="summary.parquet as JSON records (NaN as null), with the campaign's verdict")
 def summary_json(request: Request, job_id: str):
     import pandas as pd
 
@@ -214,9 +244,10 @@ def summary_json(request: Request, job_id: str):
     _require_results(request, job)
     job_dir = _job_dir(request, job)
     path = job_dir / "summary.parquet"
-    if path.is_symlink() or not path.is_file() or not _inside(path, job_dir):
+    if not _regular_file(path, job_dir):
         raise Problem(404, f"job {job.id} has no summary.parquet", title="No such result")
-    return {"jobID": job.id, "records": to_jsonable(pd.read_parquet(path).to_dict("records"))}
+    return {"jobID": job.id, "verdict": to_jsonable(_verdict(job_dir, path)),
+            "records": to_jsonable(pd.read_parquet(path).to_dict("records"))}
 
 
 def _file(request: Request, path: Path, media_type: str, filename: str | None = None) -> Response:

@@ -124,6 +124,28 @@ def test_submit_poll_download_equals_cli_run(live_server, client, done_job, cli_
     assert sorted(runs["sample"].unique()) == list(range(24)) and len(runs) == 48
 
 
+def test_tidy_summaries_and_the_verdict_are_served(client, done_job, cli_run, tmp_path):
+    job, _ = done_job
+    results = client.get(f"/jobs/{job['jobID']}/results").json()
+    written = sorted(p.name for p in cli_run.glob("summary_*.parquet"))
+    # SPEC has requirements but no prediction: compliance is there, prediction_error is not
+    assert "summary_compliance.parquet" in written and "summary_prediction_error.parquet" not in written
+    assert sorted(k for k in results if k.startswith("summary_") and k != "summary_json") == \
+        sorted(n.removesuffix(".parquet") for n in written)
+    for name in written:
+        r = client.get(results[name.removesuffix(".parquet")]["href"])
+        assert r.status_code == 200 and r.headers["content-type"] == PARQUET, name
+        (tmp_path / name).write_bytes(r.content)
+        assert pq.read_table(tmp_path / name).equals(pq.read_table(cli_run / name)), name
+    missing = client.get(f"/jobs/{job['jobID']}/results/summary_prediction_error.parquet")
+    assert missing.status_code == 404
+    verdict = client.get(f"/jobs/{job['jobID']}/results/summary").json()["verdict"]
+    assert verdict == json.loads((cli_run / "verdict.json").read_text())
+    assert verdict["sentences"] and verdict["metric"]
+    meta = pq.read_schema(cli_run / "summary_paired.parquet").metadata
+    assert json.loads(meta[b"gimbal_mc.verdict"]) == verdict
+
+
 def test_summary_json_matches_the_parquet(client, done_job, cli_run):
     job, _ = done_job
     records = client.get(f"/jobs/{job['jobID']}/results/summary").json()["records"]

@@ -140,20 +140,30 @@ def test_results_are_never_read_through_a_symlink(live_server, client, done_job,
     job_dir = live_server.data_dir / "jobs" / done_job
     secret = tmp_path / "secret.txt"
     secret.write_text("SECRET")
-    for name in ("summary.parquet", "report.html"):
+    verdict = client.get(f"/jobs/{done_job}/results/summary").json()["verdict"]
+    assert verdict["sentences"]
+    names = ("summary.parquet", "report.html", "summary_paired.parquet", "verdict.json")
+    for name in names:
         os.replace(job_dir / name, job_dir / (name + ".real"))
         os.symlink(secret, job_dir / name)
     try:
         for path in (f"/jobs/{done_job}/results/summary.parquet", f"/jobs/{done_job}/report",
-                     f"/jobs/{done_job}/results/summary"):
+                     f"/jobs/{done_job}/results/summary", f"/jobs/{done_job}/results/summary_paired.parquet"):
             r = client.get(path)
             assert b"SECRET" not in r.content
             problem(r, 404)
+        assert "summary_paired" not in client.get(f"/jobs/{done_job}/results").json()
+        # a symlinked verdict.json is not read: the verdict comes from the summary's metadata
+        os.unlink(job_dir / "summary.parquet")
+        os.replace(job_dir / "summary.parquet.real", job_dir / "summary.parquet")
+        assert client.get(f"/jobs/{done_job}/results/summary").json()["verdict"] == verdict
     finally:
-        for name in ("summary.parquet", "report.html"):
-            os.unlink(job_dir / name)
-            os.replace(job_dir / (name + ".real"), job_dir / name)
+        for name in names:
+            if (job_dir / (name + ".real")).exists():
+                os.unlink(job_dir / name)
+                os.replace(job_dir / (name + ".real"), job_dir / name)
     assert client.get(f"/jobs/{done_job}/results/summary.parquet").status_code == 200
+    assert client.get(f"/jobs/{done_job}/results/summary_paired.parquet").status_code == 200
 
     # a job directory that is itself a symlink: a 409, not a 500
     other = client.post(EXECUTE, json={**SPEC, "name": "moved"}).json()["jobID"]
