@@ -96,6 +96,9 @@ class Job:
     idempotency_key: str | None
     #: times the job was claimed (1 for a run that was never interrupted)
     attempts: int = 0
+    #: what a RUNNING job does after its last sample (``"finalizing"``: merge, statistics,
+    #: report), None while it simulates and once it has ended
+    phase: str | None = None
 
     @property
     def progress(self) -> int:
@@ -113,7 +116,7 @@ class Job:
                    started=_dt(row["started"]), finished=_dt(row["finished"]), updated=_dt(row["updated"]),
                    samples_done=row["samples_done"], samples_total=row["samples_total"],
                    message=row["message"], worker=row["worker"], idempotency_key=row["idempotency_key"],
-                   attempts=row["attempts"])
+                   attempts=row["attempts"], phase=row["phase"])
 
 
 # seq orders the queue (FIFO within a priority) and the listing (newest first): an
@@ -136,11 +139,14 @@ CREATE TABLE IF NOT EXISTS jobs (
     message         TEXT    NOT NULL DEFAULT '',
     worker          TEXT,
     idempotency_key TEXT    UNIQUE,
-    attempts        INTEGER NOT NULL DEFAULT 0
+    attempts        INTEGER NOT NULL DEFAULT 0,
+    phase           TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_queue ON jobs (status, priority DESC, seq);
 CREATE INDEX IF NOT EXISTS jobs_heartbeat ON jobs (status, heartbeat);
 """
+#: columns added after the first release of the table (name -> declaration)
+ADDED_COLUMNS = {"phase": "TEXT"}
 
 
 @dataclass
@@ -185,6 +191,11 @@ class JobQueue:
             for statement in SCHEMA.split(";"):
                 if statement.strip():
                     db.execute(statement)
+            # a queue file from before a column existed: add it (NULL in the old rows)
+            columns = {r["name"] for r in db.execute("PRAGMA table_info(jobs)")}
+            for column, decl in ADDED_COLUMNS.items():
+                if column not in columns:
+                    db.execute(f"ALTER TABLE jobs ADD COLUMN {column} {decl}")
 
     # ------------------------------------------------------------------ connections
     def _connection(self) -> "_Connection":
@@ -330,7 +341,7 @@ class JobQueue:
             now = time.time()
             row = db.execute(
                 "UPDATE jobs SET status = ?, worker = ?, heartbeat = ?, updated = ?,"
-                " started = coalesce(started, ?), attempts = attempts + 1"
+                " started = coalesce(started, ?), attempts = attempts + 1, phase = NULL"
                 " WHERE seq = (SELECT seq FROM jobs WHERE status = ? ORDER BY priority DESC, seq LIMIT 1)"
                 " RETURNING *",
                 (JobStatus.RUNNING.value, worker, now, now, now, JobStatus.ACCEPTED.value)).fetchone()
@@ -352,6 +363,17 @@ class JobQueue:
                        (int(samples_done), job_id, JobStatus.DISMISSED.value, worker))
         return False
 
+    def set_phase(self, job_id: str, worker: str, phase: str | None, message: str = "") -> bool:
+        """Record what ``worker``'s RUNNING job does now (``"finalizing"``), with a message
+        for a person; the status stays RUNNING. False when the job is no longer this
+        worker's (dismissed or requeued meanwhile)."""
+        now = time.time()
+        with self.transaction() as db:
+            cur = db.execute("UPDATE jobs SET phase = ?, message = ?, updated = ?, heartbeat = ?"
+                             " WHERE id = ? AND status = ? AND worker = ?",
+                             (phase, message, now, now, job_id, JobStatus.RUNNING.value, worker))
+        return cur.rowcount == 1
+
     def finish(self, job_id: str, worker: str, status: JobStatus, message: str = "", *,
                samples_done: int | None = None) -> bool:
         """End ``worker``'s RUNNING job with a final ``status``. ``samples_done`` (optional)
@@ -362,7 +384,7 @@ class JobQueue:
         if not status.finished:
             raise ValueError(f"status: must be one of {sorted(s.value for s in FINISHED)}, got {status.value}")
         now = time.time()
-        sets = "status = ?, finished = ?, updated = ?, message = ?, heartbeat = NULL"
+        sets = "status = ?, finished = ?, updated = ?, message = ?, heartbeat = NULL, phase = NULL"
         args: list[Any] = [status.value, now, now, message]
         if samples_done is not None:
             sets += ", samples_done = ?"
@@ -381,7 +403,7 @@ class JobQueue:
         now = time.time()
         with self.transaction() as db:
             cur = db.execute("UPDATE jobs SET status = ?, worker = NULL, heartbeat = NULL, updated = ?,"
-                             " message = ? WHERE id = ? AND status = ? AND worker = ?",
+                             " message = ?, phase = NULL WHERE id = ? AND status = ? AND worker = ?",
                              (JobStatus.ACCEPTED.value, now, message, job_id, JobStatus.RUNNING.value, worker))
         return cur.rowcount == 1
 
@@ -393,7 +415,7 @@ class JobQueue:
             return None
         now = time.time()
         with self.transaction() as db:
-            db.execute("UPDATE jobs SET status = ?, finished = ?, updated = ?, heartbeat = NULL,"
+            db.execute("UPDATE jobs SET status = ?, finished = ?, updated = ?, heartbeat = NULL, phase = NULL,"
                        " message = 'dismissed on request' WHERE id = ? AND status IN (?, ?)",
                        (JobStatus.DISMISSED.value, now, now, job_id,
                         JobStatus.ACCEPTED.value, JobStatus.RUNNING.value))
@@ -407,7 +429,7 @@ class JobQueue:
         now = time.time()
         with self.transaction() as db:
             rows = db.execute(
-                "UPDATE jobs SET status = ?, updated = ?, heartbeat = NULL,"
+                "UPDATE jobs SET status = ?, updated = ?, heartbeat = NULL, phase = NULL,"
                 " message = 'requeued: the heartbeat of worker ' || coalesce(worker, '?') || ' went stale',"
                 " worker = NULL WHERE status = ? AND coalesce(heartbeat, 0) < ? RETURNING id",
                 (JobStatus.ACCEPTED.value, now, JobStatus.RUNNING.value, now - float(stale_after_s))).fetchall()
@@ -419,8 +441,8 @@ class JobQueue:
         from the last completed chunk without waiting for the heartbeat to go stale."""
         now = time.time()
         with self.transaction() as db:
-            rows = db.execute("UPDATE jobs SET status = ?, worker = NULL, heartbeat = NULL, updated = ?, message = ?"
-                              " WHERE status = ? AND worker = ? RETURNING id",
+            rows = db.execute("UPDATE jobs SET status = ?, worker = NULL, heartbeat = NULL, updated = ?, message = ?,"
+                              " phase = NULL WHERE status = ? AND worker = ? RETURNING id",
                               (JobStatus.ACCEPTED.value, now, message, JobStatus.RUNNING.value, worker)).fetchall()
         return [r[0] for r in rows]
 

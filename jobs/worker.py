@@ -55,6 +55,8 @@ def default_chunk(spec: CampaignSpec) -> int:
 
 #: how often a job thread looks at its stop flag and its campaign host's messages
 HOST_POLL_S = 0.05
+#: the status message of a job in each phase run_campaign reports (``phase(name)``)
+PHASE_MESSAGES = {"finalizing": "finalizing: statistics and report"}
 
 
 def die_with_parent(parent_pid: int, *, pdeathsig: bool = True) -> None:
@@ -100,7 +102,8 @@ def _host_main(conn, parent_pid: int) -> None:
         try:
             spec = CampaignSpec.model_validate(spec_data)
             result = run.run_campaign(spec, out, chunk=chunk, resume=True,
-                                      progress=lambda d, t, sec: conn.send(("progress", d, t, sec)))
+                                      progress=lambda d, t, sec: conn.send(("progress", d, t, sec)),
+                                      phase=lambda name: conn.send(("phase", name)))
             conn.send(("done", result.n_samples))
         except Exception as exc:  # noqa: BLE001 (reported as the job's failure; the host lives on)
             log.exception("campaign in %s failed", out)
@@ -439,18 +442,28 @@ class Worker:
                 a.seconds = seconds
             self._beat(a)
 
+        def phase(name: str) -> None:
+            # the seconds of merging, statistics and report after the last sample: the
+            # status says so instead of sitting at 100 % "running"
+            try:
+                if not self.queue.set_phase(job.id, self.name, name, PHASE_MESSAGES.get(name, name)):
+                    a.reason = a.reason or "dismissed"
+                    a.stop.set()
+            except sqlite3.Error:
+                log.exception("could not record phase %s of job %s", name, job.id)
+
         if self._hosts is not None:
-            return self._campaign_in_host(a, spec, chunk, progress)
+            return self._campaign_in_host(a, spec, chunk, progress, phase)
         try:
             result = run.run_campaign(spec, self.queue.job_dir(job.id), chunk=chunk, resume=True,
-                                      progress=progress, runner=runner, should_stop=a.stop.is_set)
+                                      progress=progress, runner=runner, should_stop=a.stop.is_set, phase=phase)
         except run.Cancelled:
             # dismissed: the row already says so; requeued or shut down: another run resumes it
             return None, "", None
         return JobStatus.SUCCESSFUL, "", result.n_samples
 
-    def _campaign_in_host(self, a: _Active, spec: CampaignSpec, chunk: int,
-                          progress: run.Progress) -> tuple[JobStatus | None, str, int | None]:
+    def _campaign_in_host(self, a: _Active, spec: CampaignSpec, chunk: int, progress: run.Progress,
+                          phase) -> tuple[JobStatus | None, str, int | None]:
         """Run the job in a campaign host, relaying its progress; a stop kills the host."""
         host = self._hosts.acquire()
         reusable = False
@@ -472,6 +485,8 @@ class Worker:
                             "killed, or out of memory); its finished chunks are kept", None)
                 if msg[0] == "progress":
                     progress(*msg[1:])
+                elif msg[0] == "phase":
+                    phase(msg[1])
                 elif msg[0] == "done":
                     reusable = True
                     return JobStatus.SUCCESSFUL, "", msg[1]

@@ -177,8 +177,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- client commands
 
+def _state(job: dict[str, Any]) -> str:
+    """The status, with the phase while there is one: ``running/finalizing`` after the
+    last sample (the status alone would sit at "running 100 %" for seconds)."""
+    return f"{job['status']}/{job['phase']}" if job.get("phase") else job["status"]
+
+
 def _print_status(job: dict[str, Any]) -> None:
-    print(f"{job['jobID']}  {job['status']:<10}  {job['progress']:>3}%  {job['samples_done']}/{job['samples_total']} "
+    print(f"{job['jobID']}  {_state(job):<10}  {job['progress']:>3}%  {job['samples_done']}/{job['samples_total']} "
           f"samples  {job['name']}" + (f"  ({job['message']})" if job.get("message") else ""))
 
 
@@ -188,12 +194,17 @@ def _wait(client: Client, job: dict[str, Any], poll_s: float, quiet: bool) -> di
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("{task.fields[status]}"), TimeElapsedColumn())
     with Progress(*columns, disable=quiet, transient=False) as bar:
-        task = bar.add_task(job["name"], total=max(job["samples_total"], 1), status=job["status"])
+        task = bar.add_task(job["name"], total=max(job["samples_total"], 1), status=_state(job))
+        phase = job.get("phase")
         while job["status"] not in FINISHED:
             time.sleep(poll_s)
             job = client.json("GET", f"/jobs/{job['jobID']}")
             bar.update(task, completed=job["samples_done"], total=max(job["samples_total"], 1),
-                       status=job["status"])
+                       status=_state(job))
+            if job.get("phase") and job.get("phase") != phase and not quiet:
+                # one line as the phase begins, for a log that keeps no progress bar
+                bar.console.print(job.get("message") or job["phase"])
+            phase = job.get("phase")
     return job
 
 
@@ -234,8 +245,8 @@ def cmd_status(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(job, indent=2))
     else:
-        for key in ("jobID", "name", "status", "progress", "samples_done", "samples_total", "message", "created",
-                    "started", "finished", "updated"):
+        for key in ("jobID", "name", "status", "phase", "progress", "samples_done", "samples_total", "message",
+                    "created", "started", "finished", "updated"):
             print(f"{key:<14} {_fmt(job.get(key))}")
     return 0
 
@@ -258,7 +269,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
     for col in ("name", "status", "progress", "samples", "created"):
         table.add_column(col, justify="right" if col in ("progress", "samples") else "left")
     for job in page["jobs"]:
-        table.add_row(job["jobID"], job["name"], job["status"], f"{job['progress']}%",
+        table.add_row(job["jobID"], job["name"], _state(job), f"{job['progress']}%",
                       f"{job['samples_done']}/{job['samples_total']}", job["created"])
     Console().print(table)
     return 0

@@ -57,13 +57,15 @@ def job_links(job: Job) -> list[dict[str, str]]:
 
 
 def job_status(job: Job) -> dict[str, Any]:
-    """OGC statusInfo of ``job``, with the campaign's sample counts, and its seed."""
+    """OGC statusInfo of ``job``, with the campaign's sample counts, its seed and its
+    ``phase``: ``"finalizing"`` while it merges, computes statistics and writes the report
+    after the last sample (the status stays ``running``: OGC has no status for it), else null."""
     seed = job.spec.get("seed") if isinstance(job.spec, dict) else None
     return {"jobID": job.id, "processID": PROCESS_ID, "type": "process", "name": job.name,
             "status": job.status.value, "message": job.message, "progress": job.progress,
             "samples_done": job.samples_done, "samples_total": job.samples_total, "priority": job.priority,
             "seed": seed, "created": iso(job.created), "started": iso(job.started),
-            "finished": iso(job.finished), "updated": iso(job.updated), "links": job_links(job)}
+            "finished": iso(job.finished), "updated": iso(job.updated), "phase": job.phase, "links": job_links(job)}
 
 
 def status_json(queue, job_id: str) -> bytes | None:

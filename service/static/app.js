@@ -133,8 +133,19 @@ function fmt(v) {
   return String(v);
 }
 
-function statusBadge(status) {
-  return el("span", {class: "status status-" + status}, status);
+// The status, and the phase while there is one: "running · finalizing" for the seconds
+// of statistics and report after the last sample, when progress already reads 100 %.
+function statusBadge(status, phase) {
+  return el("span", {class: "status status-" + status, dataset: phase ? {phase: phase} : {}},
+    phase ? status + " · " + phase : status);
+}
+
+// The first characters of an id: enough to tell jobs apart in a list (the cell's title
+// and the link carry the whole id).
+const SHORT_ID = 8;
+function shortId(id) {
+  const s = String(id);
+  return s.length > SHORT_ID ? s.slice(0, SHORT_ID) + "…" : s;
 }
 
 function progressCell(job) {
@@ -268,13 +279,16 @@ function jobsPage() {
     const id = jobId(job);
     const cancel = FINAL.has(job.status) ? "" :
       el("button", {type: "button", class: "cancel", dataset: {jobId: id}}, "Cancel");
+    const href = BASE + "/ui/jobs/" + encodeURIComponent(id);
     return el("tr", {dataset: {jobId: id, status: job.status}},
-      el("td", {}, el("a", {href: BASE + "/ui/jobs/" + encodeURIComponent(id), class: "job-link"}, job.name || id)),
-      el("td", {class: "status-cell"}, statusBadge(job.status)),
+      el("td", {class: "job-id", title: id}, el("a", {href: href}, el("code", {}, shortId(id)))),
+      el("td", {}, el("a", {href: href, class: "job-link"}, job.name || id)),
+      el("td", {class: "seed"}, fmt(job.seed)),
+      el("td", {class: "n"}, fmt(job.samples_total)),
+      el("td", {class: "status-cell"}, statusBadge(job.status, job.phase)),
       el("td", {}, progressCell(job)),
       el("td", {class: "samples"}, samplesText(job)),
-      el("td", {title: job.created || ""}, when(job.created)),
-      el("td", {title: job.updated || ""}, when(job.updated)),
+      el("td", {class: "created", title: job.created || ""}, when(job.created)),
       el("td", {}, cancel));
   }
 
@@ -306,7 +320,8 @@ function jobsPage() {
       for (const tr of tbody.children) kept.set(tr.dataset.jobId, tr);
       tbody.replaceChildren(...jobs.map((job) => {
         const old = kept.get(String(jobId(job)));
-        const key = JSON.stringify([job.status, job.progress, job.samples_done, job.updated, job.name]);
+        const key = JSON.stringify([job.status, job.phase, job.progress, job.samples_done, job.samples_total,
+          job.updated, job.name, job.seed]);
         if (old && old.dataset.key === key) return old;
         const tr = row(job);
         tr.dataset.key = key;
@@ -442,12 +457,14 @@ function jobPage() {
   function showJob(job) {
     nameEl.textContent = job.name || id;
     document.title = "gimbal-mc: " + (job.name || id);
-    statusEl.replaceChildren(statusBadge(job.status));
+    statusEl.replaceChildren(statusBadge(job.status, job.phase));
     statusEl.dataset.status = job.status;
+    statusEl.dataset.phase = job.phase || "";
     progressEl.value = Number(job.progress ?? 0);
     samplesEl.textContent = samplesText(job) + " samples (" + Number(job.progress ?? 0) + "%)";
     cancel.hidden = FINAL.has(job.status);
-    const fields = [["id", id], ["status", job.status], ["message", job.message], ["samples", samplesText(job)],
+    const fields = [["id", id], ["status", job.status], ["phase", job.phase], ["message", job.message],
+      ["seed", job.seed === null || job.seed === undefined ? "" : fmt(job.seed)], ["samples", samplesText(job)],
       ["created", when(job.created)], ["started", when(job.started)], ["finished", when(job.finished)],
       ["updated", when(job.updated)]];
     details.replaceChildren(...fields.filter(([, v]) => v).map(([k, v]) => el("tr", {}, el("th", {}, k), el("td", {dataset: {field: k}}, String(v)))));

@@ -388,3 +388,24 @@ def test_job_filter_selects_in_the_query_by_status_creation_time_and_duration(qu
     # the page and its count come from one snapshot; paging keeps the count
     jobs, matched = queue.page(JobFilter(), limit=2, offset=1)
     assert [j.id for j in jobs] == [ids[3], ids[2]] and matched == 5
+
+
+def test_a_queue_file_from_before_the_phase_column_gains_it(tmp_path):
+    from gimbal_mc.jobs.queue import SCHEMA
+
+    old = SCHEMA.replace(",\n    phase           TEXT\n", "\n")
+    assert "phase" not in old
+    db = sqlite3.connect(tmp_path / "queue.sqlite3")
+    db.executescript(old)
+    db.close()
+    q = JobQueue(tmp_path)
+    job = q.submit(spec())[0]
+    assert q.get(job.id).phase is None
+    assert q.claim("w").id == job.id
+    assert q.set_phase(job.id, "w", "finalizing", "finalizing: statistics and report")
+    assert not q.set_phase(job.id, "other", "finalizing")  # not that worker's job
+    now = q.get(job.id)
+    assert (now.status, now.phase, now.message) == (JobStatus.RUNNING, "finalizing", "finalizing: statistics and report")
+    q.finish(job.id, "w", JobStatus.SUCCESSFUL)
+    assert q.get(job.id).phase is None
+    q.close()

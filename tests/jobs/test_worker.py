@@ -88,6 +88,30 @@ def test_a_job_runs_to_the_same_bytes_as_a_direct_run(spec, contents, tmp_path, 
     queue.close()
 
 
+@pytest.mark.parametrize("isolate", [False, True], ids=["in-process", "campaign-host"])
+def test_the_finalizing_phase_is_recorded_while_it_lasts(spec, tmp_path, isolate):
+    """After the last sample the row says running/finalizing (the merge, statistics and
+    report take seconds); the phase is gone once the job has ended."""
+    queue = JobQueue(tmp_path)
+    worker = Worker(queue, isolate=isolate, **FAST)
+    job = queue.submit(spec())[0]
+    seen = []
+    worker.start()
+    try:
+        while not (now := queue.get(job.id)).status.finished:
+            seen.append((now.status, now.phase, now.message, now.samples_done))
+            time.sleep(0.01)
+    finally:
+        worker.stop()
+    assert now.status is JobStatus.SUCCESSFUL and now.phase is None and now.message == ""
+    finalizing = [s for s in seen if s[1] is not None]
+    assert finalizing, f"the phase was never seen in {len(seen)} polls"
+    assert set(finalizing) == {(JobStatus.RUNNING, "finalizing", "finalizing: statistics and report", 24)}
+    # before it, the job simulated with no phase
+    assert seen.index(finalizing[0]) > 0 and all(s[1] is None for s in seen[:seen.index(finalizing[0])])
+    queue.close()
+
+
 def test_a_failing_job_is_failed_with_its_message_and_the_worker_goes_on(spec, contents, tmp_path, reference):
     queue = JobQueue(tmp_path)
     bad = queue.submit(spec())[0]

@@ -5,6 +5,9 @@ free loopback port, with its own data directory and ``GIMBAL_MC_*`` settings.
 chosen settings for one test (``server_factory(token="s3cret", stale_after_s=3)``).
 Either object has ``.url``, ``.data_dir``, ``.proc``, ``.client()``, ``.restart()``,
 ``.stop()`` (SIGTERM) and ``.kill()`` (SIGKILL); its log is ``.log_path``.
+
+``browser`` (one headless Chromium per module) and ``page`` (a fresh context per test,
+failing the test on any JavaScript error) serve the browser tests.
 """
 
 from __future__ import annotations
@@ -22,6 +25,12 @@ import httpx
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
+CHROMIUM = os.environ.get("CHROMIUM_PATH", "/usr/bin/chromium")
+# without the background-networking flags chromium keeps trying to reach Google's
+# services, and on a closed network those attempts fail the page's own connections
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
 START_TIMEOUT_S = 90.0
 
 
@@ -139,3 +148,30 @@ def live_server(tmp_path_factory) -> Iterator[LiveServer]:
                         max_body_bytes=65_536, heartbeat_s=0.5, stale_after_s=5, chunk_samples=200).start()
     yield server
     server.kill()
+
+
+# --------------------------------------------------------------------------- the browser tests
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    if not Path(CHROMIUM).exists():
+        pytest.fail(f"{CHROMIUM} not found: install Debian's chromium (apt-get install -y chromium), "
+                    "as .ci/run does")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser, tmp_path):
+    context = browser.new_context(accept_downloads=True)
+    context.set_default_timeout(15_000)
+    pg = context.new_page()
+    errors: list[str] = []
+    pg.on("pageerror", lambda exc: errors.append(str(exc)))
+    yield pg
+    context.close()
+    assert not errors, f"JavaScript errors in the page: {errors}"

@@ -124,6 +124,20 @@ def test_submit_poll_download_equals_cli_run(live_server, client, done_job, cli_
     assert sorted(runs["sample"].unique()) == list(range(24)) and len(runs) == 48
 
 
+def test_a_finishing_job_shows_its_finalizing_phase(client):
+    """The seconds of statistics and report after the last sample are visible as such:
+    status running (OGC has no other), phase finalizing, a message saying what it does."""
+    job_id = client.post(EXECUTE, json={**SPEC, "name": "api-phase"}).json()["jobID"]
+    seen = []
+    job = wait_for(client, job_id, lambda j: seen.append(j) or finished(j), poll=0.01)
+    assert job["status"] == "successful" and job["phase"] is None
+    finalizing = [j for j in seen if j["phase"] is not None]
+    assert finalizing, [(j["status"], j["samples_done"]) for j in seen]
+    for j in finalizing:
+        assert j["status"] == "running" and j["phase"] == "finalizing"
+        assert j["message"] == "finalizing: statistics and report" and j["samples_done"] == j["samples_total"]
+
+
 def test_tidy_summaries_and_the_verdict_are_served(client, done_job, cli_run, tmp_path):
     job, _ = done_job
     results = client.get(f"/jobs/{job['jobID']}/results").json()

@@ -1,14 +1,20 @@
-"""The OpenAPI document and the OGC job list against a real server: unique operationIds,
-conformance classes that match the document, and ``GET /jobs`` filtered by processID,
-status, datetime and duration (OGC API - Processes Part 1), bad values as 422s."""
+"""The OpenAPI document and the job list against a real server over a queue filled
+beforehand: unique operationIds, conformance classes that match the document, ``GET
+/jobs`` filtered by processID, status, datetime and duration (OGC API - Processes Part
+1), bad values as 422s; a job's seed and its ``finalizing`` phase in the status, the CLI
+and the web pages (jobs list and job page, in headless Chromium)."""
 
 from __future__ import annotations
 
 import collections
+import subprocess
+import sys
 
 import pytest
 
-from conftest import LiveServer
+from playwright.sync_api import expect
+
+from conftest import ROOT, LiveServer
 from gimbal_mc.jobs.queue import JobQueue, JobStatus
 from gimbal_mc.jobs.spec import CampaignSpec
 
@@ -27,7 +33,8 @@ def server(tmp_path_factory):
     # retention far beyond 2025: the purger must not delete the finished jobs dated then
     srv = LiveServer(base, stale_after_s=86400, heartbeat_s=1, result_retention_days=1e6)
     queue = JobQueue(srv.data_dir)
-    ids = [queue.submit(CampaignSpec.from_mapping({**SPEC, "name": f"job{i}"}))[0].id for i in range(5)]
+    ids = [queue.submit(CampaignSpec.from_mapping({**SPEC, "name": f"job{i}", "seed": 100 + i,
+                                                   "n_samples": 10 + i}))[0].id for i in range(5)]
     for job_id in ids:
         queue.claim("elsewhere")
     for job_id, status in zip(ids, (JobStatus.SUCCESSFUL, JobStatus.SUCCESSFUL, JobStatus.FAILED)):
@@ -38,7 +45,10 @@ def server(tmp_path_factory):
             db.execute("UPDATE jobs SET created = ?, started = ?, finished = CASE WHEN finished IS NULL"
                        " THEN NULL ELSE ? END WHERE id = ?",
                        (T0 + 3600 * i, T0 + 3600 * i, T0 + 3600 * i + 60 * (i + 1), job_id))
-        db.execute("UPDATE jobs SET heartbeat = 1e12 WHERE id = ?", (ids[4],))
+    # the running job is past its last sample, in the phase its worker reports
+    assert queue.set_phase(ids[4], "elsewhere", "finalizing", "finalizing: statistics and report")
+    with queue.transaction() as db:
+        db.execute("UPDATE jobs SET heartbeat = 1e12, samples_done = samples_total WHERE id = ?", (ids[4],))
     queue.close()
     srv.start()
     yield srv, ids
@@ -91,7 +101,7 @@ def test_status_and_process_filters(server, client):
     # an unknown process is no match, not "no filter"
     assert listed(client, processID="no-such-process") == []
     job = client.get(f"/jobs/{ids[0]}").json()
-    assert job["seed"] == 3 and job["name"] == "job0"
+    assert job["seed"] == 100 and job["name"] == "job0" and job["phase"] is None
 
 
 def test_datetime_and_duration_filters(server, client):
@@ -123,3 +133,67 @@ def test_bad_filters_are_422_naming_the_parameter(client, params, field):
     assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
     fields = [e["field"] for e in r.json()["errors"]]
     assert fields and all(f == field or f.startswith(field + ".") for f in fields), fields
+
+
+# --------------------------------------------------------------------------- seed and phase
+
+def cli(server, *args: str) -> str:
+    proc = subprocess.run([sys.executable, "-m", "gimbal_mc.service.cli", *args, "--server", server.url],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120,
+                          env={**server.env, "COLUMNS": "200"})  # rich fits its table to the width
+    assert proc.returncode == 0, proc.stderr
+    return proc.stdout
+
+
+def test_the_finalizing_phase_in_the_status_and_the_cli(server, client):
+    srv, ids = server
+    job = client.get(f"/jobs/{ids[4]}").json()  # the fast path's body
+    assert job["status"] == "running" and job["phase"] == "finalizing"
+    assert job["message"] == "finalizing: statistics and report" and job["seed"] == 104
+    listed_job = next(j for j in client.get("/jobs").json()["jobs"] if j["jobID"] == ids[4])
+    assert listed_job == job  # the list builds the same document
+    out = cli(srv, "status", ids[4])
+    assert "finalizing" in dict(line.split(None, 1) for line in out.splitlines() if " " in line)["phase"]
+    assert "running/finalizing" in cli(srv, "jobs")
+
+
+@pytest.mark.browser
+def test_the_jobs_list_shows_id_name_seed_n_status_and_created(server, page):
+    srv, ids = server
+    page.goto(srv.url + "/ui/")
+    rows = page.locator("#jobs-table tbody tr")
+    expect(rows).to_have_count(5)
+    headers = page.locator("#jobs-table thead th").all_inner_texts()
+    assert headers[:8] == ["Id", "Name", "Seed", "n", "Status", "Progress", "Samples", "Created"]
+    for i, job_id in enumerate(ids):
+        row = page.locator(f'#jobs-table tr[data-job-id="{job_id}"]')
+        cell = row.locator(".job-id")
+        expect(cell).to_have_attribute("title", job_id)  # the full id on hover
+        short = cell.inner_text()
+        assert short.rstrip("…") == job_id[:len(short.rstrip("…"))] and len(short) < len(job_id)
+        expect(row.locator(".job-link")).to_have_text(f"job{i}")
+        expect(row.locator(".seed")).to_have_text(str(100 + i))
+        expect(row.locator(".n")).to_have_text(str(10 + i))
+        expect(row.locator(".created")).to_have_attribute("title", client_iso(T0 + 3600 * i))
+    ids_shown = page.locator("#jobs-table .job-id").all_inner_texts()
+    assert len(set(ids_shown)) == 5  # the short ids tell the jobs apart
+    finalizing = page.locator(f'#jobs-table tr[data-job-id="{ids[4]}"] .status')
+    expect(finalizing).to_have_text("running · finalizing")
+    expect(finalizing).to_have_attribute("data-phase", "finalizing")
+    expect(page.locator(f'#jobs-table tr[data-job-id="{ids[0]}"] .status')).to_have_text("successful")
+
+
+@pytest.mark.browser
+def test_the_job_page_shows_the_phase_and_the_seed(server, page):
+    srv, ids = server
+    page.goto(f"{srv.url}/ui/jobs/{ids[4]}")
+    expect(page.locator("#job-status")).to_have_text("running · finalizing")
+    expect(page.locator('#job-details td[data-field="phase"]')).to_have_text("finalizing")
+    expect(page.locator('#job-details td[data-field="message"]')).to_have_text("finalizing: statistics and report")
+    expect(page.locator('#job-details td[data-field="seed"]')).to_have_text("104")
+
+
+def client_iso(t: float) -> str:
+    from datetime import datetime, timezone
+
+    return datetime.fromtimestamp(t, tz=timezone.utc).isoformat().replace("+00:00", "Z")
