@@ -58,14 +58,50 @@ def image_exists(tag: str = TAG) -> bool:
     return p.returncode == 0
 
 
-def build(tag: str = TAG, *, log: Path | None = None, python: str | None = None) -> float:
-    """Build the image with build.sh (base made first when not cached); the seconds it took.
-    ``python``: the interpreter whose package versions the image is pinned to."""
+#: what the build reads from the checkout: the Dockerfile's COPY sources and docker/
+CONTEXT = ("pyproject.toml", "README.md", "engine", "jobs", "service", "examples", "docker")
+#: the part of it the package's code is: what host and image must share
+CODE = ("pyproject.toml", "engine", "jobs", "service")
+
+
+def digest(root: Path = ROOT, tops: tuple[str, ...] = CODE) -> str:
+    """sha256 over the files under ``tops`` of ``root`` (names and contents)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for top in tops:
+        path = root / top
+        files = [path] if path.is_file() else [f for f in path.rglob("*") if f.is_file()
+                                                and "__pycache__" not in f.parts]
+        for f in sorted(files):
+            h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def snapshot(dest: Path) -> Path:
+    """A copy of the build context in ``dest``: built from it, the image holds the code of
+    one moment even while others edit the checkout."""
+    for top in CONTEXT:
+        src = ROOT / top
+        if src.is_file():
+            shutil.copy2(src, dest / top)
+        else:
+            shutil.copytree(src, dest / top, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    return dest
+
+
+def build(tag: str = TAG, *, log: Path | None = None, python: str | None = None,
+          context: Path = ROOT) -> float:
+    """Build the image with build.sh (base made first when not cached) from ``context`` (the
+    checkout, or a :func:`snapshot` of it); the seconds it took. ``python``: the
+    interpreter whose package versions the image is pinned to."""
     import sys
 
-    env = {**os.environ, "PYTHON": python or sys.executable}
+    # the cache stays beside the checkout whatever the context
+    env = {**os.environ, "PYTHON": python or sys.executable, "GIMBAL_MC_IMAGE_CACHE": str(cache_dir())}
     t0 = time.perf_counter()
-    p = subprocess.run(["bash", str(BUILD), tag], env=env, capture_output=True, text=True)
+    p = subprocess.run(["bash", str(context / BUILD.relative_to(ROOT)), tag], env=env, capture_output=True,
+                       text=True)
     seconds = time.perf_counter() - t0
     if log is not None:
         log.write_text(p.stderr)

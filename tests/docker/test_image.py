@@ -49,26 +49,25 @@ START_TIMEOUT_S = 180.0
 JOB_TIMEOUT_S = 300.0
 
 
-def _sources_digest() -> str:
-    """A digest of what the image copies from the checkout: if it changes while the tests
-    run (someone editing the same checkout), host and image no longer run the same code."""
-    import hashlib
-
-    h = hashlib.sha256()
-    for top in ("pyproject.toml", "engine", "jobs", "service"):
-        path = bi.ROOT / top
-        for f in sorted([path] if path.is_file() else path.rglob("*.py")):
-            h.update(str(f.relative_to(bi.ROOT)).encode() + b"\0" + f.read_bytes())
-    return h.hexdigest()
+#: the package's code as this process imported it (test_compose, imported above, imports
+#: gimbal_mc): the host side of every comparison runs this code
+IMPORTED = bi.digest()
 
 
 @pytest.fixture(scope="module")
-def sources() -> str:
-    return _sources_digest()
+def context(tmp_path_factory) -> Path:
+    """The build context, copied now: on a checkout others are editing, the image is then
+    built from the code this process runs, not from whatever the checkout holds minutes
+    later when the build copies it."""
+    path = bi.snapshot(tmp_path_factory.mktemp("context"))
+    if bi.digest(path) != IMPORTED:
+        pytest.fail("the checkout's code changed after this process imported it: rerun the tests",
+                    pytrace=False)
+    return path
 
 
 @pytest.fixture(scope="module")
-def image(tmp_path_factory, sources) -> str:
+def image(tmp_path_factory, context, host_results) -> str:
     reason = bi.unavailable()
     if reason is not None:
         if os.environ.get("CI") == "true":
@@ -77,15 +76,16 @@ def image(tmp_path_factory, sources) -> str:
     if os.environ.get("GIMBAL_MC_IMAGE_REUSE") == "1" and os.environ.get("CI") != "true" and bi.image_exists():
         return bi.TAG  # iterating on the tests by hand: the image build.sh made last
     log = tmp_path_factory.mktemp("build") / "build.log"
-    seconds = bi.build(log=log)
+    seconds = bi.build(log=log, context=context)
     print(f"\nimage {bi.TAG} built in {seconds:.0f} s ({bi.image_size_bytes() / 1e6:.0f} MB); "
           + " ".join(line for line in log.read_text().splitlines() if line.startswith("build.sh:")))
     return bi.TAG
 
 
 @pytest.fixture(scope="module")
-def host_results(tmp_path_factory) -> dict[str, bytes]:
-    """The same campaign run in this process (gimbal-mc run's code path, no server)."""
+def host_results(tmp_path_factory, context) -> dict[str, bytes]:
+    """The same campaign run in this process (gimbal-mc run's code path, no server), right
+    after the context is copied, so that the modules it imports lazily are those too."""
     from gimbal_mc.jobs.run import run_campaign
     from gimbal_mc.jobs.spec import CampaignSpec
 
@@ -128,8 +128,7 @@ def _run_job(url: str, procs) -> dict[str, bytes]:
     return out
 
 
-def _assert_same_as_host(served: dict[str, bytes], host: dict[str, bytes], sources: str) -> None:
-    assert _sources_digest() == sources, "the checkout's sources changed while the tests ran: rerun them"
+def _assert_same_as_host(served: dict[str, bytes], host: dict[str, bytes]) -> None:
     for name in RESULTS:
         differ = bi.parquet_difference(served[name], host[name])
         if differ is None:
@@ -157,7 +156,7 @@ def test_the_image_runs_as_a_user_who_cannot_change_the_package(image, tmp_path)
         assert p.returncode != 0 and "Permission denied" in p.stderr, (p.returncode, p.stderr)
 
 
-def test_the_service_from_the_image_serves_the_hosts_bits(image, host_results, sources, tmp_path):
+def test_the_service_from_the_image_serves_the_hosts_bits(image, host_results, tmp_path):
     """The image's default command, with the host and port swapped for loopback ones."""
     port = bi.free_port()
     cmd = bi.config(image)["Cmd"]
@@ -168,10 +167,10 @@ def test_the_service_from_the_image_serves_the_hosts_bits(image, host_results, s
         url = f"http://127.0.0.1:{port}"
         _wait_healthy(url, [proc])
         served = _run_job(url, [proc])
-    _assert_same_as_host(served, host_results, sources)
+    _assert_same_as_host(served, host_results)
 
 
-def test_the_compose_topology_from_the_image_serves_the_hosts_bits(image, host_results, sources, tmp_path):
+def test_the_compose_topology_from_the_image_serves_the_hosts_bits(image, host_results, tmp_path):
     """compose.yaml's four services, each in its own container of the image, their
     commands as written but on loopback (chroot isolation shares the host's network, so
     the host names become 127.0.0.1 and the ports free ones)."""
@@ -220,4 +219,4 @@ def test_the_compose_topology_from_the_image_serves_the_hosts_bits(image, host_r
     finally:
         for ctr in reversed(containers):  # the service first, the scheduler last
             ctr.close()
-    _assert_same_as_host(served, host_results, sources)
+    _assert_same_as_host(served, host_results)
