@@ -8,14 +8,46 @@ import logging
 import re
 import uuid
 from http import HTTPStatus
-from typing import Any, Iterable
+from typing import Annotated, Any, Iterable
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from gimbal_mc.jobs.queue import JobQueue
+from gimbal_mc.service.settings import Settings
+
 log = logging.getLogger("gimbal_mc.service")
+
+
+# --------------------------------------------------------------------------- dependencies
+# What the routes use of the app, as FastAPI dependencies: service.app.create_app puts
+# them in app.state and these are the only readers of it, so a route names what it needs
+# in its signature and a test can replace one (app.dependency_overrides).
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_queue(request: Request) -> JobQueue:
+    return request.app.state.queue
+
+
+def get_worker(request: Request) -> Any:
+    """The Worker or WorkerProcess (``wake``, ``is_alive``, ``samples_per_second``), None until started."""
+    return request.app.state.worker
+
+
+def get_supervisor(request: Request) -> Any:
+    """The WorkerSupervisor of a worker process, else None."""
+    return getattr(request.app.state, "supervisor", None)
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+QueueDep = Annotated[JobQueue, Depends(get_queue)]
+WorkerDep = Annotated[Any, Depends(get_worker)]
+SupervisorDep = Annotated[Any, Depends(get_supervisor)]
 
 PROBLEM_TYPE = "application/problem+json"
 #: OGC API - Processes exception types, where one fits; otherwise ``about:blank`` (RFC 9457)
@@ -61,6 +93,9 @@ def field_errors(errors: Iterable[dict[str, Any]], drop_prefix: tuple[str, ...] 
     out = []
     for err in errors:
         loc = [str(x) for x in err.get("loc", ())]
+        if len(loc) == 3 and loc[0] in ("query", "header") and loc[2].isdigit():
+            # one value of a repeated parameter (?status=a&status=b): the field is the parameter
+            loc = loc[:2]
         if drop_prefix and tuple(loc[:len(drop_prefix)]) == drop_prefix:
             loc = loc[len(drop_prefix):]
         entry = {"field": ".".join(loc) or "(body)", "message": err.get("msg", ""), "type": err.get("type", "")}

@@ -19,7 +19,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
 
 from gimbal_mc.jobs.queue import Job, JobStatus
-from gimbal_mc.service.routes import OGC_EXCEPTION, Problem
+from gimbal_mc.service.routes import OGC_EXCEPTION, Problem, QueueDep, SupervisorDep, WorkerDep
 from gimbal_mc.service.routes.documents import (JOB_ID, PARQUET, PROCESS_ID, RESULT_FILES, SUMMARY_FILES, job_status,
                                                 link as _link, status_json)
 
@@ -32,8 +32,8 @@ FINISHED = (JobStatus.SUCCESSFUL, JobStatus.FAILED, JobStatus.DISMISSED)
 MAX_OFFSET = 2**53
 
 
-def _get_job(request: Request, job_id: str) -> Job:
-    job = request.app.state.queue.get(job_id) if JOB_ID.match(job_id) else None
+def _get_job(queue, job_id: str) -> Job:
+    job = queue.get(job_id) if JOB_ID.match(job_id) else None
     if job is None:
         raise Problem(404, f"no job {job_id!r}", title="No such job", type_=OGC_EXCEPTION + "no-such-job")
     return job
@@ -81,7 +81,7 @@ def _datetime_range(text: str) -> tuple[float | None, float | None]:
 
 
 @router.get("/jobs", summary="Jobs, newest first (paged; filtered as OGC API - Processes Part 1 defines)")
-def list_jobs(request: Request,
+def list_jobs(queue: QueueDep,
               process_ids: list[str] | None = Query(None, alias="processID",
                                                     description="only jobs of these processes (repeatable)"),
               status: list[JobStatus] | None = Query(None, description="only jobs with these statuses (repeatable)"),
@@ -105,7 +105,7 @@ def list_jobs(request: Request,
     if process_ids is not None and PROCESS_ID not in process_ids:
         # this server runs one process: asking only for others selects nothing (never all)
         where = JobFilter(statuses=())
-    jobs, matched = request.app.state.queue.page(where, limit=limit, offset=offset)
+    jobs, matched = queue.page(where, limit=limit, offset=offset)
 
     filters: list[tuple[str, Any]] = [("processID", p) for p in process_ids or ()]
     filters += [("status", s.value) for s in status or ()]
@@ -125,25 +125,24 @@ def list_jobs(request: Request,
 
 
 @router.get("/jobs/{job_id}", summary="A job's status and progress")
-async def get_job(request: Request, job_id: str):
+async def get_job(queue: QueueDep, job_id: str):
     # the polling hot path runs on the event loop: one indexed WAL read (tens of
     # microseconds, never waiting for a writer) costs less than the two GIL hand-offs
     # of a thread-pool round trip while a campaign's Python code holds the GIL. A found
     # job is normally answered before routing, by service.app.JobStatusFastPath; this
     # route answers the rest (404s) and documents the endpoint
-    body = status_json(request.app.state.queue, job_id)
+    body = status_json(queue, job_id)
     if body is None:
         raise Problem(404, f"no job {job_id!r}", title="No such job", type_=OGC_EXCEPTION + "no-such-job")
     return Response(body, media_type="application/json")
 
 
 @router.delete("/jobs/{job_id}", summary="Dismiss a queued or running job (finished chunks are kept)")
-def dismiss_job(request: Request, job_id: str):
-    _get_job(request, job_id)
-    job = request.app.state.queue.cancel(job_id)
+def dismiss_job(queue: QueueDep, worker: WorkerDep, job_id: str):
+    _get_job(queue, job_id)
+    job = queue.cancel(job_id)
     if job is None:
         raise Problem(404, f"no job {job_id!r}", title="No such job", type_=OGC_EXCEPTION + "no-such-job")
-    worker = request.app.state.worker
     if worker is not None:
         worker.wake()  # heartbeat now: the refused heartbeat stops the job without waiting heartbeat_s
     return job_status(job)
@@ -151,12 +150,11 @@ def dismiss_job(request: Request, job_id: str):
 
 # --------------------------------------------------------------------------- results
 
-def _job_dir(request: Request, job: Job) -> Path:
+def _job_dir(queue, job: Job) -> Path:
     """The job's directory; a 409 if it is not a plain directory of this data directory
     (a symlink put there by someone with access to the disk is not followed)."""
     from gimbal_mc.jobs.queue import InvalidJobId
 
-    queue = request.app.state.queue
     try:
         path = queue.job_dir(job.id)
     except InvalidJobId:
@@ -174,13 +172,13 @@ def _inside(path: Path, job_dir: Path) -> bool:
     return os.path.realpath(path) == os.path.join(os.path.realpath(job_dir), rel)
 
 
-def _part_links(request: Request, job: Job) -> list[dict[str, str]]:
-    parts = _job_dir(request, job) / "parts"
+def _part_links(queue, job: Job) -> list[dict[str, str]]:
+    parts = _job_dir(queue, job) / "parts"
     names = sorted(p.name for p in parts.glob("runs-*.parquet")) if parts.is_dir() else []
     return [_link(f"/jobs/{job.id}/results/parts/{n}", "item", PARQUET, n) for n in names if PART_NAME.match(n)]
 
 
-def _require_results(request: Request, job: Job) -> None:
+def _require_results(queue, job: Job) -> None:
     if job.status is JobStatus.SUCCESSFUL:
         return
     if job.status in (JobStatus.ACCEPTED, JobStatus.RUNNING):
@@ -189,14 +187,14 @@ def _require_results(request: Request, job: Job) -> None:
                       type_=OGC_EXCEPTION + "result-not-ready")
     raise Problem(409, f"job {job.id} is {job.status.value}: {job.message or 'no message'}; it has no merged "
                   f"results, its finished chunks are listed under 'parts'", title="No results",
-                  parts=_part_links(request, job))
+                  parts=_part_links(queue, job))
 
 
 @router.get("/jobs/{job_id}/results", summary="Links to a successful job's result files")
-def results(request: Request, job_id: str):
-    job = _get_job(request, job_id)
-    _require_results(request, job)
-    job_dir = _job_dir(request, job)
+def results(queue: QueueDep, job_id: str):
+    job = _get_job(queue, job_id)
+    _require_results(queue, job)
+    job_dir = _job_dir(queue, job)
     base = f"/jobs/{job.id}/results"
     out = {key: {"href": f"{base}/{name}", "type": media} for key, (name, media) in
            (("runs", RESULT_FILES["runs.parquet"]), ("summary", RESULT_FILES["summary.parquet"]),
@@ -235,14 +233,14 @@ def _verdict(job_dir: Path, summary: Path) -> Any:
 
 @router.get("/jobs/{job_id}/results/summary",
             summary="summary.parquet as JSON records (NaN as null), with the campaign's verdict")
-def summary_json(request: Request, job_id: str):
+def summary_json(queue: QueueDep, job_id: str):
     import pandas as pd
 
     from gimbal_mc.jobs.jsonable import to_jsonable
 
-    job = _get_job(request, job_id)
-    _require_results(request, job)
-    job_dir = _job_dir(request, job)
+    job = _get_job(queue, job_id)
+    _require_results(queue, job)
+    job_dir = _job_dir(queue, job)
     path = job_dir / "summary.parquet"
     if not _regular_file(path, job_dir):
         raise Problem(404, f"job {job.id} has no summary.parquet", title="No such result")
@@ -311,40 +309,38 @@ def _check_range(request: Request, response: FileResponse, size: int) -> None:
 
 @router.get("/jobs/{job_id}/results/parts/{name}", summary="One finished chunk of an unfinished job", operation_id="getPartFile")
 @router.head("/jobs/{job_id}/results/parts/{name}", summary="One finished chunk of an unfinished job (headers only)", operation_id="headPartFile")
-def part_file(request: Request, job_id: str, name: str):
-    job = _get_job(request, job_id)
+def part_file(request: Request, queue: QueueDep, job_id: str, name: str):
+    job = _get_job(queue, job_id)
     if not PART_NAME.match(name):
         raise Problem(404, f"no result {name!r}", title="No such result")
-    return _file(request, _job_dir(request, job) / "parts" / name, PARQUET, filename=name)
+    return _file(request, _job_dir(queue, job) / "parts" / name, PARQUET, filename=name)
 
 
 @router.get("/jobs/{job_id}/results/{name}", summary="A result file (runs, summary, sensitivity or a tidy summary table, Parquet)", operation_id="getResultFile")
 @router.head("/jobs/{job_id}/results/{name}", summary="A result file (runs, summary, sensitivity or a tidy summary table, Parquet) (headers only)", operation_id="headResultFile")
-def result_file(request: Request, job_id: str, name: str):
-    job = _get_job(request, job_id)
+def result_file(request: Request, queue: QueueDep, job_id: str, name: str):
+    job = _get_job(queue, job_id)
     if name not in RESULT_FILES:
         raise Problem(404, f"no result {name!r} (allowed: {', '.join(RESULT_FILES)}, summary)",
                       title="No such result")
-    _require_results(request, job)
+    _require_results(queue, job)
     fname, media = RESULT_FILES[name]
-    return _file(request, _job_dir(request, job) / fname, media, filename=f"{job.id}-{fname}")
+    return _file(request, _job_dir(queue, job) / fname, media, filename=f"{job.id}-{fname}")
 
 
 @router.get("/jobs/{job_id}/report", summary="The campaign's HTML report", operation_id="getReport")
 @router.head("/jobs/{job_id}/report", summary="The campaign's HTML report (headers only)", operation_id="headReport")
-def report(request: Request, job_id: str):
-    job = _get_job(request, job_id)
-    _require_results(request, job)
-    return _file(request, _job_dir(request, job) / "report.html", "text/html; charset=utf-8")
+def report(request: Request, queue: QueueDep, job_id: str):
+    job = _get_job(queue, job_id)
+    _require_results(queue, job)
+    return _file(request, _job_dir(queue, job) / "report.html", "text/html; charset=utf-8")
 
 
 # --------------------------------------------------------------------------- operations
 
 @router.get("/health", summary="Liveness (no token needed); 503 while the worker is down")
-def health(request: Request):
-    worker = request.app.state.worker
-    supervisor = getattr(request.app.state, "supervisor", None)
-    counts = request.app.state.queue.counts()
+def health(queue: QueueDep, worker: WorkerDep, supervisor: SupervisorDep):
+    counts = queue.counts()
     alive = worker is not None and getattr(worker, "is_alive", lambda: True)()
     body = {"status": "ok", "worker": None if worker is None else ("running" if alive else "stopped"),
             "jobs": {s.value: counts.get(s, 0) for s in JobStatus}}
@@ -358,17 +354,36 @@ def health(request: Request):
     return body
 
 
+class _QueueCollector:
+    """The service's gauges, read from the queue and the worker at scrape time: a
+    registry per request holds nothing between scrapes, so several workers of one
+    process (tests, two apps) never share a value."""
+
+    def __init__(self, counts: dict, rate: float):
+        self.counts, self.rate = counts, rate
+
+    def collect(self):
+        from prometheus_client.core import GaugeMetricFamily
+
+        jobs = GaugeMetricFamily("gimbal_mc_jobs", "Jobs in the queue database by status.", labels=["status"])
+        for s in JobStatus:
+            jobs.add_metric([s.value], self.counts.get(s, 0))
+        yield jobs
+        yield GaugeMetricFamily("gimbal_mc_queue_depth", "Jobs accepted and waiting for a worker.",
+                                value=self.counts.get(JobStatus.ACCEPTED, 0))
+        yield GaugeMetricFamily("gimbal_mc_running_jobs", "Jobs running now.",
+                                value=self.counts.get(JobStatus.RUNNING, 0))
+        yield GaugeMetricFamily("gimbal_mc_samples_per_second",
+                                "Samples simulated per second by this server's worker, recently.", value=self.rate)
+
+
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics")
-def metrics(request: Request):
-    counts = request.app.state.queue.counts()
-    worker = request.app.state.worker
-    rate = worker.samples_per_second() if worker is not None else 0.0
-    lines = ["# HELP gimbal_mc_jobs Jobs in the queue database by status.", "# TYPE gimbal_mc_jobs gauge"]
-    lines += [f'gimbal_mc_jobs{{status="{s.value}"}} {counts.get(s, 0)}' for s in JobStatus]
-    lines += ["# HELP gimbal_mc_queue_depth Jobs accepted and waiting for a worker.",
-              "# TYPE gimbal_mc_queue_depth gauge", f"gimbal_mc_queue_depth {counts.get(JobStatus.ACCEPTED, 0)}",
-              "# HELP gimbal_mc_running_jobs Jobs running now.", "# TYPE gimbal_mc_running_jobs gauge",
-              f"gimbal_mc_running_jobs {counts.get(JobStatus.RUNNING, 0)}",
-              "# HELP gimbal_mc_samples_per_second Samples simulated per second by this server's worker, recently.",
-              "# TYPE gimbal_mc_samples_per_second gauge", f"gimbal_mc_samples_per_second {float(rate):.6g}"]
-    return PlainTextResponse("\n".join(lines) + "\n", media_type="text/plain; version=0.0.4; charset=utf-8")
+def metrics(queue: QueueDep, worker: WorkerDep):
+    from prometheus_client import CollectorRegistry, generate_latest
+
+    rate = float(worker.samples_per_second()) if worker is not None else 0.0
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(_QueueCollector(queue.counts(), rate))
+    # the 0.0.4 text format, as before (prometheus_client's newer default names 1.0.0,
+    # which only changes the escaping of names this exposition does not use)
+    return Response(generate_latest(registry), media_type="text/plain; version=0.0.4; charset=utf-8")

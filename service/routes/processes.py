@@ -19,7 +19,8 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import ValidationError
 
 from gimbal_mc.jobs.spec import CampaignSpec
-from gimbal_mc.service.routes import OGC_EXCEPTION, Problem, field_errors, summarize_errors
+from gimbal_mc.service.routes import (OGC_EXCEPTION, Problem, QueueDep, SettingsDep, WorkerDep, field_errors,
+                                      summarize_errors)
 from gimbal_mc.service.routes.documents import PARQUET, PROCESS_ID, job_status, link as _link
 
 PROCESS_PATH = f"/processes/{PROCESS_ID}"
@@ -290,7 +291,7 @@ def _submit_failed(exc: Exception, settings) -> Problem:
                         429: {"description": "too many queued jobs (Retry-After)"}},
              openapi_extra={"requestBody": {"required": True, "content": {"application/json": {
                  "schema": {"$ref": "#/components/schemas/CampaignSpec"}}}}})
-async def execute(request: Request,
+async def execute(request: Request, settings: SettingsDep, queue: QueueDep, worker: WorkerDep,
                   idempotency_key: str | None = Header(None, max_length=200,
                                                        description="same key, same job (200 on replay)"),
                   priority: int = Query(0, ge=-100, le=100, description="higher runs first; FIFO within one")):
@@ -298,13 +299,11 @@ async def execute(request: Request,
 
     import sqlite3
 
-    settings = request.app.state.settings
     _require_json(request)
     body = await request.body()
     # parsing and validation cost grows with the body: off the event loop, so that a
     # large spec never holds up /health or a status poll
     spec = await run_in_threadpool(_parse_spec, body, settings)
-    queue = request.app.state.queue
     try:
         job, created = await run_in_threadpool(queue.submit, spec, priority=priority,
                                                idempotency_key=idempotency_key)
@@ -313,7 +312,6 @@ async def execute(request: Request,
                       headers={"Retry-After": str(settings.queue_retry_after_s)}) from None
     except (sqlite3.Error, OSError) as exc:
         raise _submit_failed(exc, settings) from None
-    worker = request.app.state.worker
     if created and worker is not None:
         worker.wake()
     if not created and job.spec != spec.model_dump(mode="json"):

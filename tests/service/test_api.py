@@ -204,14 +204,20 @@ def test_range_and_etag(client, done_job):
 
 
 def test_metrics_and_health(live_server, client, done_job):
-    text = client.get("/metrics").text
-    values = {}
-    for line in text.splitlines():
-        if line and not line.startswith("#"):
-            name, value = line.rsplit(" ", 1)
-            values[name] = float(value)
-    assert values['gimbal_mc_jobs{status="successful"}'] >= 1
-    assert {"gimbal_mc_queue_depth", "gimbal_mc_samples_per_second", "gimbal_mc_running_jobs"} <= values.keys()
+    from prometheus_client.parser import text_string_to_metric_families
+
+    r = client.get("/metrics")
+    assert r.headers["content-type"].startswith("text/plain; version=0.0.4")
+    families = {f.name: f for f in text_string_to_metric_families(r.text)}
+    assert set(families) == {"gimbal_mc_jobs", "gimbal_mc_queue_depth", "gimbal_mc_running_jobs",
+                             "gimbal_mc_samples_per_second"}
+    assert all(f.type == "gauge" and f.documentation for f in families.values())
+    by_status = {s.labels["status"]: s.value for s in families["gimbal_mc_jobs"].samples}
+    health = client.get("/health").json()["jobs"]
+    assert by_status.keys() == health.keys() and by_status["successful"] >= 1
+    assert families["gimbal_mc_queue_depth"].samples[0].value == by_status["accepted"]
+    assert families["gimbal_mc_running_jobs"].samples[0].value == by_status["running"]
+    assert families["gimbal_mc_samples_per_second"].samples[0].value >= 0
     assert client.get("/health").json()["status"] == "ok"
 
 
