@@ -22,9 +22,13 @@ FILTER_STRIDE = 4
 # sensitivity parameter codes (params.SENSITIVITY_PARAMS order)
 ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL = range(3)
 
-# options vector (cfg) slots, built by integrate.pack_options
-CFG_STEP, CFG_VLIM, CFG_AW, CFG_Q, CFG_R, CFG_DIV, CFG_BAND = range(7)
-N_CFG = 7
+# options vector (cfg) slots, built by simulate.pack_options. CFG_DN: the derivative
+# filter's N, 1/s (inf: the ideal derivative); CFG_DERR: 1.0 for the derivative on the
+# error, 0.0 on the measured angle (the filtered derivative's input)
+CFG_STEP, CFG_VLIM, CFG_AW, CFG_Q, CFG_R, CFG_DIV, CFG_BAND, CFG_DN, CFG_DERR = range(9)
+N_CFG = 9
+# With a finite derivative filter N the filter state x_D is the LAST slot of the augmented
+# state (after the plant-form filters), so runs without it keep their layout and cost.
 
 # metric columns, in metrics.METRIC_NAMES order
 (M_OVERSHOOT, M_PEAK_TIME, M_RISE, M_TS2, M_TS5, M_SSE, M_IAE, M_ISE, M_ENERGY, M_COST,

@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from gimbal_mc.engine._jit import njit
-from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_STEP, CFG_VLIM, FILTER_STRIDE,
+from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DERR, CFG_DN, CFG_STEP, CFG_VLIM, FILTER_STRIDE,
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
 from gimbal_mc.engine.control import initial_current
@@ -120,7 +120,18 @@ def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
     kv, tc = pj_alpha[ALPHA_K_V], pj_alpha[ALPHA_T_C]
     jlin(e, -1.0, y[BETA], 0.0, y[BETA], cfg[CFG_STEP])
     jlin(vc, p[KP], e, p[KI], y[Z], 0.0)
-    jlin(vc, 1.0, vc, -p[KD], y[BETA_DOT], 0.0)
+    n_d = cfg[CFG_DN]
+    if n_d < math.inf:
+        # the filtered derivative Kd*N*(d - x_D), x_D the last state (engine.control.command_voltage)
+        xd = y.shape[0] - 1
+        if cfg[CFG_DERR] != 0.0:
+            jlin(t1, 1.0, e, -1.0, y[xd], 0.0)
+        else:
+            jlin(t1, -1.0, y[BETA], -1.0, y[xd], 0.0)
+        jlin(vc, 1.0, vc, p[KD] * n_d, t1, 0.0)
+        jlin(f[xd], n_d, t1, 0.0, t1, 0.0)
+    else:
+        jlin(vc, 1.0, vc, -p[KD], y[BETA_DOT], 0.0)
     if fb >= 0:
         jlin(vc, 1.0, vc, -p[K_S], y[fb], 0.0)
     lim = cfg[CFG_VLIM]
@@ -387,7 +398,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     kk = 1 + m + npair
     nf = filters.shape[0]
     fb = N_BASE + fb_rel if (fb_rel >= 0 and p[K_S] != 0.0) else -1
-    ny = N_BASE + FILTER_STRIDE * nf
+    ny = N_BASE + FILTER_STRIDE * nf + (1 if cfg[CFG_DN] < math.inf else 0)  # + the derivative filter
     pja = np.zeros((3, kk))
     pja[ALPHA_K_V, 0] = p[K_V]
     pja[ALPHA_T_C, 0] = p[T_C]

@@ -21,11 +21,12 @@ import math
 import numpy as np
 
 from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
-from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
+from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_DN, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
                             INV_T_DL, N_D, N_EXTENDED, N_PARAMS, SIGMA, T_DL)
-from gimbal_mc.engine.control import command_voltage, initial_current, integrator_rate, limit_voltage
+from gimbal_mc.engine.control import (command_voltage, derivative_filter_rate, initial_current, integrator_rate,
+                                      limit_voltage)
 from gimbal_mc.engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
 from gimbal_mc.engine.plant import dahl_shape_slope, holding_limit, holding_torque, plant_rhs
 from gimbal_mc.engine.sensitivity import filter_rhs
@@ -92,6 +93,8 @@ def closed_loop_rhs(y, p, s, cfg, fb, filters, nf, out):
     out[Z] = integrator_rate(y, p, cfg, v, v_cmd)
     if filters is not None:
         filters_rhs(y, p, s, filters, nf, out)
+    if cfg[CFG_DN] < math.inf:
+        out[out.shape[0] - 1] = derivative_filter_rate(y, cfg)
     return v
 
 
@@ -128,13 +131,24 @@ def linear_part(p, cfg, mode, fb, filters, nf, out):
     out[I_M, I_M] = -p[R_M] * inv_l
     out[I_M, BETA_DOT] = -p[K_BEMF] * inv_l
     # dV_cmd/dy
+    n_d = cfg[CFG_DN]
+    filtered = n_d < math.inf
+    xd = out.shape[0] - 1  # the derivative filter's state, when there is one
     dv_b = -p[KP]
     dv_w = -p[KD]
     dv_z = p[KI]
+    dv_x = 0.0
+    if filtered:
+        # Kd*N*(d - x_D) with d/dbeta d = -1, and no beta_dot term
+        dv_b = -p[KP] - p[KD] * n_d
+        dv_w = 0.0
+        dv_x = -p[KD] * n_d
     if not saturated:
         out[I_M, BETA] += dv_b * inv_l
         out[I_M, BETA_DOT] += dv_w * inv_l
         out[I_M, Z] += dv_z * inv_l
+        if filtered:
+            out[I_M, xd] += dv_x * inv_l
         if fb >= 0:
             out[I_M, fb] -= p[K_S] * inv_l
     out[Z, BETA] = -1.0
@@ -144,8 +158,14 @@ def linear_part(p, cfg, mode, fb, filters, nf, out):
         out[Z, BETA] += c * dv_b
         out[Z, BETA_DOT] += c * dv_w
         out[Z, Z] += c * dv_z
+        if filtered:
+            out[Z, xd] += c * dv_x
         if fb >= 0:
             out[Z, fb] -= c * p[K_S]
+    if filtered:
+        # dx_D/dt = N*(d - x_D): stiff for a large N, so it belongs in the implicit part
+        out[xd, BETA] = -n_d
+        out[xd, xd] = -n_d
     if not stuck:
         out[BETA, BETA_DOT] = 1.0
         out[BETA_DOT, I_M] = p[K_T] / p[J_A]
@@ -488,7 +508,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     ``rec``: (n_out, n_cols) trajectory record or a (0, 0) array for none.
     """
     fb = N_BASE + fb_rel if (fb_rel >= 0 and p[K_S] != 0.0) else -1
-    ny = N_BASE + FILTER_STRIDE * nf
+    ny = N_BASE + FILTER_STRIDE * nf + (1 if cfg[CFG_DN] < math.inf else 0)  # + the derivative filter
     p = extend_parameters(p, cfg)
     y = np.zeros(ny)
     y_new = np.zeros(ny)

@@ -282,6 +282,10 @@ class SimOptions:
     # Karnopp velocity band, rad/s: a slipping rate that falls into |beta_dot| <= band while
     # |K_T*I_M - T_D| <= T_S_eff sticks there (beta_dot -> 0); 0 = the exact model (docs/MODEL.md)
     stick_band_rad_s: float = _CALIBRATED["stick_band_rad_s"]
+    # derivative filter, 1/s: the derivative term is Kd*s/(1 + s/N) on the error or on the
+    # measured angle (``derivative``); tau_d = 1/N. inf (default) = the ideal derivative,
+    # the paper's PID as printed (docs/MODEL.md)
+    derivative_filter_N: float = math.inf
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -312,6 +316,10 @@ class SimOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ParameterError(name, f"must be finite and >= 0, got {v!r}", ">= 0")
+        if not (isinstance(self.derivative_filter_N, (int, float)) and self.derivative_filter_N > 0
+                and not math.isnan(self.derivative_filter_N)):
+            raise ParameterError("derivative_filter_N", f"must be > 0 (inf for none), got {self.derivative_filter_N!r}",
+                                 "> 0 1/s, or inf for the ideal derivative")
         if not (isinstance(self.max_events, int) and self.max_events >= 1):
             raise ParameterError("max_events", f"got {self.max_events!r}", "integer >= 1")
 

@@ -177,6 +177,13 @@ class _Model:
         self.T_eff = max(params.T_S, params.T_C)
         self.band = float(options.stick_band_rad_s)  # Karnopp velocity band, rad/s (0: exact)
         n = 5 + (4 if self.has_P else 0)
+        # derivative filter Kd*s/(1 + s/N): D = Kd*N*(d - x_D), dx_D/dt = N*(d - x_D), with
+        # d = e (derivative on the error) or -beta (on the measured angle); N = inf: ideal
+        self.N_d = float(options.derivative_filter_N)
+        self.filtered = math.isfinite(self.N_d)
+        self.on_error = options.derivative == "error"
+        self.xd = n if self.filtered else -1
+        n += 1 if self.filtered else 0
         self.q_iae, self.q_ise, self.q_en = n, n + 1, n + 2
         self.n_state = n + 3
         # back-calculation gain (the term is 0 without a limit; Ki = 0 leaves z unused)
@@ -185,7 +192,7 @@ class _Model:
     # ---------------------------------------------------------------- initial state
     def initial_state(self) -> np.ndarray:
         y = np.zeros(self.n_state)
-        if self.o.derivative == "error" and not self.limited:
+        if self.o.derivative == "error" and not self.limited and not self.filtered:
             y[_I] = self.p.Kd * self.r / self.p.L_M
         return y
 
@@ -196,6 +203,8 @@ class _Model:
         sc = [i_scale, r, r, p.T_DL, r]
         if self.has_P:
             sc += [r / p.J_A] * 4
+        if self.filtered:
+            sc += [r]
         v_scale = max(r * p.Kp, 1.0)
         if self.limited:
             v_scale = min(v_scale, self.vlim)
@@ -206,7 +215,11 @@ class _Model:
     def v_cmd(self, y) -> Any:
         """V_cmd (before the limit) for a state vector or an (n_state, k) array."""
         p = self.p
-        v = p.Kp * (self.r - y[_B]) + p.Ki * y[_Z] - p.Kd * y[_W]
+        if self.filtered:
+            d = (self.r - y[_B]) if self.on_error else -y[_B]
+            v = p.Kp * (self.r - y[_B]) + p.Ki * y[_Z] + p.Kd * self.N_d * (d - y[self.xd])
+        else:
+            v = p.Kp * (self.r - y[_B]) + p.Ki * y[_Z] - p.Kd * y[_W]
         if self.has_P:
             v = v - p.K_s * y[_P0 + self.fb_state]
         return v
@@ -226,6 +239,7 @@ class _Model:
         Kp, Ki, Kd, Ks = p.Kp, p.Ki, p.Kd, p.K_s
         r, vlim, limited, aw = self.r, self.vlim, self.limited, self.aw
         has_P, fb, fb_param = self.has_P, self.fb_state, self.fb_param
+        filtered, N_d, on_error, xd = self.filtered, self.N_d, self.on_error, self.xd
         sf = float(s)
         slipping = s != 0
         # Dahl function at a = 1 - (T_D/T_DL)*s; while stuck s = 0 gives a = 1
@@ -241,7 +255,12 @@ class _Model:
             v = y.tolist()
             I, b, w, TD, z = v[0], v[1], v[2], v[3], v[4]
             e = r - b
-            vc = Kp * e + Ki * z - Kd * w
+            if filtered:
+                dd = N_d * ((e if on_error else -b) - v[xd])  # dx_D/dt, and D = Kd*dx_D/dt
+                vc = Kp * e + Ki * z + Kd * dd
+            else:
+                dd = 0.0
+                vc = Kp * e + Ki * z - Kd * w
             if has_P:
                 vc -= Ks * v[5 + fb]
             if limited:
@@ -271,15 +290,19 @@ class _Model:
                     src_w = -sf / J
                 else:  # T_DL
                     src_T = -tau2 * TD / TDL
-                return np.array([
+                out = [
                     dI, db, dw, dTD, dz,
                     (-R * PI - Kb * Pw) / L,
                     Pw,
                     (KT * PI - KV * Pw - PT) / J + src_w,
                     tau1 * Pw + tau2 * PT + src_T,
-                    abs(e), e * e, V * V,
-                ])
-            return np.array([dI, db, dw, dTD, dz, abs(e), e * e, V * V])
+                ]
+            else:
+                out = [dI, db, dw, dTD, dz]
+            if filtered:
+                out.append(dd)
+            out += [abs(e), e * e, V * V]
+            return np.array(out)
 
         return f
 
