@@ -412,51 +412,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- campaigns
 
-def _names_at(loc: Sequence[Any]) -> list[str]:
-    """The field names a spec accepts at ``loc`` (a pydantic error location), for "did you
-    mean"; parameter names where the location is a parameter-keyed table."""
-    from pydantic import BaseModel
-
-    from gimbal_mc.engine.params import PARAMETER_NAMES
-    from gimbal_mc.jobs.spec import CampaignSpec
-
-    model: Any = CampaignSpec
-    for part in loc:
-        fields = getattr(model, "model_fields", None)
-        if fields is None or part not in fields:
-            return []
-        ann = fields[part].annotation
-        # the first pydantic model among the annotation's arguments (Optional[X], X | None)
-        candidates = [ann, *getattr(ann, "__args__", ())]
-        model = next((c for c in candidates if isinstance(c, type) and issubclass(c, BaseModel)), None)
-        if model is None:
-            return list(PARAMETER_NAMES) if part in ("dispersions", "nominal", "parameters") else []
-    return list(getattr(model, "model_fields", {}))
-
-
-def spec_error_lines(exc) -> list[str]:
-    """One line per validation error: the field's dotted path once, the message, and a
-    "did you mean" for a misspelt field or parameter name."""
-    import difflib
-
-    lines = []
-    for err in exc.errors():
-        loc = tuple(err["loc"])
-        field = ".".join(str(x) for x in loc)
-        msg = str(err["msg"])
-        if field and msg.startswith(field + ": "):  # the spec's own messages already name it
-            msg = msg[len(field) + 2:]
-        if err["type"] in ("extra_forbidden", "unknown_parameter") and loc:
-            known = _names_at(loc[:-1])
-            if err["type"] == "unknown_parameter" and not known:
-                from gimbal_mc.engine.params import PARAMETER_NAMES
-
-                known = list(PARAMETER_NAMES)
-            close = difflib.get_close_matches(str(loc[-1]), known, n=1, cutoff=0.6)
-            if close:
-                msg += f"; did you mean {'.'.join(str(x) for x in (*loc[:-1], close[0]))!r}?"
-        lines.append(f"{field}: {msg}" if field else msg)
-    return lines
+# one implementation for the CLI and the service's 422s
+from gimbal_mc.jobs.spec_errors import names_at as _names_at, spec_error_lines  # noqa: E402,F401
 
 
 def _load_spec(path: str):

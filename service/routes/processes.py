@@ -19,7 +19,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import ValidationError
 
 from gimbal_mc.jobs.spec import CampaignSpec
-from gimbal_mc.service.routes import (OGC_EXCEPTION, Problem, QueueDep, SettingsDep, WorkerDep, field_errors,
+from gimbal_mc.service.routes import (OGC_EXCEPTION, Problem, QueueDep, SettingsDep, WorkerDep,
                                       summarize_errors)
 from gimbal_mc.service.routes.documents import PARQUET, PROCESS_ID, job_status, link as _link
 
@@ -203,7 +203,10 @@ def _parse_spec(body: bytes, settings=None) -> CampaignSpec:
     try:
         spec = CampaignSpec.from_mapping(data)
     except ValidationError as exc:
-        errors = field_errors(exc.errors(include_url=False))
+        from gimbal_mc.jobs.spec_errors import spec_errors
+
+        # the CLI's wording: each field once, and "did you mean" for a misspelt name
+        errors = spec_errors(exc.errors(include_url=False))
         raise Problem(422, summarize_errors(errors), title="Invalid campaign spec",
                       type_=OGC_EXCEPTION + "invalid-input", errors=errors) from None
     if settings is not None:

@@ -450,3 +450,18 @@ def test_serve_refuses_a_public_address_without_a_token(tmp_path, monkeypatch, c
         assert main(["serve", "--host", host, "--data-dir", str(tmp_path / "d")]) == 2
         assert "without a bearer token" in capsys.readouterr().err
     assert not Path(tmp_path / "d").exists()
+
+
+def test_a_misspelt_field_or_parameter_gets_did_you_mean(client):
+    """The CLI's wording (jobs.spec_errors, one implementation): the field once, and the
+    closest known name."""
+    for body, field, suggestion in (
+            ({**SPEC, "n_sampels": 10}, "n_sampels", "n_samples"),
+            ({**SPEC, "dispersions": {"T_CC": {"kind": "uniform", "pct": 25}}}, "dispersions.T_CC", "dispersions.T_C")):
+        r = client.post(EXECUTE, json=body)
+        assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
+        doc = r.json()
+        entry = next(e for e in doc["errors"] if e["field"] == field)
+        assert entry["suggestion"] == suggestion and f"did you mean {suggestion!r}" in entry["message"]
+        assert doc["detail"].count(field + ":") == 1, doc["detail"]
+        assert field + ":" not in entry["message"]  # the message does not repeat the field
