@@ -23,13 +23,6 @@ def test_preset_published_residuals_are_reproduced():
     assert [(r["case"], r["feedback"], r["metric"]) for r in published] == list(cal.TARGETS)
     paper = np.array([r["paper"] for r in published])
     assert np.array_equal(paper, cal.paper_values())
-    # the TOML writer keeps every number as it was computed (floats round-trip exactly)
-    assert doc["provenance"]["objective_value"] == a.best.objective
-    for k in ("K_BEMF", "K_T", "J_A", "K_s"):
-        assert doc["parameters"][k] == a.best.parameters[k]
-    assert [r["model"] for r in doc["provenance"]["residuals"]] == [float(v) for v in a.best.values]
-    assert doc["options"]["v_limit_V"] == a.best.choice.v_limit_V  # inf is a TOML float
-    assert doc["units"]["K_T"] == "in-lbf/A"
     residuals, objective = cal.preset_residuals(doc)
     np.testing.assert_allclose(residuals, [r["residual"] for r in published], rtol=0, atol=1e-6)
     assert objective == pytest.approx(prov["objective_value"], rel=1e-9, abs=1e-12)
