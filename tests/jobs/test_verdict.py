@@ -206,7 +206,8 @@ def test_parquet_provenance_units_and_tidy_summaries(small_campaign):
 
 
 def test_summary_tables_are_plain_sql(small_campaign):
-    duckdb = pytest.importorskip("duckdb")
+    import duckdb  # a test dependency: plain SQL over the tidy files is what a user runs
+
     _, out = small_campaign
     con = duckdb.connect()
     n = con.execute(f"SELECT count(*) FROM '{out / 'summary.parquet'}' WHERE kind = 'paired'").fetchone()[0]
