@@ -25,7 +25,7 @@ nominal trajectory bit for bit.
 Where the response switches (stick, breakaway) the jets are carried across the switch
 to second order, but a dispersed sample that sticks where the nominal does not (or the
 reverse) follows another branch of a non-smooth map: no Taylor polynomial converges
-there, and the prediction error does not shrink with the order (jobs.validity shows by
+there, and the prediction error does not shrink with the order (jobs.studies.validity shows by
 how much).
 """
 

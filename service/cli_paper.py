@@ -47,7 +47,7 @@ def _preset_out(raw: str) -> Path:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from gimbal_mc.jobs import calibration as cal
+    from gimbal_mc.jobs.studies import calibration as cal
 
     _preset_out(args.out)  # refuse a shipped preset before the search, not after it
     _positive_int("popsize", args.popsize, 5)
@@ -98,7 +98,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------------------- paper
 
 def cmd_paper(args: argparse.Namespace) -> int:
-    from gimbal_mc.jobs import paper
+    from gimbal_mc.jobs.studies import paper
 
     _positive_int("samples", args.samples, 2)
     levels = paper.LEVELS_PCT
@@ -162,8 +162,8 @@ def _gain_grid(raw: str) -> list[float]:
 def cmd_gain_sweep(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from gimbal_mc.jobs.gain_sweep import gain_sweep
-    from gimbal_mc.jobs.paper import preset_setup
+    from gimbal_mc.jobs.studies.gain_sweep import gain_sweep
+    from gimbal_mc.jobs.studies.paper import preset_setup
 
     _positive_int("samples", args.samples)
     if not 0 <= args.level < 100:
@@ -188,7 +188,7 @@ def cmd_gain_sweep(args: argparse.Namespace) -> int:
 
 def cmd_gain_lq(args: argparse.Namespace) -> int:
     from gimbal_mc.engine.gain_design import lq_design
-    from gimbal_mc.jobs.paper import preset_setup
+    from gimbal_mc.jobs.studies.paper import preset_setup
 
     p, _, _ = preset_setup()
     d = lq_design(p, q_beta=args.q_beta, q_z=args.q_z, q_s=args.q_s, r=args.r)

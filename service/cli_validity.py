@@ -1,5 +1,5 @@
 """``gimbal-mc validity``: where the first- and second-order sensitivity models stop
-predicting the dispersed response (jobs.validity)."""
+predicting the dispersed response (jobs.studies.validity)."""
 
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ def parse_set(items: list[str]) -> dict[str, float]:
 
 def cmd_validity(args: argparse.Namespace) -> int:
     from gimbal_mc.engine.params import SENSITIVITY_PARAMS
-    from gimbal_mc.jobs.validity import level_table, summary_lines, validity_report, write_report
+    from gimbal_mc.jobs.studies.validity import level_table, summary_lines, validity_report, write_report
 
     levels = parse_levels(args.levels)
     gains = parse_gains(args.gains)

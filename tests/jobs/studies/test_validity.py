@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from gimbal_mc.jobs.validity import COLUMNS, crossing_level, level_table, summary_lines, validity_report
+from gimbal_mc.jobs.studies.validity import COLUMNS, crossing_level, level_table, summary_lines, validity_report
 from gimbal_mc.service.cli import main
 
 LEVELS = (5.0, 10.0, 25.0)

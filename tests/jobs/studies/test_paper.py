@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 
 from gimbal_mc import engine
-from gimbal_mc.jobs import calibration as cal
-from gimbal_mc.jobs import paper
-from gimbal_mc.jobs.gain_sweep import dispersed_samples, gain_sweep
+from gimbal_mc.jobs.studies import calibration as cal
+from gimbal_mc.jobs.studies import paper
+from gimbal_mc.jobs.studies.gain_sweep import dispersed_samples, gain_sweep
 from gimbal_mc.engine.reference import reference_run
 from gimbal_mc.service.cli import main
 

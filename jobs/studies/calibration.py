@@ -481,7 +481,7 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
         "# Friction and PID gains are the paper's. R_M and L_M are fixed (only K_T/R_M and L_M/R_M",
         "# matter, and L_M/R_M = 1 ms is not identifiable); K_BEMF, K_T, J_A, the effective gain K_s and the",
         "# discrete options below are FITTED to the paper's two tables by",
-        f"# `{command}` (jobs/calibration.py, docs/CALIBRATION.md). Written by that command.",
+        f"# `{command}` (jobs/studies/calibration.py, docs/CALIBRATION.md). Written by that command.",
         "#",
         "# [options] are the SimOptions of the paper's experiments; settling_band_pct picks",
         "# settling_time_{2,5}pct_s. [provenance.searched_detail]: per outer choice, the velocity band",

@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 
 from gimbal_mc import engine
-from gimbal_mc.jobs import calibration as cal
+from gimbal_mc.jobs.studies import calibration as cal
 
 
 def test_preset_published_residuals_are_reproduced():

@@ -1,6 +1,6 @@
 """The paper's experiments rerun with the calibrated `paper` preset, beside its numbers.
 
-* :func:`paper_tables` -- every case of :data:`jobs.calibration.CASES` (nominal, K_V, T_C,
+* :func:`paper_tables` -- every case of :data:`jobs.studies.calibration.CASES` (nominal, K_V, T_C,
   T_DL and T_S +-20%), W (the preset's K_s) and W/O (K_s = 0): long format, one row per
   (case, source, feedback) with ``overshoot_pct`` and ``settling_time_s`` (the preset's
   settling band). The paper prints no numbers for T_DL and T_S ("no improvement, no
@@ -32,8 +32,8 @@ import numpy as np
 import pandas as pd
 
 from gimbal_mc import engine
-from gimbal_mc.jobs import calibration as cal
-from gimbal_mc.jobs.gain_sweep import dispersed_samples, settling_values
+from gimbal_mc.jobs.studies import calibration as cal
+from gimbal_mc.jobs.studies.gain_sweep import dispersed_samples, settling_values
 from gimbal_mc.jobs.stats import t_interval
 
 LEVELS_PCT: tuple[float, ...] = tuple(np.arange(0.0, 30.01, 2.5))
@@ -143,7 +143,7 @@ def robustness(change_pct: float = 1.0, t_end_s: float = cal.T_END_S) -> pd.Data
     One row per perturbation, the unperturbed preset first (constant ``"none"``):
     ``constant``, ``change_pct``, ``value`` (the constant's value in that run),
     ``K_BEMF_ratio`` (K_BEMF / (0.112985*K_T) in that run), one bool
-    column per criterion of :func:`jobs.calibration.acceptance`, ``criteria_met`` (of 4),
+    column per criterion of :func:`jobs.studies.calibration.acceptance`, ``criteria_met`` (of 4),
     and the settling times (s) the criteria turn on: ``T_C+20%_W_s``, ``T_C+20%_WO_s``,
     ``T_C-20%_W_s``, ``T_C-20%_WO_s``.
     """
