@@ -8,7 +8,7 @@ plant-form filter occupies 4 slots [dI_M, dbeta, dbeta_dot, dT_D] / d alpha.
 # parameters (params.PARAMETER_NAMES order)
 K_V, T_C, T_DL, T_S, SIGMA, R_M, L_M, K_BEMF, K_T, J_A, KP, KI, KD, K_S, N_D = range(15)
 N_PARAMS = 15
-# derived constants appended by integrate.extend_parameters (divisions are slow on the
+# derived constants appended by kernel_inputs.extend_parameters (divisions are slow on the
 # hot path, so reciprocals are taken once per sample)
 INV_L_M, INV_J_A, INV_T_DL, AW_GAIN = range(15, 19)
 N_EXTENDED = 19
@@ -22,7 +22,7 @@ FILTER_STRIDE = 4
 # sensitivity parameter codes (params.SENSITIVITY_PARAMS order)
 ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL = range(3)
 
-# options vector (cfg) slots, built by simulate.pack_options. CFG_DN: the derivative
+# options vector (cfg) slots, built by kernel_inputs.pack_options. CFG_DN: the derivative
 # filter's N, 1/s (inf: the ideal derivative); CFG_DERR: 1.0 for the derivative on the
 # error, 0.0 on the measured angle (the filtered derivative's input)
 CFG_STEP, CFG_VLIM, CFG_AW, CFG_Q, CFG_R, CFG_DIV, CFG_BAND, CFG_DN, CFG_DERR = range(9)

@@ -34,6 +34,7 @@ from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BE
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
 from gimbal_mc.engine.control import initial_current
+from gimbal_mc.engine.kernel_inputs import filter_codes, pack_options
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
@@ -496,11 +497,10 @@ def closed_loop_trajectory(p: Parameters, opts: SimOptions, *, dt_out_s: float, 
                            order: int) -> pd.DataFrame:
     """Trajectory with exact closed-loop sensitivities (see engine.simulate.trajectory)."""
     from gimbal_mc.engine.params import PARAMETER_NAMES, ParameterError
-    from gimbal_mc.engine.simulate import _filter_codes, pack_options
 
     if not params:
         raise ParameterError("sensitivity_params", "empty", "a non-empty subset of " + ", ".join(SENSITIVITY_PARAMS))
-    codes, fb_rel = _filter_codes(opts)
+    codes, fb_rel = filter_codes(opts)
     if p.K_s == 0.0:
         codes = codes[:0]
         fb_rel = -1

@@ -29,6 +29,7 @@ from gimbal_mc.engine.control import (command_voltage, derivative_filter_rate, i
                                       limit_voltage)
 from gimbal_mc.engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
 from gimbal_mc.engine.plant import dahl_shape_slope, holding_limit, holding_torque, plant_rhs
+from gimbal_mc.engine.kernel_inputs import extend_parameters
 from gimbal_mc.engine.sensitivity import filter_rhs
 
 # trajectory record columns before the filter states
@@ -101,19 +102,6 @@ def closed_loop_rhs(y, p, s, cfg, fb, filters, nf, out):
 @inline
 def applied_voltage(y, p, cfg, fb):
     return limit_voltage(command_voltage(y, p, cfg, fb), cfg)
-
-
-@njit
-def extend_parameters(p, cfg):
-    """The parameter row with the derived constants of engine._layout appended."""
-    pe = np.empty(N_EXTENDED)
-    for j in range(N_PARAMS):
-        pe[j] = p[j]
-    pe[INV_L_M] = 1.0 / p[L_M]
-    pe[INV_J_A] = 1.0 / p[J_A]
-    pe[INV_T_DL] = 1.0 / p[T_DL]
-    pe[AW_GAIN] = 1.0 / (p[KI] * cfg[CFG_AW]) if p[KI] > 0.0 else 0.0
-    return pe
 
 
 @borrow

@@ -47,7 +47,7 @@ def holding_limit(p):
 def plant_rhs(y, p, s, v, out):
     """Write d/dt of [I_M, beta, beta_dot, T_D] into out[0:4] (applied voltage v).
 
-    ``p``: extended parameters (integrate.extend_parameters).
+    ``p``: extended parameters (kernel_inputs.extend_parameters).
     """
     w = y[BETA_DOT]
     out[I_M] = (v - p[K_BEMF] * w - p[R_M] * y[I_M]) * p[INV_L_M]

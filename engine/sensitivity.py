@@ -14,6 +14,7 @@ from gimbal_mc.engine._jit import inline
 from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, BETA_DOT, INV_J_A, INV_L_M, INV_T_DL, K_BEMF, K_T, K_V, N_D,
                             R_M, SIGMA, T_D)
 from gimbal_mc.engine._layout import N_CFG
+from gimbal_mc.engine.kernel_inputs import extend_parameters
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
 
 
@@ -52,8 +53,6 @@ def plant_jacobian(x: np.ndarray, p: np.ndarray, s: float) -> tuple[np.ndarray, 
     so it tests what the kernel integrates, not a second transcription of eq. 3.
     ``p``: the N_PARAMS parameter row.
     """
-    from gimbal_mc.engine.integrate import extend_parameters
-
     p = extend_parameters(np.asarray(p, dtype=np.float64), np.ones(N_CFG))
     y = np.zeros(4 + 4)
     y[:4] = x

@@ -9,23 +9,10 @@ import pandas as pd
 
 from gimbal_mc.engine._layout import N_METRICS
 from gimbal_mc.engine.integrate import REC_BASE, run_batch
+from gimbal_mc.engine.kernel_inputs import filter_codes, pack_options
 from gimbal_mc.engine.metrics import METRIC_NAMES, STATUS_NAMES
 from gimbal_mc.engine.params import (PARAMETER_NAMES, SENSITIVITY_PARAMS, STATE_NAMES, ParameterError, Parameters,
                            SimOptions, load_preset, make_options, parameter_table)
-
-
-def pack_options(opts: SimOptions) -> np.ndarray:
-    """The kernel's option vector (engine._layout CFG_* slots)."""
-    return np.array([opts.step_rad, opts.v_limit_V, opts.anti_windup_time_s, opts.q_weight, opts.r_weight,
-                     opts.divergence_rad, opts.stick_band_rad_s, opts.derivative_filter_N,
-                     1.0 if opts.derivative == "error" else 0.0], dtype=np.float64)
-
-
-def _filter_codes(opts: SimOptions) -> tuple[np.ndarray, int]:
-    filters = opts.filters()
-    codes = np.array([SENSITIVITY_PARAMS.index(f) for f in filters], dtype=np.int64)
-    fb_rel = 4 * filters.index(opts.feedback_param) + STATE_NAMES.index(opts.feedback_state)
-    return codes, fb_rel
 
 
 def _base_parameters(preset: str | Parameters) -> Parameters:
@@ -42,7 +29,7 @@ def run_table(table: np.ndarray, opts: SimOptions, *, record: Sequence[int] = ()
     the plant-form filter states, on a grid of ``dt_out_s`` (a multiple of dt_s).
     """
     n = table.shape[0]
-    codes, fb_rel = _filter_codes(opts)
+    codes, fb_rel = filter_codes(opts)
     out_every = 1 if dt_out_s is None else max(1, int(round(dt_out_s / opts.dt_s)))
     if dt_out_s is not None and abs(out_every * opts.dt_s - dt_out_s) > 1e-9 * dt_out_s:
         raise ParameterError("dt_out_s", f"{dt_out_s} is not a multiple of dt_s={opts.dt_s}",
