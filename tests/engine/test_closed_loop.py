@@ -13,6 +13,8 @@ from gimbal_mc import engine
 from gimbal_mc.engine import trajectory
 from gimbal_mc.engine.params import EXACT_MODEL_OPTIONS
 
+pytestmark = pytest.mark.slow
+
 STATES = {"I_M": "I_M_A", "beta": "beta_rad", "beta_dot": "beta_dot_rad_s", "T_D": "T_D_inlbf"}
 ALPHAS = ("K_V", "T_C", "T_DL")
 T_END = 40.0

@@ -15,6 +15,8 @@ from gimbal_mc import engine
 from gimbal_mc.engine.params import FRICTION_NAMES, PARAMETER_NAMES, load_preset, make_options
 from gimbal_mc.engine.reference import reference_run
 
+pytestmark = pytest.mark.slow
+
 REL_CHANGE = 1e-12
 MAX_REL_EFFECT = 1e-6
 BAND = 0.02  # the 2 % settling band, rad for the 1 rad step

@@ -15,6 +15,8 @@ from gimbal_mc import engine
 from gimbal_mc.engine.params import EXACT_MODEL_OPTIONS, ParameterError, load_preset, make_options
 from gimbal_mc.engine.reference import reference_run
 
+pytestmark = pytest.mark.slow
+
 T_END = 60.0
 
 

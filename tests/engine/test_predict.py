@@ -14,6 +14,8 @@ from gimbal_mc import engine
 from gimbal_mc.engine.params import EXACT_MODEL_OPTIONS as EXACT
 from gimbal_mc.engine.predict import PREDICTED_METRICS, predict, predict_trajectories, prediction_basis
 
+pytestmark = pytest.mark.slow
+
 ALPHAS = ("K_V", "T_C", "T_DL")
 DIRECTION = np.array([1.0, -0.7, 0.5])  # relative deltas per unit of d
 LEVELS = (0.16, 0.08, 0.04, 0.02)

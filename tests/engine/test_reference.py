@@ -13,6 +13,8 @@ from gimbal_mc import engine
 from gimbal_mc.engine.params import EXACT_MODEL_OPTIONS, FRICTION_NAMES, load_preset, make_options
 from gimbal_mc.engine.reference import reference_run
 
+pytestmark = pytest.mark.slow
+
 T_END = 100.0
 N = 20
 # the motor of an earlier calibration, on which the hand-made cases below were designed

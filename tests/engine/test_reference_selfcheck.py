@@ -14,6 +14,8 @@ from scipy import signal
 from gimbal_mc.engine.params import load_preset, make_options
 from gimbal_mc.engine.reference import REFERENCE_METRIC_NAMES, reference_run
 
+pytestmark = pytest.mark.slow
+
 
 def _frictionless(p):
     # T_DL > 0 and sigma > 0 are required; sigma = 1e-9 makes the Dahl torque ~1e-9 in-lbf

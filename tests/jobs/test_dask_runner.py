@@ -14,6 +14,8 @@ from gimbal_mc.jobs.queue import JobQueue, JobStatus
 from gimbal_mc.jobs.run import LocalRunner, run_campaign
 from gimbal_mc.jobs.worker import Worker
 
+pytestmark = pytest.mark.slow
+
 SPEC = {
     "name": "dask", "seed": 21, "n_samples": 36, "t_end_s": 30.0, "gains": [0.0, 50.0],
     "dispersions": {"K_V": {"kind": "uniform", "pct": 25}, "T_C": {"kind": "uniform", "pct": 25},

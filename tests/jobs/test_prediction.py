@@ -10,6 +10,8 @@ from gimbal_mc.jobs.prediction import STICK_CLASSES, basis_for, column
 from gimbal_mc.jobs.run import run_campaign
 from gimbal_mc.jobs.spec import CampaignSpec
 
+pytestmark = pytest.mark.slow
+
 SPEC = {
     "name": "predicted", "seed": 5, "n_samples": 14, "t_end_s": 100.0, "gains": [0.0, 50.0],
     # T_S = 7 in-lbf (fixed): the nominal does not stick, 3 of the 14 samples do

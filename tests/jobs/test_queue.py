@@ -12,6 +12,8 @@ from gimbal_mc.jobs.queue import InvalidJobId, Job, JobQueue, JobStatus, QueueFu
 from gimbal_mc.jobs.run import run_campaign
 from gimbal_mc.jobs.spec import CampaignSpec
 
+pytestmark = pytest.mark.slow
+
 SPEC = {
     "name": "queued", "seed": 5, "n_samples": 24, "t_end_s": 30.0, "gains": [0.0, 50.0],
     "dispersions": {"K_V": {"kind": "uniform", "pct": 25}, "T_C": {"kind": "uniform", "pct": 25}},

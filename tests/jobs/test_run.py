@@ -9,6 +9,8 @@ import pytest
 from gimbal_mc.jobs.run import CampaignError, run_campaign
 from gimbal_mc.service.cli import main
 
+pytestmark = pytest.mark.slow
+
 SPEC = {
     "name": "small", "seed": 11, "n_samples": 30, "t_end_s": 40.0, "gains": [0.0, 50.0],
     "dispersions": {"K_V": {"kind": "uniform", "pct": 25}, "T_C": {"kind": "uniform", "pct": 25},

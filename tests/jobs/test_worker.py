@@ -13,6 +13,8 @@ from gimbal_mc.jobs.queue import JobQueue, JobStatus
 from gimbal_mc.jobs.run import LocalRunner, run_campaign, simulate_chunk
 from gimbal_mc.jobs.worker import Worker, default_chunk
 
+pytestmark = pytest.mark.slow
+
 SPEC = {
     "name": "worked", "seed": 3, "n_samples": 24, "t_end_s": 30.0, "gains": [0.0, 50.0],
     "dispersions": {"K_V": {"kind": "uniform", "pct": 25}, "T_S": {"kind": "uniform", "pct": 25}},

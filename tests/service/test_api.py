@@ -20,6 +20,8 @@ import pytest
 from conftest import ROOT, finished, wait_for
 from gimbal_mc.jobs.spec import CampaignSpec
 
+pytestmark = pytest.mark.slow
+
 EXECUTE = "/processes/dispersion-campaign/execution"
 PARQUET = "application/vnd.apache.parquet"
 FILES = ("runs.parquet", "summary.parquet", "sensitivity.parquet")

@@ -4,11 +4,14 @@ completed chunk (stale-heartbeat recovery) with the Parquet of an uninterrupted 
 
 from __future__ import annotations
 
+import pytest
 import pyarrow.parquet as pq
 
 from conftest import finished, wait_for
 from gimbal_mc.jobs.run import run_campaign
 from gimbal_mc.jobs.spec import CampaignSpec
+
+pytestmark = pytest.mark.slow
 
 SPEC = {
     "name": "crash", "seed": 99, "n_samples": 1200, "t_end_s": 100.0, "gains": [0.0, 50.0],

@@ -18,6 +18,8 @@ import pytest
 
 from conftest import ROOT, LiveServer, finished, free_port, wait_for
 
+pytestmark = pytest.mark.slow
+
 EXECUTE = "/processes/dispersion-campaign/execution"
 SPEC = {"name": "hard", "seed": 5, "n_samples": 8, "t_end_s": 20.0, "gains": [0.0, 50.0],
         "dispersions": {"K_V": {"kind": "uniform", "pct": 25}}}

@@ -18,6 +18,8 @@ from conftest import ROOT, LiveServer
 from gimbal_mc.jobs.queue import JobQueue, JobStatus
 from gimbal_mc.jobs.spec import CampaignSpec
 
+pytestmark = pytest.mark.slow
+
 SPEC = {"name": "listed", "seed": 3, "n_samples": 10, "t_end_s": 5.0, "gains": [0.0],
         "dispersions": {"K_V": {"kind": "uniform", "pct": 10}}}
 #: creation times of the five jobs (UTC): 2025-01-01T00:00:00Z and then one hour apart

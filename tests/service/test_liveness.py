@@ -7,6 +7,7 @@ machine has 2 cores shared with other work); each test prints what it measured."
 
 from __future__ import annotations
 
+import pytest
 import os
 import signal
 import threading
@@ -16,6 +17,8 @@ from pathlib import Path
 import httpx
 
 from conftest import finished, wait_for
+
+pytestmark = pytest.mark.slow
 
 EXECUTE = "/processes/dispersion-campaign/execution"
 SMALL = {"name": "small", "seed": 5, "n_samples": 24, "t_end_s": 30.0, "gains": [0.0, 50.0],

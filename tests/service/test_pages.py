@@ -20,6 +20,8 @@ import pyarrow.parquet as pq
 import pytest
 from playwright.sync_api import Page, expect
 
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
 #: a small campaign finishes (including its report) in a few seconds; the first job of a
 #: fresh server may also load the Numba kernels from the cache
 JOB_TIMEOUT_MS = 120_000

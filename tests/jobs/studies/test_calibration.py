@@ -14,6 +14,8 @@ import pytest
 from gimbal_mc import engine
 from gimbal_mc.jobs.studies import calibration as cal
 
+pytestmark = pytest.mark.slow
+
 
 def test_preset_published_residuals_are_reproduced():
     doc = engine.preset_document("paper")

@@ -16,6 +16,8 @@ from gimbal_mc.jobs.studies.gain_sweep import dispersed_samples, gain_sweep
 from gimbal_mc.engine.reference import reference_run
 from gimbal_mc.service.cli import main
 
+pytestmark = pytest.mark.slow
+
 
 def test_paper_command_reduced_size(tmp_path, capsys):
     out = tmp_path / "paper"
