@@ -53,6 +53,13 @@ def test_paper_command_reduced_size(tmp_path, capsys):
     assert model_rows["band_margin_rad"].notna().all() and model_rows["nearest_band_margin_rad"].notna().all()
     robust = pd.read_parquet(out / "robustness.parquet")
     assert len(robust) == 1 + 2 * len(paper.FITTED_CONSTANTS)
+    # the hunting experiment, with its documented columns (units in the names)
+    hunt = pd.read_parquet(out / "hunting.parquet")
+    assert {"Ki_factor", "T_C_in_lbf", "T_S_in_lbf", "K_s", "feedback", "settling_time_2pct_s", "stick_count",
+            "overshoot_pct", "band_margin_rad", "nearest_band_margin_rad", "source", "hunts"} <= set(hunt.columns)
+    assert set(hunt["experiment"]) == {"search", "scan", "case", "K_s sweep"}
+    assert set(hunt["source"]) == {"fast", "reference"}
+    assert str(out / "hunting.parquet") in printed  # the CLI lists it among what it wrote
     curve = pd.read_parquet(out / "benefit_vs_level.parquet")
     assert list(curve["level_pct"]) == [0.0, 10.0, 25.0]
     assert (curve["benefit_ci_low_s"] <= curve["benefit_mean_s"] + 1e-12).all()
