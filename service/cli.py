@@ -1,16 +1,15 @@
-"""Command-line interface: ``gimbal-mc simulate``, ``bench``, ``run`` and ``summarize``.
+"""Command-line interface on click: ``gimbal-mc simulate``, ``bench``, ``run``, ``check``,
+``examples``, ``summarize`` and ``report`` here, the other commands in cli_paper, cli_validity
+and cli_jobs.
 
 Bad input (unknown name, bad value, out of range) prints one line naming the field and
-its allowed range to stderr and returns exit code 2; it never prints a traceback.
+its allowed range to stderr and returns exit code 2; it never prints a traceback. Ranges and
+choices are click's types (cli_common); the command bodies check what a type cannot
+(cross-field rules, names the engine knows).
 """
 
 from __future__ import annotations
 
-import argparse
-import contextlib
-import importlib
-import importlib.util
-from pathlib import Path
 import dataclasses
 import json
 import math
@@ -18,29 +17,21 @@ import os
 import platform
 import sys
 import time
+from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Sequence
 
-from gimbal_mc.jobs.jsonable import to_jsonable
+import click
 
-EXIT_USAGE = 2
-#: 128 + SIGINT, the shell's convention for a command stopped by Ctrl-C
-EXIT_INTERRUPTED = 130
-
-
-class InputError(ValueError):
-    """Bad command-line input that the engine does not itself validate."""
-
-    def __init__(self, field: str, message: str, allowed: str = ""):
-        self.field = field
-        self.allowed = allowed
-        super().__init__(f"{field}: {message}" + (f" (allowed: {allowed})" if allowed else ""))
+from gimbal_mc.jobs.spec_errors import names_at as _names_at, spec_error_lines  # noqa: F401
+from gimbal_mc.service import cli_jobs, cli_paper, cli_validity
+# EXIT_USAGE, _load_spec and sample_progress are re-exported: earlier callers import them from here
+from gimbal_mc.service.cli_common import (EXIT_INTERRUPTED, EXIT_USAGE, FINITE, PARSE_ONLY, PROG,  # noqa: F401
+                                          Choice, InputError, IntRange, _fmt, _jsonable, _load_spec, command,
+                                          error_line, flag, option, sample_progress)
 
 
 # --------------------------------------------------------------------------- helpers
-
-#: plain JSON for --json output (the same conversion the REST routes use)
-_jsonable = to_jsonable
-
 
 def _option_value(name: str, raw: str, default: Any) -> Any:
     """Convert ``raw`` to the type of the SimOptions field whose default is ``default``."""
@@ -88,16 +79,14 @@ def split_settings(settings: Sequence[str]) -> tuple[dict[str, float | str], dic
     return params, options
 
 
-def _resolve(args: argparse.Namespace):
+def _resolve(args: SimpleNamespace):
     """(Parameters, SimOptions, option kwargs) from the preset, --set, --gain, --t-end, --dt."""
     from gimbal_mc.engine.params import Parameters, load_preset, make_options
 
     params, options = split_settings(args.set or [])
     base = load_preset(args.preset)
     p = Parameters.from_mapping(params, base)
-    if args.gain is not None:
-        if not math.isfinite(args.gain):
-            raise InputError("gain", f"must be finite, got {args.gain}", "finite")
+    if args.gain is not None:  # finite: click's type checked it
         p = p.replace(K_s=args.gain)
     # a preset file carries its own model choices (derivative, limit, band), as calibrate wrote them
     kw: dict[str, Any] = {**_preset_model_options(args.preset), "t_end_s": args.t_end}
@@ -141,32 +130,9 @@ def _record(result: dict[str, Any], p, opts, engine_name: str) -> dict[str, Any]
             "motor": energy_consistency(p)}  # K_BEMF against 0.112985*K_T (issue 11)
 
 
-def _fmt(value: Any) -> str:
-    if value is None:
-        return "-"
-    try:
-        import pandas as pd
-
-        if value is pd.NA:
-            return "-"
-    except ImportError:  # pragma: no cover
-        pass
-    if isinstance(value, str):
-        return value
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return str(value)
-    if not math.isfinite(v):
-        return str(v)
-    if v == int(v) and abs(v) < 1e15 and not isinstance(value, float):
-        return str(int(v))
-    return f"{v:.6g}"
-
-
 # --------------------------------------------------------------------------- simulate
 
-def cmd_simulate(args: argparse.Namespace) -> int:
+def cmd_simulate(args: SimpleNamespace) -> int:
     from gimbal_mc.engine.metrics import METRIC_NAMES
 
     p, opts, kw = _resolve(args)
@@ -229,7 +195,7 @@ def _preset_value(preset: str, name: str) -> float:
     return getattr(load_preset(preset), name)
 
 
-def _write_trajectory(args: argparse.Namespace, p, opts, kw: dict[str, Any]) -> None:
+def _write_trajectory(args: SimpleNamespace, p, opts, kw: dict[str, Any]) -> None:
     from gimbal_mc import engine
 
     dt_out = args.dt_out
@@ -286,7 +252,7 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
     from gimbal_mc.engine._jit import set_threads
     from gimbal_mc.engine.params import load_preset
 
-    if samples < 1:
+    if samples < 1:  # the CLI's IntRange checks these too; run_bench is also called directly
         raise InputError("samples", f"got {samples}", ">= 1")
     if baseline_samples < 0:
         raise InputError("baseline-samples", f"got {baseline_samples}", ">= 0")
@@ -375,7 +341,7 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
     return out
 
 
-def cmd_bench(args: argparse.Namespace) -> int:
+def cmd_bench(args: SimpleNamespace) -> int:
     res = run_bench(args.samples, args.baseline_samples, args.threads, seed=args.seed, preset=args.preset)
     if args.json:
         print(json.dumps(_jsonable(res), indent=2, allow_nan=False))
@@ -412,27 +378,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 # --------------------------------------------------------------------------- campaigns
 
-# one implementation for the CLI and the service's 422s
-from gimbal_mc.jobs.spec_errors import names_at as _names_at, spec_error_lines  # noqa: E402,F401
-
-
-def _load_spec(path: str):
-    from pydantic import ValidationError
-
-    from gimbal_mc.jobs.spec import SpecFileError, load_spec
-
-    try:
-        return load_spec(path)
-    except ValidationError as exc:
-        raise InputError("spec", f"{path}: " + "; ".join(spec_error_lines(exc))) from None
-    except UnicodeDecodeError as exc:
-        raise InputError("spec", f"{path}: not UTF-8 text (byte {exc.start} is {exc.object[exc.start:exc.start + 1]!r})",
-                         "a UTF-8 TOML, YAML or JSON file") from None
-    except (SpecFileError, OSError) as exc:
-        raise InputError("spec", str(exc)) from None
-
-
-def cmd_run(args: argparse.Namespace) -> int:
+def cmd_run(args: SimpleNamespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from gimbal_mc.jobs.run import CampaignError, run_campaign
@@ -463,36 +409,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 0
     print(f"{result.n_samples} samples x {len(spec.gains)} gains -> {result.out / 'runs.parquet'} "
           f"({result.chunks_run} chunks run in {result.seconds:.1f} s)")
-    return cmd_summarize(argparse.Namespace(dir=args.out, json=False))
-
-
-@contextlib.contextmanager
-def sample_progress(description: str, quiet: bool = False):
-    """A progress bar on stderr for a study: yields ``progress(done, total)`` (samples), or
-    None when quiet. The bar is transient: the command's own output follows it."""
-    if quiet:
-        yield None
-        return
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    bar: Progress | None = None  # started at the first report, so an input error prints alone
-    task = None
-
-    def progress(done: int, total: int) -> None:
-        nonlocal bar, task
-        if bar is None:
-            bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("samples"),
-                           TimeElapsedColumn(), console=Console(stderr=True), transient=True)
-            bar.start()
-            task = bar.add_task(description, total=total)
-        bar.update(task, completed=done, total=total)
-
-    try:
-        yield progress
-    finally:
-        if bar is not None:
-            bar.stop()
+    return cmd_summarize(SimpleNamespace(dir=args.out, json=False))
 
 
 def _chunks_saved(spec, out: Path, chunk: int) -> tuple[int, int]:
@@ -504,7 +421,7 @@ def _chunks_saved(spec, out: Path, chunk: int) -> tuple[int, int]:
     return len(store.completed_segments(out) & plan), len(plan)
 
 
-def cmd_check(args: argparse.Namespace) -> int:
+def cmd_check(args: SimpleNamespace) -> int:
     """Validate a spec without running it: exit 0 and one line, or exit 2 naming the field."""
     spec = _load_spec(args.spec)
     doc = {"spec": args.spec, "valid": True, "name": spec.name, "samples": spec.design_size(),
@@ -517,7 +434,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_examples(args: argparse.Namespace) -> int:
+def cmd_examples(args: SimpleNamespace) -> int:
     """List the shipped example specs, or write them into a folder."""
     from gimbal_mc.jobs.examples import copy_examples, shipped_examples
 
@@ -536,7 +453,7 @@ def cmd_examples(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_summarize(args: argparse.Namespace) -> int:
+def cmd_summarize(args: SimpleNamespace) -> int:
     from gimbal_mc.service.cli_summary import print_summary, summary_document
 
     out = Path(args.dir)
@@ -550,7 +467,7 @@ def cmd_summarize(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_report(args: argparse.Namespace) -> int:
+def cmd_report(args: SimpleNamespace) -> int:
     from gimbal_mc.jobs.report import build_report
 
     out = Path(args.dir)
@@ -572,105 +489,106 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gimbal-mc",
-                                     description="Beta gimbal step response with sensitivity feedback.")
-    parser.add_argument("--version", action="version", version=f"gimbal-mc {_version()}")
-    sub = parser.add_subparsers(dest="command", required=True)
+_PRESET_HELP = "parameter preset: a shipped name or a preset .toml file (default: paper)"
 
-    sim = sub.add_parser("simulate", help="one step-response simulation, metrics as a table or JSON")
-    sim.add_argument("--preset", default="paper", metavar="NAME|FILE",
-                     help="parameter preset: a shipped name or a preset .toml file (default: paper)")
-    sim.add_argument("--set", action="append", metavar="NAME=VALUE",
-                     help="override a parameter (K_V, T_C, ..., K_s, n_D) or a SimOptions field "
-                          "(e.g. v_limit_V=100, derivative=error); repeatable")
-    sim.add_argument("--gain", type=float, default=None, metavar="K", help="sensitivity-feedback gain K_s")
-    sim.add_argument("--t-end", type=float, default=150.0, metavar="S", help="horizon in s (default 150)")
-    sim.add_argument("--dt", type=float, default=None, metavar="S", help="integration step dt_s (default: SimOptions.dt_s, 0.05)")
-    sim.add_argument("--dt-out", type=float, default=None, metavar="S",
-                     help="trajectory output grid (default: the multiple of --dt nearest 0.1 s)")
-    sim.add_argument("--sensitivity", choices=("plant", "closed_loop", "none"), default="plant",
-                     help="sensitivity columns in the trajectory (default: plant)")
-    sim.add_argument("--reference", action="store_true", help="use the scipy reference model instead")
-    sim.add_argument("--compare", action="store_true", help="gain 0 (W/O) next to the preset's K_s (W)")
-    sim.add_argument("--trajectory", metavar="FILE.parquet", help="also write the trajectory to Parquet")
-    sim.add_argument("--json", action="store_true", help="print JSON (NaN and infinity as null)")
-    sim.set_defaults(func=cmd_simulate)
-
-    bench = sub.add_parser("bench", help="fast-engine throughput against the LSODA reference baseline")
-    bench.add_argument("--samples", type=int, default=2000, metavar="N", help="fast-engine samples (default 2000)")
-    bench.add_argument("--baseline-samples", type=int, default=10, metavar="M",
-                       help="reference (LSODA) samples, the first M of the same set (default 10)")
-    bench.add_argument("--threads", type=int, default=None, metavar="T", help="Numba threads (default: all)")
-    bench.add_argument("--seed", type=int, default=0, help="numpy Generator seed (default 0)")
-    bench.add_argument("--preset", default="paper", metavar="NAME|FILE", help="parameter preset (default: paper)")
-    bench.add_argument("--json", action="store_true", help="print JSON")
-    bench.set_defaults(func=cmd_bench)
-
-    run = sub.add_parser("run", help="run a campaign spec (TOML, YAML or JSON) into a results directory")
-    run.add_argument("spec", help="campaign spec file")
-    run.add_argument("--out", required=True, metavar="DIR", help="results directory")
-    run.add_argument("--chunk", type=int, default=2000, metavar="N", help="samples per chunk (default 2000)")
-    run.add_argument("--resume", action="store_true", help="finish an interrupted run of the same spec")
-    run.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
-    run.set_defaults(func=cmd_run)
-
-    check = sub.add_parser("check", help="validate a campaign spec without running it")
-    check.add_argument("spec", help="campaign spec file (TOML, YAML or JSON)")
-    check.add_argument("--json", action="store_true", help="print JSON")
-    check.set_defaults(func=cmd_check)
-
-    ex = sub.add_parser("examples", help="list the shipped example campaign specs, or copy them into a folder")
-    ex.add_argument("--copy", metavar="DIR", default=None, help="write the example specs into DIR")
-    ex.add_argument("--force", action="store_true", help="overwrite files of the same name in DIR")
-    ex.set_defaults(func=cmd_examples)
-
-    summ = sub.add_parser("summarize", help="print a completed campaign's headline table")
-    summ.add_argument("dir", help="results directory")
-    summ.add_argument("--json", action="store_true", help="print JSON")
-    summ.set_defaults(func=cmd_summarize)
-
-    rep = sub.add_parser("report", help="rebuild a completed campaign's report.html and print its path")
-    rep.add_argument("dir", help="results directory")
-    rep.set_defaults(func=cmd_report)
-
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
-    return parser
+COMMANDS = [
+    command("simulate", cmd_simulate, "one step-response simulation, metrics as a table or JSON", [
+        option("--preset", default="paper", metavar="NAME|FILE", help=_PRESET_HELP),
+        option("--set", multiple=True, metavar="NAME=VALUE",
+             help="override a parameter (K_V, T_C, ..., K_s, n_D) or a SimOptions field "
+                  "(e.g. v_limit_V=100, derivative=error); repeatable"),
+        option("--gain", type=FINITE, default=None, metavar="K", help="sensitivity-feedback gain K_s"),
+        # the engine checks the horizon and the steps (its message names t_end_s, dt_s)
+        option("--t-end", type=float, default=150.0, metavar="S", help="horizon in s (default 150)"),
+        option("--dt", type=float, default=None, metavar="S",
+             help="integration step dt_s (default: SimOptions.dt_s, 0.05)"),
+        option("--dt-out", type=float, default=None, metavar="S",
+             help="trajectory output grid (default: the multiple of --dt nearest 0.1 s)"),
+        option("--sensitivity", type=Choice(("plant", "closed_loop", "none")), default="plant",
+             help="sensitivity columns in the trajectory (default: plant)"),
+        flag("--reference", "use the scipy reference model instead"),
+        flag("--compare", "gain 0 (W/O) next to the preset's K_s (W)"),
+        option("--trajectory", type=click.Path(dir_okay=False), metavar="FILE.parquet",
+             help="also write the trajectory to Parquet"),
+        flag("--json", "print JSON (NaN and infinity as null)"),
+    ]),
+    command("bench", cmd_bench, "fast-engine throughput against the LSODA reference baseline", [
+        option("--samples", type=IntRange(min=1), default=2000, metavar="N", help="fast-engine samples (default 2000)"),
+        option("--baseline-samples", type=IntRange(min=0), default=10, metavar="M",
+             help="reference (LSODA) samples, the first M of the same set (default 10)"),
+        # the upper bound is Numba's thread count, known only once numba is imported: run_bench checks it
+        option("--threads", type=IntRange(min=1), default=None, metavar="T", help="Numba threads (default: all)"),
+        option("--seed", type=IntRange(min=0), default=0, help="numpy Generator seed (default 0)"),
+        option("--preset", default="paper", metavar="NAME|FILE", help="parameter preset (default: paper)"),
+        flag("--json", "print JSON"),
+    ]),
+    command("run", cmd_run, "run a campaign spec (TOML, YAML or JSON) into a results directory", [
+        click.Argument(["spec"]),
+        option("--out", required=True, type=click.Path(file_okay=False), metavar="DIR", help="results directory"),
+        option("--chunk", type=IntRange(min=1), default=2000, metavar="N", help="samples per chunk (default 2000)"),
+        flag("--resume", "finish an interrupted run of the same spec"),
+        flag("--quiet", "no progress bar and no summary"),
+    ]),
+    command("check", cmd_check, "validate a campaign spec without running it", [
+        click.Argument(["spec"]),
+        flag("--json", "print JSON"),
+    ]),
+    command("examples", cmd_examples, "list the shipped example campaign specs, or copy them into a folder", [
+        option("--copy", type=click.Path(file_okay=False), metavar="DIR", default=None,
+             help="write the example specs into DIR"),
+        flag("--force", "overwrite files of the same name in DIR"),
+    ]),
+    command("summarize", cmd_summarize, "print a completed campaign's headline table", [
+        click.Argument(["dir"]),
+        flag("--json", "print JSON"),
+    ]),
+    command("report", cmd_report, "rebuild a completed campaign's report.html and print its path", [
+        click.Argument(["dir"]),
+    ]),
+]
 
 
-#: modules that add subcommands: each has ``register(subparsers)``; they raise InputError
-#: (exit 2) for bad input like the commands above
-COMMAND_MODULES = [name for name in ("gimbal_mc.service.cli_paper", "gimbal_mc.service.cli_validity", "gimbal_mc.service.cli_jobs")
-                   if importlib.util.find_spec(name) is not None]
+@click.group(PROG, help="Beta gimbal step response with sensitivity feedback.",
+             context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(_version(), "--version", prog_name=PROG, message="%(prog)s %(version)s")
+def cli() -> None:
+    """The root group: each command below runs on its own."""
+
+
+# the command modules import cli_common, never this module: no import circle
+for _cmd in (*COMMANDS, *cli_paper.COMMANDS, *cli_validity.COMMANDS, *cli_jobs.COMMANDS):
+    cli.add_command(_cmd)
+
+
+def parse_command(argv: Sequence[str]) -> SimpleNamespace:
+    """The values the command in ``argv`` would run with, as the body sees them (``args.port``,
+    ``args.data_dir``, ...), and ``args.command`` (``"serve"``, ``"gain sweep"``); nothing runs.
+    Raises click.UsageError for an argv gimbal-mc refuses."""
+    result = cli.main(args=list(argv), prog_name=PROG, standalone_mode=False, obj=PARSE_ONLY)
+    if not isinstance(result, SimpleNamespace):  # --help or --version: exited before any command
+        raise click.UsageError(f"{list(argv)!r} names no command")
+    return result
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    args = sys.argv[1:] if argv is None else list(argv)
     try:
-        args = parser.parse_args(argv)
-    except SystemExit as exc:  # argparse: usage errors exit 2, --help exits 0
-        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
-    from gimbal_mc.engine.params import ParameterError
-
-    try:
-        return args.func(args)
-    except (ParameterError, InputError) as exc:
-        print(f"gimbal-mc: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:  # a command without resumable state of its own: one line, no traceback
-        print(f"interrupted: gimbal-mc {args.command} stopped", file=sys.stderr)
+        rc = cli.main(args=args, prog_name=PROG, standalone_mode=False)
+    except click.ClickException as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a bare group (click >= 8.2): its help, exit 2
+            print(exc.format_message(), file=sys.stderr)
+        else:
+            print(error_line(exc), file=sys.stderr)
+        return exc.exit_code
+    except click.Abort:  # Ctrl-C while click itself was parsing (a command's own is run_body's)
+        print(f"interrupted: {PROG} stopped", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except ModuleNotFoundError as exc:  # an optional engine part (reference, closed_loop) not in this build
-        if not (exc.name or "").startswith("gimbal_mc.engine."):
-            raise
-        print(f"gimbal-mc: error: {exc.name} is not available in this build", file=sys.stderr)
-        return 1
+    return rc if isinstance(rc, int) else 0
 
 
 if __name__ == "__main__":
-    # run as ``python -m gimbal_mc.service.cli``: use the importable module's main, so that the
-    # InputError the command modules raise (service.cli.InputError) is the one caught
+    # run as ``python -m gimbal_mc.service.cli``: use the importable module's main, so that
+    # there is one root group (the command modules add theirs to that module's)
     from gimbal_mc.service.cli import main as _main
 
     raise SystemExit(_main())

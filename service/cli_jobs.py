@@ -10,7 +10,6 @@ otherwise; a server that cannot be reached says so, without a traceback.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 import os
@@ -19,7 +18,10 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from gimbal_mc.service.cli import EXIT_USAGE, InputError, _fmt, _load_spec
+import click
+
+from gimbal_mc.service.cli_common import (EXIT_USAGE, Choice, FloatRange, InputError, _fmt, _load_spec, command,
+                                          flag, option)
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 #: what ``fetch`` downloads: URL path under /jobs/<id>/ -> file name in --out
@@ -40,9 +42,9 @@ class ServerError(Exception):
         super().__init__(message)
 
 
-def _client_command(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+def _client_command(fn: Callable[[Any], int]) -> Callable[[Any], int]:
     @functools.wraps(fn)
-    def run(args: argparse.Namespace) -> int:
+    def run(args) -> int:
         try:
             return fn(args)
         except ServerError as exc:
@@ -124,7 +126,7 @@ class Client:
 
 # --------------------------------------------------------------------------- serve
 
-def cmd_serve(args: argparse.Namespace) -> int:
+def cmd_serve(args) -> int:
     from pydantic import ValidationError
 
     from gimbal_mc.service.settings import InsecureBind, Settings
@@ -209,7 +211,7 @@ def _wait(client: Client, job: dict[str, Any], poll_s: float, quiet: bool) -> di
 
 
 @_client_command
-def cmd_submit(args: argparse.Namespace) -> int:
+def cmd_submit(args) -> int:
     spec = _load_spec(args.spec)
     headers = {"Idempotency-Key": args.idempotency_key} if args.idempotency_key else {}
     with Client(args.server) as client:
@@ -237,7 +239,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 
 @_client_command
-def cmd_status(args: argparse.Namespace) -> int:
+def cmd_status(args) -> int:
     with Client(args.server) as client:
         job = client.json("GET", f"/jobs/{args.id}")
         if args.wait:
@@ -252,7 +254,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 @_client_command
-def cmd_jobs(args: argparse.Namespace) -> int:
+def cmd_jobs(args) -> int:
     params: dict[str, Any] = {"limit": args.limit, "offset": args.offset}
     if args.status:
         params["status"] = args.status
@@ -276,7 +278,7 @@ def cmd_jobs(args: argparse.Namespace) -> int:
 
 
 @_client_command
-def cmd_cancel(args: argparse.Namespace) -> int:
+def cmd_cancel(args) -> int:
     with Client(args.server) as client:
         job = client.json("DELETE", f"/jobs/{args.id}")
     _print_status(job)
@@ -284,7 +286,7 @@ def cmd_cancel(args: argparse.Namespace) -> int:
 
 
 @_client_command
-def cmd_fetch(args: argparse.Namespace) -> int:
+def cmd_fetch(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with Client(args.server) as client:
@@ -298,58 +300,63 @@ def cmd_fetch(args: argparse.Namespace) -> int:
     return 0
 
 
-# --------------------------------------------------------------------------- parsers
+# --------------------------------------------------------------------------- commands
 
-def register(sub: argparse._SubParsersAction) -> None:
-    serve = sub.add_parser("serve", help="run the REST job service (uvicorn, one process)",
-                           description="Settings not given here come from GIMBAL_MC_* environment variables "
-                                       "(see service/settings.py); GIMBAL_MC_TOKEN sets the bearer token.")
-    serve.add_argument("--host", default=None, help="bind address (default 127.0.0.1; others need a token)")
-    serve.add_argument("--port", type=int, default=None, help="port (default 8000)")
-    serve.add_argument("--data-dir", default=None, metavar="DIR", help="queue and results (default ./gimbal-mc-data)")
-    serve.add_argument("--workers", type=int, default=None, metavar="N", help="jobs running at once (default 1)")
-    serve.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                       help="Dask scheduler (tcp://HOST:8786): chunks run on that cluster")
-    serve.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
-    serve.set_defaults(func=cmd_serve)
+def _client_options() -> list[click.Option]:
+    return [option("--server", default=None, metavar="URL",
+                   help=f"service URL (default: $GIMBAL_MC_SERVER or {DEFAULT_SERVER})"),
+            flag("--json", "print the server's JSON")]
 
-    def client_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--server", default=None, metavar="URL",
-                       help=f"service URL (default: $GIMBAL_MC_SERVER or {DEFAULT_SERVER})")
-        p.add_argument("--json", action="store_true", help="print the server's JSON")
 
-    submit = sub.add_parser("submit", help="queue a campaign spec on a server")
-    submit.add_argument("spec", help="campaign spec file (TOML, YAML or JSON)")
-    client_args(submit)
-    submit.add_argument("--wait", action="store_true", help="show a progress bar until the job finishes")
-    submit.add_argument("--priority", type=int, default=0, help="higher runs first (-100..100, default 0)")
-    submit.add_argument("--idempotency-key", default=None, metavar="KEY", help="the same key returns the same job")
-    submit.add_argument("--poll", type=float, default=0.5, metavar="S", help="seconds between polls with --wait")
-    submit.add_argument("--quiet", action="store_true", help="no progress bar with --wait")
-    submit.set_defaults(func=cmd_submit)
+def _wait_options() -> list[click.Option]:
+    return [flag("--wait", "show a progress bar until the job finishes"),
+            option("--poll", type=FloatRange(min=0.0, min_open=True), default=0.5, metavar="S",
+                   help="seconds between polls with --wait"),
+            flag("--quiet", "no progress bar with --wait")]
 
-    status = sub.add_parser("status", help="a job's status and progress")
-    status.add_argument("id", help="job id")
-    client_args(status)
-    status.add_argument("--wait", action="store_true", help="show a progress bar until the job finishes")
-    status.add_argument("--poll", type=float, default=0.5, metavar="S", help="seconds between polls with --wait")
-    status.add_argument("--quiet", action="store_true", help="no progress bar with --wait")
-    status.set_defaults(func=cmd_status)
 
-    jobs = sub.add_parser("jobs", help="list a server's jobs, newest first")
-    client_args(jobs)
-    jobs.add_argument("--status", choices=("accepted", "running", "successful", "failed", "dismissed"))
-    jobs.add_argument("--limit", type=int, default=50)
-    jobs.add_argument("--offset", type=int, default=0)
-    jobs.set_defaults(func=cmd_jobs)
+#: the statuses OGC API - Processes defines, which /jobs?status= filters on
+JOB_STATUSES = ("accepted", "running", "successful", "failed", "dismissed")
 
-    cancel = sub.add_parser("cancel", help="dismiss a queued or running job (finished chunks are kept)")
-    cancel.add_argument("id", help="job id")
-    client_args(cancel)
-    cancel.set_defaults(func=cmd_cancel)
-
-    fetch = sub.add_parser("fetch", help="download a successful job's Parquet files and report")
-    fetch.add_argument("id", help="job id")
-    fetch.add_argument("--out", required=True, metavar="DIR", help="directory for the files")
-    client_args(fetch)
-    fetch.set_defaults(func=cmd_fetch)
+# serve's port, workers and the client's priority, limit and offset stay plain integers:
+# Settings and the server check them, with the same messages as for the environment and the API
+COMMANDS = [
+    command("serve", cmd_serve,
+            "run the REST job service (uvicorn, one process)\n\n"
+            "Settings not given here come from GIMBAL_MC_* environment variables "
+            "(see service/settings.py); GIMBAL_MC_TOKEN sets the bearer token.",
+            short_help="run the REST job service (uvicorn, one process)", params=[
+                option("--host", default=None, help="bind address (default 127.0.0.1; others need a token)"),
+                option("--port", type=int, default=None, help="port (default 8000)"),
+                option("--data-dir", default=None, metavar="DIR", help="queue and results (default ./gimbal-mc-data)"),
+                option("--workers", type=int, default=None, metavar="N", help="jobs running at once (default 1)"),
+                option("--scheduler", default=None, metavar="ADDRESS",
+                       help="Dask scheduler (tcp://HOST:8786): chunks run on that cluster"),
+                option("--log-level", default="info", type=Choice(("critical", "error", "warning", "info", "debug")),
+                       help="uvicorn's log level (default info)"),
+            ]),
+    command("submit", cmd_submit, "queue a campaign spec on a server", [
+        click.Argument(["spec"]),
+        *_client_options(),
+        *_wait_options(),
+        option("--priority", type=int, default=0, help="higher runs first (-100..100, default 0)"),
+        option("--idempotency-key", default=None, metavar="KEY", help="the same key returns the same job"),
+    ]),
+    command("status", cmd_status, "a job's status and progress", [
+        click.Argument(["id"]), *_client_options(), *_wait_options(),
+    ]),
+    command("jobs", cmd_jobs, "list a server's jobs, newest first", [
+        *_client_options(),
+        option("--status", type=Choice(JOB_STATUSES), default=None, help="only jobs of this status"),
+        option("--limit", type=int, default=50, help="jobs per page (default 50)"),
+        option("--offset", type=int, default=0, help="jobs to skip (default 0)"),
+    ]),
+    command("cancel", cmd_cancel, "dismiss a queued or running job (finished chunks are kept)", [
+        click.Argument(["id"]), *_client_options(),
+    ]),
+    command("fetch", cmd_fetch, "download a successful job's Parquet files and report", [
+        click.Argument(["id"]),
+        option("--out", required=True, type=click.Path(file_okay=False), metavar="DIR", help="directory for the files"),
+        *_client_options(),
+    ]),
+]

@@ -7,18 +7,14 @@ sensitivity-feedback gain (a dispersed sweep, and the LQ design on the linearize
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
 
-from gimbal_mc.service.cli import InputError, _jsonable
+import click
 
-
-def _positive_int(name: str, value: int, low: int = 1) -> int:
-    if value < low:
-        raise InputError(name, f"got {value}", f">= {low}")
-    return value
+from gimbal_mc.service.cli_common import (FINITE, Choice, FloatRange, InputError, IntRange, NumberList, _jsonable,
+                                          command, flag, option)
 
 
 def _progress(quiet: bool):
@@ -46,25 +42,12 @@ def _preset_out(raw: str) -> Path:
     return out
 
 
-def cmd_calibrate(args: argparse.Namespace) -> int:
+def cmd_calibrate(args) -> int:
     from gimbal_mc.jobs.studies import calibration as cal
 
     _preset_out(args.out)  # refuse a shipped preset before the search, not after it
-    _positive_int("popsize", args.popsize, 5)
-    _positive_int("maxiter", args.maxiter)
     derivatives = tuple(args.derivative or cal.DERIVATIVES)
-    v_limits = []
-    for raw in (args.v_limit or ["none", *[f"{v:g}" for v in cal.V_LIMITS_V if math.isfinite(v)]]):
-        if raw == "none":
-            v_limits.append(math.inf)
-            continue
-        try:
-            v = float(raw)
-        except ValueError:
-            raise InputError("v-limit", f"not a number: {raw!r}", "'none' or a voltage > 0") from None
-        if not (math.isfinite(v) and v > 0):
-            raise InputError("v-limit", f"got {raw!r}", "'none' or a voltage > 0")
-        v_limits.append(v)
+    v_limits = list(args.v_limit or cal.V_LIMITS_V)  # VoltageLimit converted each ('none' is inf)
     stick_models = tuple(dict.fromkeys(args.stick_model or cal.STICK_MODELS))
     result = cal.calibrate(args.seed, popsize=args.popsize, maxiter=args.maxiter, derivatives=derivatives,
                            v_limits_V=v_limits, stick_models=stick_models, objective=args.objective,
@@ -97,18 +80,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- paper
 
-def cmd_paper(args: argparse.Namespace) -> int:
+def cmd_paper(args) -> int:
     from gimbal_mc.jobs.studies import paper
 
-    _positive_int("samples", args.samples, 2)
-    levels = paper.LEVELS_PCT
-    if args.levels:
-        try:
-            levels = tuple(float(s) for s in args.levels.split(","))
-        except ValueError:
-            raise InputError("levels", f"not a list of numbers: {args.levels!r}", "comma-separated 0..99") from None
-        if not levels or any(not (0 <= lv < 100) for lv in levels):
-            raise InputError("levels", f"got {args.levels!r}", "comma-separated, each 0 <= level < 100")
+    levels = tuple(args.levels) if args.levels else paper.LEVELS_PCT
     paths = paper.run_paper(args.out, samples=args.samples, seed=args.seed, levels_pct=levels)
     import pandas as pd
 
@@ -149,27 +124,39 @@ def cmd_paper(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------------- gain
 
-def _gain_grid(raw: str) -> list[float]:
-    try:
-        gains = [float(s) for s in raw.split(",") if s.strip()]
-    except ValueError:
-        raise InputError("gains", f"not a list of numbers: {raw!r}", "comma-separated finite numbers") from None
-    if not gains or not all(math.isfinite(g) for g in gains):
-        raise InputError("gains", f"got {raw!r}", "comma-separated finite numbers")
-    return gains
+class VoltageLimit(click.ParamType):
+    """``--v-limit``: 'none' (no limit, inf) or a voltage > 0."""
+
+    name = "V"
+    allowed = "'none' or a voltage > 0"
+
+    def convert(self, value, param, ctx) -> float:
+        if isinstance(value, float):
+            return value
+        if str(value).strip().lower() == "none":
+            return math.inf
+        try:
+            v = float(value)
+        except ValueError:
+            self.fail(f"not a number: {value!r}", param, ctx)
+        if not (math.isfinite(v) and v > 0):
+            self.fail(f"got {value!r}", param, ctx)
+        return v
 
 
-def cmd_gain_sweep(args: argparse.Namespace) -> int:
+#: dispersion levels in percent, each 0 <= level < 100
+LEVELS = NumberList("comma-separated, each 0 <= level < 100", ok=lambda v: 0 <= v < 100, metavar="L1,L2,...")
+GAIN_GRID = NumberList("comma-separated finite numbers", metavar="G1,G2,...")
+
+
+def cmd_gain_sweep(args) -> int:
     import numpy as np
 
     from gimbal_mc.jobs.studies.gain_sweep import gain_sweep
     from gimbal_mc.jobs.studies.paper import preset_setup
 
-    _positive_int("samples", args.samples)
-    if not 0 <= args.level < 100:
-        raise InputError("level", f"got {args.level}", "0 <= level < 100 (percent)")
     p, options, band = preset_setup()
-    gains = _gain_grid(args.gains) if args.gains else list(np.round(np.linspace(0.0, 2.0, 11) * p.K_s, 6))
+    gains = args.gains if args.gains else list(np.round(np.linspace(0.0, 2.0, 11) * p.K_s, 6))
     curve = gain_sweep(gains, level=args.level / 100.0, samples=args.samples, seed=args.seed,
                        statistic_name=args.statistic, base=p, options=options, band_pct=band)
     if args.out:
@@ -186,7 +173,7 @@ def cmd_gain_sweep(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_gain_lq(args: argparse.Namespace) -> int:
+def cmd_gain_lq(args) -> int:
     from gimbal_mc.engine.gain_design import lq_design
     from gimbal_mc.jobs.studies.paper import preset_setup
 
@@ -206,54 +193,57 @@ def cmd_gain_lq(args: argparse.Namespace) -> int:
     return 0
 
 
-# ------------------------------------------------------------------------- register
+# ------------------------------------------------------------------------- commands
 
-def register(sub) -> None:
-    cal = sub.add_parser("calibrate", help="fit the paper preset's motor and inertia values to the paper's tables")
-    cal.add_argument("--seed", type=int, default=0, help="differential evolution seed (default 0)")
-    cal.add_argument("--out", required=True, metavar="FILE.toml",
-                     help="preset file to write (never a shipped preset); use it with --preset FILE")
-    # the defaults are the settings the shipped paper preset was made with (its provenance)
-    cal.add_argument("--popsize", type=int, default=10, help="DE population per variable (default 10)")
-    cal.add_argument("--maxiter", type=int, default=100, help="DE generations per outer choice (default 100)")
-    cal.add_argument("--derivative", action="append", choices=("rate", "error"),
-                     help="derivative placements to search (repeatable; default both)")
-    cal.add_argument("--v-limit", action="append", metavar="V",
-                     help="voltage limits to search: 'none' or volts (repeatable; default none and 3000)")
-    cal.add_argument("--stick-model", action="append", choices=("exact", "band"),
-                     help="stick-slip models to search: the exact Karnopp model and/or a velocity band "
-                          "(repeatable; default both)")
-    cal.add_argument("--objective", choices=("residuals", "acceptance"), default="acceptance",
-                     help="residuals: the 20 table numbers; acceptance (default): the four acceptance "
-                          "criteria first, the residuals as tie-break")
-    cal.add_argument("--quiet", action="store_true", help="no progress lines")
-    cal.add_argument("--json", action="store_true", help="print JSON")
-    cal.set_defaults(func=cmd_calibrate)
+_GAIN = click.Group("gain", help="design the sensitivity-feedback gain", commands=[
+    command("sweep", cmd_gain_sweep, "K_s minimizing a statistic at a dispersion level", [
+        option("--level", type=FloatRange(0.0, 100.0, max_open=True), default=25.0,
+               help="dispersion level, +- percent (default 25)"),
+        option("--samples", type=IntRange(min=1), default=200, metavar="N", help="samples (default 200)"),
+        option("--seed", type=IntRange(min=0), default=0),
+        option("--gains", type=GAIN_GRID, default=None, help="gain grid (default 0..2x the preset K_s, 11 points)"),
+        option("--statistic", default="p95_settling_time_s",
+               type=Choice(("p95_settling_time_s", "mean_settling_time_s", "mean_quadratic_cost"))),
+        option("--out", type=click.Path(dir_okay=False), metavar="FILE.parquet", help="write the curve"),
+        flag("--json"),
+    ]),
+    # the weights' ranges are lq_design's (its messages name q_beta, q_z, q_s, r)
+    command("lq", cmd_gain_lq, "LQ design on the linearized plant augmented with the sensitivity states", [
+        option("--q-beta", type=FINITE, default=1.0, help="weight on beta^2 (default 1)"),
+        option("--q-z", type=FINITE, default=1e-3, help="weight on the integral of the error squared (default 1e-3)"),
+        option("--q-s", type=FINITE, default=None, help="weight on d(beta_dot)/dK_V squared (default q_beta*K_V^2)"),
+        option("--r", type=FINITE, default=1e-8, help="weight on V_M^2 (default 1e-8)"),
+        flag("--json"),
+    ]),
+])
 
-    pap = sub.add_parser("paper", help="rerun the paper's experiments beside its tables")
-    pap.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    pap.add_argument("--samples", type=int, default=400, metavar="N",
-                     help="Monte Carlo samples per dispersion level (default 400)")
-    pap.add_argument("--seed", type=int, default=0, help="sampling seed (default 0)")
-    pap.add_argument("--levels", metavar="L1,L2,...", help="dispersion levels in percent (default 0,2.5,...,30)")
-    pap.set_defaults(func=cmd_paper)
-
-    gain = sub.add_parser("gain", help="design the sensitivity-feedback gain")
-    gsub = gain.add_subparsers(dest="gain_command", required=True)
-    sw = gsub.add_parser("sweep", help="K_s minimizing a statistic at a dispersion level")
-    sw.add_argument("--level", type=float, default=25.0, help="dispersion level, +- percent (default 25)")
-    sw.add_argument("--samples", type=int, default=200, metavar="N", help="samples (default 200)")
-    sw.add_argument("--seed", type=int, default=0)
-    sw.add_argument("--gains", metavar="G1,G2,...", help="gain grid (default 0..2x the preset K_s, 11 points)")
-    sw.add_argument("--statistic", default="p95_settling_time_s",
-                    choices=("p95_settling_time_s", "mean_settling_time_s", "mean_quadratic_cost"))
-    sw.add_argument("--out", metavar="FILE.parquet", help="write the curve")
-    sw.add_argument("--json", action="store_true")
-    sw.set_defaults(func=cmd_gain_sweep)
-    lq = gsub.add_parser("lq", help="LQ design on the linearized plant augmented with the sensitivity states")
-    lq.add_argument("--q-beta", type=float, default=1.0, help="weight on beta^2 (default 1)")
-    lq.add_argument("--q-z", type=float, default=1e-3, help="weight on the integral of the error squared (default 1e-3)")
-    lq.add_argument("--q-s", type=float, default=None, help="weight on d(beta_dot)/dK_V squared (default q_beta*K_V^2)")
-    lq.add_argument("--r", type=float, default=1e-8, help="weight on V_M^2 (default 1e-8)")
-    lq.add_argument("--json", action="store_true")
-    lq.set_defaults(func=cmd_gain_lq)
+COMMANDS = [
+    command("calibrate", cmd_calibrate, "fit the paper preset's motor and inertia values to the paper's tables", [
+        option("--seed", type=IntRange(min=0), default=0, help="differential evolution seed (default 0)"),
+        option("--out", required=True, type=click.Path(dir_okay=False), metavar="FILE.toml",
+               help="preset file to write (never a shipped preset); use it with --preset FILE"),
+        # the defaults are the settings the shipped paper preset was made with (its provenance)
+        option("--popsize", type=IntRange(min=5), default=10, help="DE population per variable (default 10)"),
+        option("--maxiter", type=IntRange(min=1), default=100, help="DE generations per outer choice (default 100)"),
+        option("--derivative", multiple=True, type=Choice(("rate", "error")),
+               help="derivative placements to search (repeatable; default both)"),
+        option("--v-limit", multiple=True, type=VoltageLimit(), metavar="V",
+               help="voltage limits to search: 'none' or volts (repeatable; default none and 3000)"),
+        option("--stick-model", multiple=True, type=Choice(("exact", "band")),
+               help="stick-slip models to search: the exact Karnopp model and/or a velocity band "
+                    "(repeatable; default both)"),
+        option("--objective", type=Choice(("residuals", "acceptance")), default="acceptance",
+               help="residuals: the 20 table numbers; acceptance (default): the four acceptance "
+                    "criteria first, the residuals as tie-break"),
+        flag("--quiet", "no progress lines"),
+        flag("--json", "print JSON"),
+    ]),
+    command("paper", cmd_paper, "rerun the paper's experiments beside its tables", [
+        option("--out", required=True, type=click.Path(file_okay=False), metavar="DIR", help="output directory"),
+        option("--samples", type=IntRange(min=2), default=400, metavar="N",
+               help="Monte Carlo samples per dispersion level (default 400)"),
+        option("--seed", type=IntRange(min=0), default=0, help="sampling seed (default 0)"),
+        option("--levels", type=LEVELS, default=None, help="dispersion levels in percent (default 0,2.5,...,30)"),
+    ]),
+    _GAIN,
+]

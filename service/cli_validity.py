@@ -3,44 +3,20 @@ predicting the dispersed response (jobs.studies.validity)."""
 
 from __future__ import annotations
 
-import argparse
-import math
 from pathlib import Path
 
-from gimbal_mc.service.cli import InputError
+import click
+
+from gimbal_mc.service.cli_common import (FloatRange, InputError, IntRange, NumberList, command, flag, option,
+                                          sample_progress)
 
 MAX_SAMPLES = 100_000
 
 
-def _float_list(field: str, raw: str, allowed: str) -> list[float]:
-    try:
-        values = [float(x) for x in raw.split(",") if x.strip()]
-    except ValueError:
-        raise InputError(field, f"not a comma-separated list of numbers: {raw!r}", allowed) from None
-    if not values:
-        raise InputError(field, "empty", allowed)
-    if len(set(values)) != len(values):
-        raise InputError(field, f"repeated values in {raw!r}", allowed)
-    return values
-
-
-def parse_levels(raw: str) -> list[float]:
-    allowed = "distinct percentages, 0 < level < 100"
-    levels = _float_list("levels", raw, allowed)
-    for v in levels:
-        if not (math.isfinite(v) and 0.0 < v < 100.0):
-            raise InputError("levels", f"got {v:g}", allowed)
-    return levels
-
-
-def parse_gains(raw: str | None) -> list[float] | None:
-    if raw is None:
-        return None
-    gains = _float_list("gains", raw, "distinct finite numbers")
-    for g in gains:
-        if not math.isfinite(g):
-            raise InputError("gains", f"got {g}", "distinct finite numbers")
-    return gains
+#: dispersion levels, percent: click's type checks each and refuses repeats
+LEVELS = NumberList("distinct percentages, 0 < level < 100", ok=lambda v: 0.0 < v < 100.0, distinct=True,
+                    metavar="L1,L2,...")
+GAINS = NumberList("distinct finite numbers", distinct=True, metavar="G1,G2,...")
 
 
 def parse_set(items: list[str]) -> dict[str, float]:
@@ -62,20 +38,12 @@ def parse_set(items: list[str]) -> dict[str, float]:
     return out
 
 
-def cmd_validity(args: argparse.Namespace) -> int:
+def cmd_validity(args) -> int:
     from gimbal_mc.engine.params import SENSITIVITY_PARAMS
     from gimbal_mc.jobs.studies.validity import level_table, summary_lines, validity_report, write_report
 
-    levels = parse_levels(args.levels)
-    gains = parse_gains(args.gains)
-    if not 2 <= args.samples <= MAX_SAMPLES:
-        raise InputError("samples", f"got {args.samples}", f"2..{MAX_SAMPLES}")
-    if not (math.isfinite(args.threshold) and 0.0 < args.threshold < 1.0):
-        raise InputError("threshold", f"got {args.threshold}", "0 < threshold < 1")
-    if args.seed < 0:
-        raise InputError("seed", f"got {args.seed}", ">= 0")
-    if not (math.isfinite(args.t_end) and args.t_end > 0):
-        raise InputError("t-end", f"got {args.t_end}", "> 0 s")
+    # levels, gains, samples, threshold, seed, t-end and out: click's types checked them
+    levels, gains = args.levels, args.gains
     params = [p.strip() for p in args.params.split(",") if p.strip()]
     for p in params:
         if p not in SENSITIVITY_PARAMS:
@@ -83,10 +51,6 @@ def cmd_validity(args: argparse.Namespace) -> int:
     if not params or len(set(params)) != len(params):
         raise InputError("params", f"got {args.params!r}", "a non-empty subset of " + ", ".join(SENSITIVITY_PARAMS))
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError("out", f"{out} exists and is not a directory", "a directory")
-    from gimbal_mc.service.cli import sample_progress
-
     nominal = parse_set(args.set)  # every input checked before the progress bar starts
     with sample_progress("validity", quiet=args.quiet) as progress:
         result = validity_report(levels, args.samples, gains=gains, seed=args.seed, t_end_s=args.t_end,
@@ -102,22 +66,29 @@ def cmd_validity(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("validity", help="how far the sensitivity-based prediction can be trusted",
-                       description="Paired Monte Carlo of simulated against predicted (first and second order) "
-                                   "responses at each dispersion level of K_V, T_C, T_DL (uniform, +-level%): "
-                                   "RMS trajectory, overshoot and settling-time errors, split by stick-slip.")
-    p.add_argument("--levels", default="5,10,15,20,25,30,40,50",
-                   help="dispersion levels, percent (default: %(default)s)")
-    p.add_argument("--samples", type=int, default=300, help="samples per level (default: %(default)s)")
-    p.add_argument("--gains", default=None, help="K_s values (default: 0 and the preset's K_s)")
-    p.add_argument("--params", default="K_V,T_C,T_DL", help="dispersed and differentiated parameters")
-    p.add_argument("--threshold", type=float, default=0.10,
-                   help="relative trajectory error at which the first order is no longer trusted (default: 0.10)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="replace a nominal parameter of the preset (repeatable), e.g. T_S=0: nothing sticks at nominal")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--t-end", type=float, default=150.0, dest="t_end", help="horizon, s (default: %(default)s)")
-    p.add_argument("--out", default="validity", help="output directory (default: %(default)s)")
-    p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_validity)
+COMMANDS = [command(
+    "validity", cmd_validity,
+    help="how far the sensitivity-based prediction can be trusted\n\n"
+         "Paired Monte Carlo of simulated against predicted (first and second order) "
+         "responses at each dispersion level of K_V, T_C, T_DL (uniform, +-level%): "
+         "RMS trajectory, overshoot and settling-time errors, split by stick-slip.",
+    short_help="how far the sensitivity-based prediction can be trusted",
+    params=[
+        option("--levels", type=LEVELS, default="5,10,15,20,25,30,40,50",
+               help="dispersion levels, percent (default: 5,10,15,20,25,30,40,50)"),
+        option("--samples", type=IntRange(2, MAX_SAMPLES), default=300,
+               help="samples per level (default: 300)"),
+        option("--gains", type=GAINS, default=None, help="K_s values (default: 0 and the preset's K_s)"),
+        option("--params", default="K_V,T_C,T_DL", help="dispersed and differentiated parameters"),
+        option("--threshold", type=FloatRange(0.0, 1.0, min_open=True, max_open=True), default=0.10,
+               help="relative trajectory error at which the first order is no longer trusted (default: 0.10)"),
+        option("--set", multiple=True, metavar="NAME=VALUE",
+               help="replace a nominal parameter of the preset (repeatable), e.g. T_S=0: "
+                    "nothing sticks at nominal"),
+        option("--seed", type=IntRange(min=0), default=0),
+        option("--t-end", type=FloatRange(min=0.0, min_open=True), default=150.0,
+               help="horizon, s (default: 150.0)"),
+        option("--out", type=click.Path(file_okay=False), default="validity",
+               help="output directory (default: validity)"),
+        flag("--quiet"),
+    ])]

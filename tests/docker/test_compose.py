@@ -27,7 +27,7 @@ import yaml
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
 
-from gimbal_mc.service.cli import build_parser
+from gimbal_mc.service.cli import parse_command
 from gimbal_mc.service.settings import ENV_PREFIX, Settings
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -103,8 +103,8 @@ def test_compose_runs_the_service_a_scheduler_and_two_workers(compose):
 
 def test_the_service_command_is_one_gimbal_mc_accepts(compose):
     service, = _by_command(compose, "gimbal-mc", "serve").values()
-    args = build_parser().parse_args(_command(service)[1:])
-    assert args.command == "serve" and callable(args.func)
+    args = parse_command(_command(service)[1:])
+    assert args.command == "serve"
     assert args.host == "0.0.0.0"
     host, port = args.scheduler.removeprefix("tcp://").rsplit(":", 1)
     (sched_name, scheduler), = _by_command(compose, "dask", "scheduler").items()
@@ -154,7 +154,7 @@ def test_every_gimbal_mc_variable_is_a_valid_setting(compose, monkeypatch):
         monkeypatch.delenv(key)
     for key, value in ours.items():
         monkeypatch.setenv(key, _interpolate(value, shell))
-    args = build_parser().parse_args(_command(service)[1:])
+    args = parse_command(_command(service)[1:])
     settings = Settings(host=args.host)
     assert settings.token == "from-the-shell"
     settings.check_exposure()  # 0.0.0.0 with a token: allowed
@@ -296,7 +296,7 @@ def test_dockerfile_default_command_is_one_gimbal_mc_accepts():
     cmds = [rest for w, rest in _instructions() if w == "CMD"]
     argv = json.loads(cmds[-1])
     assert argv[:2] == ["gimbal-mc", "serve"]
-    args = build_parser().parse_args(argv[1:])
+    args = parse_command(argv[1:])
     assert args.data_dir == _env()["GIMBAL_MC_DATA_DIR"]
     exposed = [rest for w, rest in _instructions() if w == "EXPOSE"]
     assert str(args.port) in " ".join(exposed)
