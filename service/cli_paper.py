@@ -81,10 +81,11 @@ def cmd_calibrate(args) -> int:
 # ---------------------------------------------------------------------------- paper
 
 def cmd_paper(args) -> int:
-    from gimbal_mc.jobs.studies import paper
+    from gimbal_mc.jobs.studies import hunting, paper
 
     levels = tuple(args.levels) if args.levels else paper.LEVELS_PCT
     paths = paper.run_paper(args.out, samples=args.samples, seed=args.seed, levels_pct=levels)
+    paths["hunting"] = hunting.write_hunting(args.out)
     import pandas as pd
 
     from gimbal_mc.engine.params import energy_consistency
@@ -114,6 +115,8 @@ def cmd_paper(args) -> int:
     shown = robust[["constant", "change_pct", *criteria, "criteria_met"]].rename(
         columns={c: f"C{i}" for i, c in enumerate(criteria, 1)})
     print(shown.replace({True: "PASS", False: "FAIL"}).to_string(index=False))
+    print("\nthe hunting case (repeated stick-slip near the target; docs/CALIBRATION.md):")
+    print("\n".join(hunting.hunting_lines(pd.read_parquet(paths["hunting"]))))
     curve = pd.read_parquet(paths["benefit_vs_level"])
     print(curve[["level_pct", "benefit_mean_s", "benefit_ci_low_s", "benefit_ci_high_s", "win_rate"]]
           .round(2).to_string(index=False))

@@ -26,6 +26,7 @@ All functions are pure functions of the preset and their arguments (no files).
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from collections.abc import Sequence
 
 import numpy as np
@@ -330,3 +331,11 @@ def hunting_lines(table: pd.DataFrame, t_end_s: float = cal.T_END_S) -> list[str
                      f"overshoot {row['overshoot_pct']:5.2f} %  hunts {bool(row['hunts'])}")
     lines.append("  " + feedback_verdict(table, t_end_s))
     return lines
+
+
+def write_hunting(out: Path | str) -> Path:
+    """Write :func:`hunting_table` as ``out/hunting.parquet`` and return the path."""
+    path = Path(out) / "hunting.parquet"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    hunting_table().to_parquet(path, index=False)
+    return path

@@ -20,7 +20,7 @@
   K_BEMF, K_s) moved by +-1 %: a criterion that flips there is held by the calibration
   only on a knife edge. It reports; it does not recalibrate.
 * :func:`run_paper` writes the tables as Parquet and a PNG of the first two, and the
-  hunting experiment (:mod:`jobs.studies.hunting`) as ``hunting.parquet``.
+  hunting experiment (:mod:`jobs.studies.hunting`, written beside them by ``gimbal-mc paper``).
 """
 
 from __future__ import annotations
@@ -244,24 +244,20 @@ def benefit_png(curve: pd.DataFrame) -> bytes:
 
 def run_paper(out: Path | str, *, samples: int = 400, seed: int = 0,
               levels_pct: Sequence[float] = LEVELS_PCT) -> dict[str, Path]:
-    """Write paper_tables.parquet/.png, benefit_vs_level.parquet/.png, robustness.parquet and
-    hunting.parquet (:func:`jobs.studies.hunting.hunting_table`) under ``out``."""
-    # imported here: hunting builds on this module's preset_setup and stuck_angles
-    from gimbal_mc.jobs.studies import hunting
-
+    """Write paper_tables.parquet/.png, benefit_vs_level.parquet/.png and robustness.parquet
+    under ``out`` (the hunting experiment, which builds on this module, is
+    :func:`jobs.studies.hunting.write_hunting`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tables = paper_tables()
     curve = benefit_vs_level(levels_pct, samples=samples, seed=seed)
     robust = robustness()
-    hunt = hunting.hunting_table()
     paths = {"paper_tables": out / "paper_tables.parquet", "benefit_vs_level": out / "benefit_vs_level.parquet",
-             "robustness": out / "robustness.parquet", "hunting": out / "hunting.parquet",
+             "robustness": out / "robustness.parquet",
              "paper_tables_png": out / "paper_tables.png", "benefit_vs_level_png": out / "benefit_vs_level.png"}
     tables.to_parquet(paths["paper_tables"], index=False)
     curve.to_parquet(paths["benefit_vs_level"], index=False)
     robust.to_parquet(paths["robustness"], index=False)
-    hunt.to_parquet(paths["hunting"], index=False)
     paths["paper_tables_png"].write_bytes(tables_png(tables))
     paths["benefit_vs_level_png"].write_bytes(benefit_png(curve))
     return paths
