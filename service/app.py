@@ -480,8 +480,9 @@ ROUTE_RESPONSES: dict[tuple[str, str], dict[str, tuple[str, Any]]] = {
 for _method in ("get", "head"):
     ROUTE_RESPONSES[(_method, "/jobs/{job_id}/results/parts/{name}")] = {
         k: (d, t if t is not None else (_PARQUET,)) for k, (d, t) in _FILE.items()}
+    # Parquet tables, and the job's spec.json and verdict.json
     ROUTE_RESPONSES[(_method, "/jobs/{job_id}/results/{name}")] = {
-        k: (d, t if t is not None else (_PARQUET,)) for k, (d, t) in _FILE.items()}
+        k: (d, t if t is not None else (_PARQUET, "application/json")) for k, (d, t) in _FILE.items()}
     ROUTE_RESPONSES[(_method, "/jobs/{job_id}/report")] = {
         k: (d, t if t is not None else ("text/html",)) for k, (d, t) in _FILE.items()}
 ROUTE_RESPONSES[("get", "/ui")] = ROUTE_RESPONSES[("get", "/ui/")] = {"200": ("the web page", ("text/html",))}

@@ -25,8 +25,6 @@ from gimbal_mc.service.cli_common import (EXIT_USAGE, Choice, FloatRange, InputE
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 #: what ``fetch`` downloads: URL path under /jobs/<id>/ -> file name in --out
-FETCH_FILES = {"results/runs.parquet": "runs.parquet", "results/summary.parquet": "summary.parquet",
-               "results/sensitivity.parquet": "sensitivity.parquet", "report": "report.html"}
 FINISHED = ("successful", "failed", "dismissed")
 #: GIL switch interval of the server process (see cmd_serve)
 SWITCH_INTERVAL_S = 0.001
@@ -101,27 +99,43 @@ class Client:
     def json(self, method: str, path: str, **kw) -> Any:
         return self.request(method, path, **kw).json()
 
-    def download(self, path: str, dest: Path) -> int:
-        """Stream ``path`` into ``dest`` (through a temporary name: whole or absent); bytes written."""
+    def download(self, path: str, dest: Path) -> tuple[int, int]:
+        """Stream ``path`` into ``dest`` through ``dest.part`` (the file is whole or absent).
+        An interrupted download leaves ``dest.part`` and the server's ETag beside it; the
+        next call resumes with ``Range`` and ``If-Range`` (a file that changed on the server
+        since then comes whole again). Returns (bytes in the file, bytes it resumed from)."""
         import httpx
 
         tmp = dest.with_name(dest.name + ".part")
+        tag_file = dest.with_name(dest.name + ".part.etag")
+        headers: dict[str, str] = {}
+        have = tmp.stat().st_size if tmp.is_file() else 0
+        if have and tag_file.is_file():
+            headers = {"Range": f"bytes={have}-", "If-Range": tag_file.read_text().strip()}
         try:
-            with self.http.stream("GET", path) as response:
+            with self.http.stream("GET", path, headers=headers) as response:
+                if response.status_code == 416:  # the part is already whole (or stale): start over
+                    response.read()
+                    tmp.unlink(missing_ok=True)
+                    tag_file.unlink(missing_ok=True)
+                    return self.download(path, dest)
                 if response.status_code >= 400:
                     response.read()
                     self._check(response)
-                with open(tmp, "wb") as fh:
+                resumed = have if response.status_code == 206 else 0
+                etag = response.headers.get("etag")
+                if etag:
+                    tag_file.write_text(etag)
+                with open(tmp, "ab" if resumed else "wb") as fh:
                     for block in response.iter_bytes(1 << 16):
                         fh.write(block)
         except httpx.ConnectError:
-            tmp.unlink(missing_ok=True)
             raise ServerError(f"cannot connect to {self.server}: connection refused") from None
-        except httpx.HTTPError as exc:
-            tmp.unlink(missing_ok=True)
-            raise ServerError(f"GET {self.server}{path}: {exc}") from None
+        except httpx.HTTPError as exc:  # the part stays for the next fetch to resume
+            raise ServerError(f"GET {self.server}{path}: {exc} (rerun fetch to resume)") from None
         os.replace(tmp, dest)
-        return dest.stat().st_size
+        tag_file.unlink(missing_ok=True)
+        return dest.stat().st_size, resumed
 
 
 # --------------------------------------------------------------------------- serve
@@ -294,9 +308,15 @@ def cmd_fetch(args) -> int:
         if job["status"] != "successful":
             raise ServerError(f"job {args.id} is {job['status']} ({job['samples_done']}/{job['samples_total']} "
                               f"samples): only a successful job has results to fetch")
-        for path, name in FETCH_FILES.items():
-            size = client.download(f"/jobs/{args.id}/{path}", out / name)
-            print(f"{out / name}  {size} bytes")
+        # every file the results document links (Parquet, the spec, the verdict, the
+        # trajectories) and the report: a complete campaign directory
+        links = client.json("GET", f"/jobs/{args.id}/results")
+        files = {doc["href"]: doc["href"].rsplit("/", 1)[-1] for key, doc in links.items()
+                 if key not in ("summary_json", "report")}
+        files[f"/jobs/{args.id}/report"] = "report.html"
+        for href, name in files.items():
+            size, resumed = client.download(href, out / name)
+            print(f"{out / name}  {size} bytes" + (f" (resumed at {resumed})" if resumed else ""))
     return 0
 
 

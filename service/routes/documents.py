@@ -27,7 +27,14 @@ RESULT_FILES = {
     "summary.parquet": ("summary.parquet", PARQUET),
     "sensitivity.parquet": ("sensitivity.parquet", PARQUET),
     **{f"summary_{k}.parquet": (f"summary_{k}.parquet", PARQUET) for k in SUMMARY_KINDS},
+    # the report's trajectories, the spec the job ran and its verdict: a fetched directory is
+    # then a complete campaign directory (gimbal-mc summarize/report work on it)
+    "trajectories.parquet": ("trajectories.parquet", PARQUET),
+    "spec.json": ("spec.json", "application/json"),
+    "verdict.json": ("verdict.json", "application/json"),
 }
+#: result files a campaign may or may not write, linked only when present
+OPTIONAL_FILES = {"trajectories": "trajectories.parquet", "spec": "spec.json", "verdict": "verdict.json"}
 #: the tidy summary tables' URL names, by kind (a campaign writes those its spec asks for)
 SUMMARY_FILES = {k: f"summary_{k}.parquet" for k in SUMMARY_KINDS}
 

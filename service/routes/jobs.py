@@ -20,7 +20,7 @@ from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Res
 
 from gimbal_mc.jobs.queue import Job, JobStatus
 from gimbal_mc.service.routes import OGC_EXCEPTION, Problem, QueueDep, SupervisorDep, WorkerDep
-from gimbal_mc.service.routes.documents import (JOB_ID, PARQUET, PROCESS_ID, RESULT_FILES, SUMMARY_FILES, job_status,
+from gimbal_mc.service.routes.documents import (JOB_ID, OPTIONAL_FILES, PARQUET, PROCESS_ID, RESULT_FILES, SUMMARY_FILES, job_status,
                                                 link as _link, status_json)
 
 router = APIRouter()
@@ -203,6 +203,9 @@ def results(queue: QueueDep, job_id: str):
     for kind, name in SUMMARY_FILES.items():
         if _regular_file(job_dir / name, job_dir):
             out[f"summary_{kind}"] = {"href": f"{base}/{name}", "type": PARQUET}
+    for key, name in OPTIONAL_FILES.items():
+        if _regular_file(job_dir / name, job_dir):
+            out[key] = {"href": f"{base}/{name}", "type": RESULT_FILES[name][1]}
     out["summary_json"] = {"href": f"{base}/summary", "type": "application/json"}
     out["report"] = {"href": f"/jobs/{job.id}/report", "type": "text/html"}
     return out
@@ -316,8 +319,8 @@ def part_file(request: Request, queue: QueueDep, job_id: str, name: str):
     return _file(request, _job_dir(queue, job) / "parts" / name, PARQUET, filename=name)
 
 
-@router.get("/jobs/{job_id}/results/{name}", summary="A result file (runs, summary, sensitivity or a tidy summary table, Parquet)", operation_id="getResultFile")
-@router.head("/jobs/{job_id}/results/{name}", summary="A result file (runs, summary, sensitivity or a tidy summary table, Parquet) (headers only)", operation_id="headResultFile")
+@router.get("/jobs/{job_id}/results/{name}", summary="A result file (runs, summary, sensitivity, trajectories or a tidy summary table as Parquet; spec.json, verdict.json)", operation_id="getResultFile")
+@router.head("/jobs/{job_id}/results/{name}", summary="A result file (headers only)", operation_id="headResultFile")
 def result_file(request: Request, queue: QueueDep, job_id: str, name: str):
     job = _get_job(queue, job_id)
     if name not in RESULT_FILES:

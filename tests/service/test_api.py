@@ -378,7 +378,8 @@ def test_result_paths_cannot_escape_the_data_directory(live_server, done_job):
         f"/jobs/{job_id}/results/..%2F..%2Fqueue.sqlite3",
         f"/jobs/{job_id}/results/..%2F..%2Fsecret.txt",
         f"/jobs/{job_id}/results/%2e%2e%2f%2e%2e%2fsecret.txt",
-        f"/jobs/{job_id}/results/spec.json",
+        f"/jobs/{job_id}/results/parts",  # a folder of the job directory, not a result file
+        f"/jobs/{job_id}/results/report.html.part",  # a name that is not among the results
         f"/jobs/{job_id}/results/parts/..%2F..%2F..%2Fqueue.sqlite3",
         f"/jobs/{job_id}/results/parts/..%2Fspec.json",
         f"/jobs/{job_id}/results/runs.parquet%00.txt",

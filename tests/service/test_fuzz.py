@@ -18,7 +18,11 @@ import pytest
 
 SEED = 1
 MAX_EXAMPLES = 100
-EXCLUDED_CHECKS = ("positive_data_acceptance",)
+# positive_data_acceptance: the spec has cross-field rules JSON Schema cannot state, so some
+# schema-valid specs are rightly a 422 (docs/service.md). use_after_free: DELETE /jobs/{id}
+# dismisses the job, and OGC API - Processes keeps its status document (status "dismissed")
+# so that a client polling it learns the outcome; the check assumes DELETE removes it.
+EXCLUDED_CHECKS = ("positive_data_acceptance", "use_after_free")
 
 pytestmark = pytest.mark.slow
 
