@@ -387,4 +387,7 @@ def write_statistics(spec: CampaignSpec, out: Path, meta: dict[bytes, bytes]) ->
         sens = pd.concat([sens, sobol.assign(method="sobol")], ignore_index=True, sort=False)
     if levels is not None:
         sens = sens.assign(level_pct=max(levels))
+    if "gain" in sens.columns:  # W / W/O beside the gain, as in runs.parquet and the summaries
+        sens.insert(sens.columns.get_loc("gain") + 1, "feedback",
+                    [metric_info.feedback_label(float(g), spec.gains) for g in sens["gain"]])
     store.write_atomic(pa.Table.from_pandas(sens, preserve_index=False), out / "sensitivity.parquet", meta)

@@ -180,6 +180,8 @@ def test_parquet_provenance_units_and_tidy_summaries(small_campaign):
     runs = pd.read_parquet(out / "runs.parquet")
     assert set(runs["feedback"]) == {"W", "W/O"}
     assert (runs.loc[runs.gain == 0, "feedback"] == "W/O").all()
+    sens = pd.read_parquet(out / "sensitivity.parquet")
+    assert (sens["feedback"] == [("W/O" if g == 0 else "W") for g in sens["gain"]]).all()
     assert runs["peak_current_is_impulse"].all()  # the ideal derivative's t = 0 impulse sets the peak
     np.testing.assert_allclose(runs["impulse_current_A"], spec.nominal()["Kd"] / spec.nominal()["L_M"])
     for name in ("runs.parquet", "summary.parquet", "summary_marginal.parquet", "summary_paired.parquet",
