@@ -28,7 +28,7 @@ from gimbal_mc.service import cli_jobs, cli_paper, cli_validity
 # EXIT_USAGE, _load_spec and sample_progress are re-exported: earlier callers import them from here
 from gimbal_mc.service.cli_common import (EXIT_INTERRUPTED, EXIT_USAGE, FINITE, PARSE_ONLY, PROG,  # noqa: F401
                                           Choice, InputError, IntRange, _fmt, _jsonable, _load_spec, command,
-                                          error_line, flag, option, sample_progress)
+                                          error_line, flag, option, preset_model_options, sample_progress)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -89,7 +89,7 @@ def _resolve(args: SimpleNamespace):
     if args.gain is not None:  # finite: click's type checked it
         p = p.replace(K_s=args.gain)
     # a preset file carries its own model choices (derivative, limit, band), as calibrate wrote them
-    kw: dict[str, Any] = {**_preset_model_options(args.preset), "t_end_s": args.t_end}
+    kw: dict[str, Any] = {**preset_model_options(args.preset), "t_end_s": args.t_end}
     if args.dt is not None:
         kw["dt_s"] = args.dt
     kw.update(options)  # --set wins over the flags
@@ -182,13 +182,6 @@ def cmd_simulate(args: SimpleNamespace) -> int:
     return 0
 
 
-def _preset_model_options(preset: str) -> dict[str, Any]:
-    """The model options of a preset file; {} for a shipped preset (SimOptions' defaults)."""
-    from gimbal_mc.engine.params import is_preset_file, model_options, preset_document
-
-    return model_options(preset_document(preset)) if is_preset_file(preset) else {}
-
-
 def _preset_value(preset: str, name: str) -> float:
     from gimbal_mc.engine.params import load_preset
 
@@ -262,7 +255,7 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
     set_threads(threads)
     n_threads = numba.get_num_threads()
     base = load_preset(preset)
-    model = _preset_model_options(preset)
+    model = preset_model_options(preset)
     gains = (0.0, base.K_s)
     df = bench_samples(max(samples, baseline_samples), seed, preset)
     fast_df = df.iloc[:samples]

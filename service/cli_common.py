@@ -295,3 +295,10 @@ def sample_progress(description: str, quiet: bool = False):
     finally:
         if bar is not None:
             bar.stop()
+
+
+def preset_model_options(preset: str) -> dict:
+    """The model options of a preset file; {} for a shipped preset (SimOptions' defaults)."""
+    from gimbal_mc.engine.params import is_preset_file, model_options, preset_document
+
+    return model_options(preset_document(preset)) if is_preset_file(preset) else {}

@@ -158,7 +158,7 @@ def cmd_gain_sweep(args) -> int:
     from gimbal_mc.jobs.studies.gain_sweep import gain_sweep
     from gimbal_mc.jobs.studies.paper import preset_setup
 
-    p, options, band = preset_setup()
+    p, options, band = preset_setup(args.preset)
     gains = args.gains if args.gains else list(np.round(np.linspace(0.0, 2.0, 11) * p.K_s, 6))
     curve = gain_sweep(gains, level=args.level / 100.0, samples=args.samples, seed=args.seed,
                        statistic_name=args.statistic, base=p, options=options, band_pct=band)
@@ -180,7 +180,7 @@ def cmd_gain_lq(args) -> int:
     from gimbal_mc.engine.gain_design import lq_design
     from gimbal_mc.jobs.studies.paper import preset_setup
 
-    p, _, _ = preset_setup()
+    p, _, _ = preset_setup(args.preset)
     d = lq_design(p, q_beta=args.q_beta, q_z=args.q_z, q_s=args.q_s, r=args.r)
     doc = {"sensitivity_gain": d.sensitivity_gain, "gains": d.gains(), "stable": d.stable,
            "eigenvalues": [[float(e.real), float(e.imag)] for e in d.eigenvalues], "preset_K_s": p.K_s,
@@ -209,6 +209,8 @@ _GAIN = click.Group("gain", help="design the sensitivity-feedback gain", command
                type=Choice(("p95_settling_time_s", "mean_settling_time_s", "mean_quadratic_cost"))),
         option("--out", type=click.Path(dir_okay=False), metavar="FILE.parquet", help="write the curve"),
         flag("--json"),
+        option("--preset", default="paper", metavar="NAME|FILE",
+               help="parameter preset: a shipped name or a preset .toml file (default: paper)"),
     ]),
     # the weights' ranges are lq_design's (its messages name q_beta, q_z, q_s, r)
     command("lq", cmd_gain_lq, "LQ design on the linearized plant augmented with the sensitivity states", [
@@ -217,6 +219,8 @@ _GAIN = click.Group("gain", help="design the sensitivity-feedback gain", command
         option("--q-s", type=FINITE, default=None, help="weight on d(beta_dot)/dK_V squared (default q_beta*K_V^2)"),
         option("--r", type=FINITE, default=1e-8, help="weight on V_M^2 (default 1e-8)"),
         flag("--json"),
+        option("--preset", default="paper", metavar="NAME|FILE",
+               help="parameter preset: a shipped name or a preset .toml file (default: paper)"),
     ]),
 ])
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from gimbal_mc.service.cli_common import (FloatRange, InputError, IntRange, NumberList, command, flag, option,
-                                          sample_progress)
+                                          preset_model_options, sample_progress)
 
 MAX_SAMPLES = 100_000
 
@@ -54,7 +54,8 @@ def cmd_validity(args) -> int:
     nominal = parse_set(args.set)  # every input checked before the progress bar starts
     with sample_progress("validity", quiet=args.quiet) as progress:
         result = validity_report(levels, args.samples, gains=gains, seed=args.seed, t_end_s=args.t_end,
-                                 params=params, threshold=args.threshold, nominal=nominal, progress=progress)
+                                 params=params, threshold=args.threshold, nominal=nominal, progress=progress,
+                                 preset=args.preset, **preset_model_options(args.preset))
     paths = write_report(result, out)
     if not args.quiet:
         for line in summary_lines(result):
@@ -90,5 +91,7 @@ COMMANDS = [command(
                help="horizon, s (default: 150.0)"),
         option("--out", type=click.Path(file_okay=False), default="validity",
                help="output directory (default: validity)"),
+        option("--preset", default="paper", metavar="NAME|FILE",
+               help="parameter preset: a shipped name or a preset .toml file (default: paper)"),
         flag("--quiet"),
     ])]

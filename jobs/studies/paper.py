@@ -41,9 +41,10 @@ LEVELS_PCT: tuple[float, ...] = tuple(np.arange(0.0, 30.01, 2.5))
 PAPER_NOTES = {"T_DL": "paper: no improvement, no degradation", "T_S": "paper: no improvement, no degradation"}
 
 
-def preset_setup():
-    """(Parameters, SimOptions kwargs, settling band in %) of the `paper` preset."""
-    doc = engine.preset_document("paper")
+def preset_setup(preset: str = "paper"):
+    """(Parameters, SimOptions kwargs, settling band in %) of a preset: a shipped name or a
+    preset file (the paper's experiments themselves run on the `paper` preset)."""
+    doc = engine.preset_document(preset)
     choice, options = cal.preset_options(doc)
     return engine.params.preset_parameters(doc), options, choice.band_pct
 

@@ -55,3 +55,22 @@ def test_an_unreadable_preset_is_a_usage_error(tmp_path, capsys):
     assert "preset:" in err and "missing.toml" in err
     assert main(["simulate", "--preset", "nonesuch"]) == 2
     assert "preset .toml file" in capsys.readouterr().err
+
+
+def test_the_studies_take_a_preset_file(tmp_path, capsys):
+    text = SHIPPED.read_text()
+    k_s = tomllib.loads(text)["parameters"]["K_s"]
+    mine = text.replace(f"K_s = {k_s!r}", f"K_s = {k_s * 0.5!r}")
+    assert mine != text
+    path = tmp_path / "half-gain.toml"
+    path.write_text(mine)
+    assert main(["gain", "lq", "--preset", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["preset_K_s"] == k_s * 0.5
+    assert main(["gain", "sweep", "--preset", str(path), "--samples", "2", "--gains", "0", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["best_K_s"] == 0.0
+    out = tmp_path / "validity"
+    assert main(["validity", "--preset", str(path), "--samples", "2", "--levels", "5", "--gains", "0",
+                 "--t-end", "20", "--out", str(out), "--quiet"]) == 0
+    assert (out / "validity.parquet").exists()
+    assert main(["gain", "lq", "--preset", str(tmp_path / "missing.toml")]) == 2
+    assert "preset:" in capsys.readouterr().err
