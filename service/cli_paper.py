@@ -84,13 +84,13 @@ def cmd_paper(args) -> int:
     from gimbal_mc.jobs.studies import hunting, paper
 
     levels = tuple(args.levels) if args.levels else paper.LEVELS_PCT
-    paths = paper.run_paper(args.out, samples=args.samples, seed=args.seed, levels_pct=levels)
-    paths["hunting"] = hunting.write_hunting(args.out)
+    paths = paper.run_paper(args.out, samples=args.samples, seed=args.seed, levels_pct=levels, preset=args.preset)
+    paths["hunting"] = hunting.write_hunting(args.out, preset=args.preset)
     import pandas as pd
 
     from gimbal_mc.engine.params import energy_consistency
 
-    motor = energy_consistency(paper.preset_setup()[0])
+    motor = energy_consistency(paper.preset_setup(args.preset)[0])
     print(f"preset motor: {motor['note'] or 'energy-consistent, K_BEMF = 0.112985*K_T'}")
 
     tables = pd.read_parquet(paths["paper_tables"])
@@ -251,6 +251,8 @@ COMMANDS = [
                help="Monte Carlo samples per dispersion level (default 400)"),
         option("--seed", type=IntRange(min=0), default=0, help="sampling seed (default 0)"),
         option("--levels", type=LEVELS, default=None, help="dispersion levels in percent (default 0,2.5,...,30)"),
+        option("--preset", default="paper", metavar="NAME|FILE",
+               help="parameter preset: a shipped name or a preset .toml file (default: paper)"),
     ]),
     _GAIN,
 ]

@@ -65,10 +65,10 @@ COLUMNS = ("experiment", "direction", "source", "feedback", "Ki_factor", "Ki_V_r
 
 
 def base_case(Ki_factor: float = 1.0, T_S_over_T_C: float | None = None, *, T_C_factor: float = T_C_FACTOR,
-              K_s: float = 0.0) -> engine.Parameters:
+              K_s: float = 0.0, preset: str = "paper") -> engine.Parameters:
     """The preset at T_C*T_C_factor, Ki*Ki_factor, T_S = T_S_over_T_C*T_C (the preset's T_S
     when None) and the given K_s (0 = W/O)."""
-    p, _, _ = paper.preset_setup()
+    p, _, _ = paper.preset_setup(preset)
     T_C = p.T_C * T_C_factor
     T_S = p.T_S if T_S_over_T_C is None else T_S_over_T_C * T_C
     return p.replace(T_C=T_C, T_S=T_S, Ki=p.Ki * Ki_factor, K_s=K_s)
@@ -167,7 +167,7 @@ def _first_crossing(t_s: np.ndarray, beta_rad: np.ndarray, r: float) -> float:
 
 
 def search(ki_factors: Sequence[float] = KI_FACTORS, ts_ratios: Sequence[float] = TS_RATIOS,
-           t_end_s: float = cal.T_END_S) -> pd.DataFrame:
+           t_end_s: float = cal.T_END_S, *, preset: str = "paper") -> pd.DataFrame:
     """The hunting search at T_C -20 % W/O on the preset's model.
 
     ``experiment = "search"``: the grid Ki_factor x T_S/T_C (``direction = "Ki x T_S/T_C"``).
@@ -177,7 +177,7 @@ def search(ki_factors: Sequence[float] = KI_FACTORS, ts_ratios: Sequence[float] 
     1e-2) and ``derivative`` ("error", "rate"). Every row is a fast-engine run classified
     by :func:`hunting_row`. The grid is deterministic (no random draw).
     """
-    _, options, band = paper.preset_setup()
+    _, options, band = paper.preset_setup(preset)
     rows = []
 
     def add(experiment, direction, q, opts, Ki_factor):
@@ -188,17 +188,17 @@ def search(ki_factors: Sequence[float] = KI_FACTORS, ts_ratios: Sequence[float] 
 
     for kf in ki_factors:
         for ratio in ts_ratios:
-            add("search", "Ki x T_S/T_C", base_case(kf, ratio), options, kf)
+            add("search", "Ki x T_S/T_C", base_case(kf, ratio, preset=preset), options, kf)
     for kf in ki_factors:
-        add("scan", "Ki", base_case(kf), options, kf)
+        add("scan", "Ki", base_case(kf, preset=preset), options, kf)
     for tcf in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8):
-        add("scan", "T_C", base_case(1.0, T_C_factor=tcf), options, 1.0)
+        add("scan", "T_C", base_case(1.0, T_C_factor=tcf, preset=preset), options, 1.0)
     for ratio in ts_ratios:
-        add("scan", "T_S/T_C", base_case(1.0, ratio), options, 1.0)
+        add("scan", "T_S/T_C", base_case(1.0, ratio, preset=preset), options, 1.0)
     for sb in (1e-4, 3e-4, 1e-3, 3e-3, 1e-2):
-        add("scan", "stick_band_rad_s", base_case(), {**options, "stick_band_rad_s": sb}, 1.0)
+        add("scan", "stick_band_rad_s", base_case(preset=preset), {**options, "stick_band_rad_s": sb}, 1.0)
     for der in ("error", "rate"):
-        add("scan", "derivative", base_case(), {**options, "derivative": der}, 1.0)
+        add("scan", "derivative", base_case(preset=preset), {**options, "derivative": der}, 1.0)
     return _frame(rows)
 
 
@@ -239,20 +239,20 @@ def hunting_case(grid: pd.DataFrame) -> tuple[float, float]:
 
 
 def feedback_runs(Ki_factor: float, T_S_over_T_C: float, *, multiples: Sequence[float] = K_S_MULTIPLES,
-                  reference: bool = True, t_end_s: float = cal.T_END_S) -> pd.DataFrame:
+                  reference: bool = True, t_end_s: float = cal.T_END_S, preset: str = "paper") -> pd.DataFrame:
     """The hunting case W/O and W (the preset's K_s) on the fast engine and, with
     ``reference``, on the reference model (``experiment = "case"``), and the K_s sweep
     (``experiment = "K_s sweep"``, K_s = multiple x the preset's K_s) on the fast engine."""
-    p, options, band = paper.preset_setup()
+    p, options, band = paper.preset_setup(preset)
     rows = []
     for src in ("fast", "reference") if reference else ("fast",):
         for mult in (0.0, 1.0):
-            q = base_case(Ki_factor, T_S_over_T_C, K_s=mult * p.K_s + 0.0)  # + 0.0: no -0.0
+            q = base_case(Ki_factor, T_S_over_T_C, K_s=mult * p.K_s + 0.0, preset=preset)  # + 0.0: no -0.0
             rows.append({"experiment": "case", "direction": "hunting case", "Ki_factor": Ki_factor,
                          "stick_band_rad_s": options["stick_band_rad_s"], "derivative": options["derivative"],
                          "K_s_multiple": mult, **hunting_row(q, options, band, source=src, t_end_s=t_end_s)})
     for mult in multiples:
-        q = base_case(Ki_factor, T_S_over_T_C, K_s=mult * p.K_s + 0.0)  # + 0.0: no -0.0
+        q = base_case(Ki_factor, T_S_over_T_C, K_s=mult * p.K_s + 0.0, preset=preset)  # + 0.0: no -0.0
         rows.append({"experiment": "K_s sweep", "direction": "K_s", "Ki_factor": Ki_factor,
                      "stick_band_rad_s": options["stick_band_rad_s"], "derivative": options["derivative"],
                      "K_s_multiple": float(mult), **hunting_row(q, options, band, t_end_s=t_end_s)})
@@ -263,13 +263,15 @@ def feedback_runs(Ki_factor: float, T_S_over_T_C: float, *, multiples: Sequence[
 
 
 def hunting_table(t_end_s: float = cal.T_END_S, *, ki_factors: Sequence[float] = KI_FACTORS,
-                  ts_ratios: Sequence[float] = TS_RATIOS, reference: bool = True) -> pd.DataFrame:
+                  ts_ratios: Sequence[float] = TS_RATIOS, reference: bool = True,
+                  preset: str = "paper") -> pd.DataFrame:
     """The search, the picked case (fast and reference) and the K_s sweep in one long table
     (columns :data:`COLUMNS`; settling s, angles and margins rad, torques in-lbf, K_s in
     V-in-lbf-s^2/rad)."""
-    grid = search(ki_factors, ts_ratios, t_end_s)
+    grid = search(ki_factors, ts_ratios, t_end_s, preset=preset)
     kf, ratio = hunting_case(grid)
-    return pd.concat([grid, feedback_runs(kf, ratio, reference=reference, t_end_s=t_end_s)], ignore_index=True)
+    return pd.concat([grid, feedback_runs(kf, ratio, reference=reference, t_end_s=t_end_s, preset=preset)],
+                     ignore_index=True)
 
 
 def _settling(row: pd.Series, t_end_s: float) -> float:
@@ -333,9 +335,9 @@ def hunting_lines(table: pd.DataFrame, t_end_s: float = cal.T_END_S) -> list[str
     return lines
 
 
-def write_hunting(out: Path | str) -> Path:
+def write_hunting(out: Path | str, preset: str = "paper") -> Path:
     """Write :func:`hunting_table` as ``out/hunting.parquet`` and return the path."""
     path = Path(out) / "hunting.parquet"
     path.parent.mkdir(parents=True, exist_ok=True)
-    hunting_table().to_parquet(path, index=False)
+    hunting_table(preset=preset).to_parquet(path, index=False)
     return path

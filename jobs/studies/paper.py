@@ -67,7 +67,8 @@ def stuck_angles(p: engine.Parameters, options: dict, t_end_s: float = cal.T_END
     return tr["t_s"].to_numpy()[stuck], tr["beta_rad"].to_numpy()[stuck]
 
 
-def band_margins(t_end_s: float = cal.T_END_S, cases: Sequence[str] = tuple(cal.CASES)) -> pd.DataFrame:
+def band_margins(t_end_s: float = cal.T_END_S, cases: Sequence[str] = tuple(cal.CASES), *,
+                 preset: str = "paper") -> pd.DataFrame:
     """Distance of each case's stuck angles from the settling band's edge, rad.
 
     One row per (case, feedback): ``final_angle_rad`` (beta at t_end_s),
@@ -78,7 +79,7 @@ def band_margins(t_end_s: float = cal.T_END_S, cases: Sequence[str] = tuple(cal.
     (to the output grid). A settling time whose nearest margin is micro-radians flips
     with a change of the plant that moves that angle by as much.
     """
-    p, options, band = preset_setup()
+    p, options, band = preset_setup(preset)
     r = engine.SimOptions().step_rad
     edge = band / 100.0 * abs(r)
     rows = []
@@ -103,17 +104,17 @@ def band_margins(t_end_s: float = cal.T_END_S, cases: Sequence[str] = tuple(cal.
     return pd.DataFrame(rows)
 
 
-def paper_tables(t_end_s: float = cal.T_END_S) -> pd.DataFrame:
+def paper_tables(t_end_s: float = cal.T_END_S, *, preset: str = "paper") -> pd.DataFrame:
     """Columns: case, source ('paper'/'model'), feedback ('W'/'W/O'), overshoot_pct,
     settling_time_s, band_margin_rad, nearest_band_margin_rad (model rows; see
     :func:`band_margins`), K_BEMF_ratio (model rows: K_BEMF / (0.112985*K_T), 1 for an
     energy-consistent motor, engine.params.energy_consistency), note. 36 rows (9 cases x
     2 sources x 2 feedbacks)."""
-    p, options, band = preset_setup()
+    p, options, band = preset_setup(preset)
     cases = tuple(cal.CASES)
     frame = pd.DataFrame({k: [getattr(p, k)] for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A")})
     metrics = cal.case_metrics(frame, np.array([p.K_s]), options, cases=cases, base=p, t_end_s=t_end_s)
-    margins = band_margins(t_end_s, cases).set_index(["case", "feedback"])
+    margins = band_margins(t_end_s, cases, preset=preset).set_index(["case", "feedback"])
     rows = []
     for case in cases:
         note = PAPER_NOTES.get(case.split("+")[0].split("-")[0], "")
@@ -139,7 +140,7 @@ def paper_tables(t_end_s: float = cal.T_END_S) -> pd.DataFrame:
 FITTED_CONSTANTS: tuple[str, ...] = ("K_T", "J_A", "K_BEMF", "K_s")
 
 
-def robustness(change_pct: float = 1.0, t_end_s: float = cal.T_END_S) -> pd.DataFrame:
+def robustness(change_pct: float = 1.0, t_end_s: float = cal.T_END_S, *, preset: str = "paper") -> pd.DataFrame:
     """The acceptance criteria with each fitted constant moved by -change_pct and +change_pct %.
 
     One row per perturbation, the unperturbed preset first (constant ``"none"``):
@@ -149,9 +150,9 @@ def robustness(change_pct: float = 1.0, t_end_s: float = cal.T_END_S) -> pd.Data
     and the settling times (s) the criteria turn on: ``T_C+20%_W_s``, ``T_C+20%_WO_s``,
     ``T_C-20%_W_s``, ``T_C-20%_WO_s``.
     """
-    doc = engine.preset_document("paper")
+    doc = engine.preset_document(preset)
     choice, _ = cal.preset_options(doc)
-    p, _, _ = preset_setup()
+    p, _, _ = preset_setup(preset)
     runs = [("none", 0.0)] + [(c, sgn * change_pct) for c in FITTED_CONSTANTS for sgn in (-1.0, 1.0)]
     rows = []
     for constant, pct in runs:
@@ -171,12 +172,13 @@ def robustness(change_pct: float = 1.0, t_end_s: float = cal.T_END_S) -> pd.Data
 
 
 def benefit_vs_level(levels_pct: Sequence[float] = LEVELS_PCT, samples: int = 400, seed: int = 0,
-                     t_end_s: float = cal.T_END_S, confidence: float = 0.95) -> pd.DataFrame:
+                     t_end_s: float = cal.T_END_S, confidence: float = 0.95, *,
+                     preset: str = "paper") -> pd.DataFrame:
     """One row per level: level_pct, samples, mean settling W and W/O, mean benefit with its
     t interval (s), the fraction of samples W settles faster, p95 settling W and W/O."""
     if samples < 2:
         raise engine.ParameterError("samples", f"got {samples!r}", ">= 2")
-    p, options, band = preset_setup()
+    p, options, band = preset_setup(preset)
     draws = [dispersed_samples(p, lv / 100.0, samples, seed + k) for k, lv in enumerate(levels_pct)]
     stacked = pd.concat(draws, ignore_index=True)
     big = pd.concat([stacked.assign(K_s=p.K_s), stacked.assign(K_s=0.0)], ignore_index=True)
@@ -244,15 +246,15 @@ def benefit_png(curve: pd.DataFrame) -> bytes:
 
 
 def run_paper(out: Path | str, *, samples: int = 400, seed: int = 0,
-              levels_pct: Sequence[float] = LEVELS_PCT) -> dict[str, Path]:
+              levels_pct: Sequence[float] = LEVELS_PCT, preset: str = "paper") -> dict[str, Path]:
     """Write paper_tables.parquet/.png, benefit_vs_level.parquet/.png and robustness.parquet
     under ``out`` (the hunting experiment, which builds on this module, is
     :func:`jobs.studies.hunting.write_hunting`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    tables = paper_tables()
-    curve = benefit_vs_level(levels_pct, samples=samples, seed=seed)
-    robust = robustness()
+    tables = paper_tables(preset=preset)
+    curve = benefit_vs_level(levels_pct, samples=samples, seed=seed, preset=preset)
+    robust = robustness(preset=preset)
     paths = {"paper_tables": out / "paper_tables.parquet", "benefit_vs_level": out / "benefit_vs_level.parquet",
              "robustness": out / "robustness.parquet",
              "paper_tables_png": out / "paper_tables.png", "benefit_vs_level_png": out / "benefit_vs_level.png"}

@@ -167,3 +167,22 @@ def test_bad_input_exits_2_naming_the_field(argv, field, capsys):
     err = capsys.readouterr().err
     assert f"error: {field}:" in err
     assert "Traceback" not in err
+
+
+def test_the_tables_run_on_a_preset_file(tmp_path):
+    """A preset file whose only change is half the K_s: the W/O rows are the paper preset's,
+    bitwise, and every W row differs."""
+    import tomllib
+    from importlib import resources
+
+    text = (resources.files("gimbal_mc.engine.presets") / "paper.toml").read_text()
+    k_s = tomllib.loads(text)["parameters"]["K_s"]
+    path = tmp_path / "half.toml"
+    path.write_text(text.replace(f"K_s = {k_s!r}", f"K_s = {k_s * 0.5!r}"))
+    assert paper.preset_setup(str(path))[0].K_s == k_s * 0.5
+    mine = paper.paper_tables(preset=str(path))
+    ours = paper.paper_tables()
+    model = (mine["source"] == "model")
+    wo, w = model & (mine["feedback"] == "W/O"), model & (mine["feedback"] == "W")
+    pd.testing.assert_frame_equal(mine[wo].reset_index(drop=True), ours[wo].reset_index(drop=True))
+    assert (mine.loc[w, "overshoot_pct"].to_numpy() != ours.loc[w, "overshoot_pct"].to_numpy()).all()
