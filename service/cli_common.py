@@ -229,7 +229,10 @@ def flag(decl: str, help: str = "") -> click.Option:
 
 # --------------------------------------------------------------------------- shared bodies
 
-def _fmt(value: Any) -> str:
+def _fmt(value: Any, *, digits: int = 6, nonfinite: str | None = None, bool_words: bool = False) -> str:
+    """A table cell: "-" for None/NA, integers as integers, floats to ``digits`` significant
+    digits; ``nonfinite`` replaces nan/inf (default: Python's own spelling); with
+    ``bool_words`` a bool is "yes"/"no"."""
     if value is None:
         return "-"
     try:
@@ -241,15 +244,17 @@ def _fmt(value: Any) -> str:
         pass
     if isinstance(value, str):
         return value
+    if bool_words and isinstance(value, bool):
+        return "yes" if value else "no"
     try:
         v = float(value)
     except (TypeError, ValueError):
         return str(value)
     if not math.isfinite(v):
-        return str(v)
+        return str(v) if nonfinite is None else nonfinite
     if v == int(v) and abs(v) < 1e15 and not isinstance(value, float):
         return str(int(v))
-    return f"{v:.6g}"
+    return f"{v:.{digits}g}"
 
 
 def _load_spec(path: str):

@@ -7,36 +7,16 @@ significant digits); headers fold instead of being cut.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
+
+from gimbal_mc.service.cli_common import _fmt
 
 HEADLINE = ("settling_time_2pct_s", "settling_time_5pct_s", "overshoot_pct", "quadratic_cost")
 
 
 def _num(v: Any) -> str:
-    if v is None:
-        return "-"
-    try:
-        import pandas as pd
-
-        if v is pd.NA:
-            return "-"
-    except ImportError:  # pragma: no cover
-        pass
-    if isinstance(v, str):
-        return v
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    try:
-        x = float(v)
-    except (TypeError, ValueError):
-        return str(v)
-    if not math.isfinite(x):
-        return "n/a"
-    if x == int(x) and abs(x) < 1e7 and not isinstance(v, float):
-        return str(int(x))
-    return f"{x:.4g}"
+    return _fmt(v, digits=4, nonfinite="n/a", bool_words=True)
 
 
 def _table(title: str, frame, columns: list[tuple[str, str]], fixed: tuple[str, ...] = ("metric",)):
