@@ -140,7 +140,9 @@ def test_dismiss_frees_the_worker_within_the_cancel_bound(server_factory):
         long_id = client.post(EXECUTE, json=LONG_CHUNK).raise_for_status().json()["jobID"]
         wait_for(client, long_id, lambda j: j["status"] == "running", poll=0.05)
         time.sleep(3.0)  # well inside its one long chunk
-        assert client.get(f"/jobs/{long_id}").json()["samples_done"] == 0
+        # progress moves by samples within a chunk, but no chunk has finished: none is on disk
+        assert client.get(f"/jobs/{long_id}").json()["samples_done"] < LONG_CHUNK["n_samples"]
+        assert not list((server.data_dir / "jobs" / long_id).glob("parts/runs-*.parquet"))
         next_id = client.post(EXECUTE, json=SMALL).raise_for_status().json()["jobID"]
         t0 = time.monotonic()
         assert client.delete(f"/jobs/{long_id}").json()["status"] == "dismissed"
