@@ -20,8 +20,10 @@ pytestmark = pytest.mark.slow
 T_END = 60.0
 
 
-@pytest.mark.parametrize("derivative", ["error", "rate"])
-@pytest.mark.parametrize("N", [20.0, 200.0])
+# (200/s, rate) is left out: the reference model needed 405 s for it in CI (a filter pole at
+# 200/s on the measured rate keeps Radau at millisecond steps for the whole horizon), more
+# than the rest of the engine tests together. 200/s is covered on the error, the rate path at 20/s.
+@pytest.mark.parametrize("N, derivative", [(20.0, "error"), (20.0, "rate"), (200.0, "error")])
 def test_filtered_derivative_agrees_with_the_reference(derivative, N):
     base = load_preset()
     kw = {"derivative": derivative, "derivative_filter_N": N, "t_end_s": T_END}
