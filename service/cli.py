@@ -386,7 +386,7 @@ def cmd_run(args: SimpleNamespace) -> int:
             bar.update(task, completed=done, rate=done / seconds if seconds > 0 else 0.0)
 
         def phase(name: str) -> None:  # the seconds after the last sample: merge, statistics, report
-            bar.update(task, description=f"{spec.name}: {name} (statistics, report)")
+            bar.update(task, description=f"{spec.name}: {name}")
 
         try:
             result = run_campaign(spec, Path(args.out), chunk=args.chunk, resume=args.resume, progress=progress,
