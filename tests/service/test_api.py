@@ -17,7 +17,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import ROOT, finished, wait_for
+from servers import ROOT, finished, wait_for
 from gimbal_mc.jobs.spec import CampaignSpec
 
 pytestmark = pytest.mark.slow

@@ -12,7 +12,7 @@ import sys
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import ROOT, free_port, wait_for
+from servers import ROOT, free_port, wait_for
 from gimbal_mc.service.cli import main
 
 SPEC = {

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from conftest import ROOT
+from servers import ROOT
 
 
 @pytest.mark.parametrize("command", [["run", "--out", "OUT"], ["submit", "--server", "http://127.0.0.1:9"]])

@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import pyarrow.parquet as pq
 
-from conftest import finished, wait_for
+from servers import finished, wait_for
 from gimbal_mc.jobs.run import run_campaign
 from gimbal_mc.jobs.spec import CampaignSpec
 

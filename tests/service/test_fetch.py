@@ -9,7 +9,7 @@ import json
 import httpx
 import pytest
 
-from conftest import finished, wait_for
+from servers import finished, wait_for
 from gimbal_mc.service.cli import main
 
 pytestmark = pytest.mark.slow

@@ -16,7 +16,7 @@ import time
 import httpx
 import pytest
 
-from conftest import ROOT, LiveServer, finished, free_port, wait_for
+from servers import ROOT, LiveServer, finished, free_port, wait_for
 
 pytestmark = pytest.mark.slow
 

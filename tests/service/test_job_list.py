@@ -14,7 +14,7 @@ import pytest
 
 from playwright.sync_api import expect
 
-from conftest import ROOT, LiveServer
+from servers import ROOT, LiveServer
 from gimbal_mc.jobs.queue import JobQueue, JobStatus
 from gimbal_mc.jobs.spec import CampaignSpec
 

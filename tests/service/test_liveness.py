@@ -16,7 +16,7 @@ from pathlib import Path
 
 import httpx
 
-from conftest import finished, wait_for
+from servers import finished, wait_for
 
 pytestmark = pytest.mark.slow
 
