@@ -497,6 +497,14 @@ def _runs_section(runs: pd.DataFrame, gains: Sequence[float]) -> dict:
     return _section("runs", "Runs and unsettled responses", [intro, table_html(pd.DataFrame(rows))])
 
 
+def _table_block(frame: pd.DataFrame | None, columns: tuple[str, ...], title: str, caption: str) -> list:
+    """A heading, a caption and the table of ``frame``'s ``columns`` that it has; nothing
+    when the campaign wrote no such table (or an empty one)."""
+    if frame is None or frame.empty:
+        return []
+    return [_h3(title), _p(caption), table_html(frame[[c for c in columns if c in frame]])]
+
+
 def _headline_section(tables: dict[str, pd.DataFrame]) -> dict:
     parts = []
     marginal = tables["marginal"][tables["marginal"]["metric"].isin(HEADLINE)]
@@ -507,43 +515,38 @@ def _headline_section(tables: dict[str, pd.DataFrame]) -> dict:
                  "one-sided 95 %/95 % upper tolerance bound."),
               table_html(marginal[cols])]
     paired = tables.get("paired")
-    if paired is not None and not paired.empty:
+    if paired is not None:
         paired = paired[paired["metric"].isin(HEADLINE)]
-        cols = [c for c in ("level_pct", "feedback", "metric", "n_pairs", "mean_diff", "mean_diff_t_ci_low",
-                            "mean_diff_t_ci_high", "win_rate", "win_wilson_ci_low", "win_wilson_ci_high",
-                            "n_only_gain_settled", "n_only_baseline_settled") if c in paired]
-        parts += [_h3("Paired against W/O (negative difference = better with feedback)"),
-                  _p("mean_diff: mean of metric(W) − metric(W/O) over the samples where both have a value, with "
-                     "its 95 % t interval; win_rate: share of pairs where W is better, with its Wilson 95 % "
-                     "interval; n_only_*: pairs where only one side has a value."),
-                  table_html(paired[cols])]
-    qd = tables.get("quantile_diff")
-    if qd is not None and not qd.empty:
-        cols = [c for c in ("level_pct", "feedback", "metric", "quantile", "q_gain", "q_baseline", "q_diff",
-                            "q_diff_boot_ci_low", "q_diff_boot_ci_high", "n_censored_gain", "n_censored_baseline",
-                            "censored") if c in qd]
-        parts += [_h3("The tail, paired: quantile differences W − W/O"),
-                  _p("q_gain, q_baseline: the p50 to p99 of W and of W/O on the same samples; q_diff their "
-                     "difference with its 95 % paired bootstrap interval (pair indices resampled). A run without "
-                     "a settling time counts as the horizon t_end (n_censored_*); censored = the quantile falls "
-                     "on such runs, so it is a bound. |x| for the signed steady-state error."),
-                  table_html(qd[cols])]
-    wb = tables.get("worse_by")
-    if wb is not None and not wb.empty:
-        cols = [c for c in ("level_pct", "feedback", "metric", "threshold", "n_pairs_compared", "n_worse", "p_worse",
-                            "p_worse_wilson_ci_low", "p_worse_wilson_ci_high", "worst_diff") if c in wb]
-        parts += [_h3("How often W is worse on the same sample"),
-                  _p("p_worse: share of pairs where W is worse than W/O by more than the threshold (Wilson 95 % "
-                     "interval); worst_diff: the worst pair."),
-                  table_html(wb[cols])]
-    compliance = tables.get("compliance")
-    if compliance is not None and not compliance.empty:
-        cols = [c for c in ("level_pct", "feedback", "requirement", "n", "successes", "probability", "cp_ci_low",
-                            "cp_ci_high") if c in compliance]
-        parts += [_h3("Requirements"),
-                  _p("Probability of meeting each requirement (a run without a value fails it), with the "
-                     "Clopper-Pearson 95 % interval."),
-                  table_html(compliance[cols])]
+    parts += _table_block(
+        paired, ("level_pct", "feedback", "metric", "n_pairs", "mean_diff", "mean_diff_t_ci_low",
+                 "mean_diff_t_ci_high", "win_rate", "win_wilson_ci_low", "win_wilson_ci_high",
+                 "n_only_gain_settled", "n_only_baseline_settled"),
+        "Paired against W/O (negative difference = better with feedback)",
+        "mean_diff: mean of metric(W) − metric(W/O) over the samples where both have a value, with "
+        "its 95 % t interval; win_rate: share of pairs where W is better, with its Wilson 95 % "
+        "interval; n_only_*: pairs where only one side has a value.")
+    parts += _table_block(
+        tables.get("quantile_diff"),
+        ("level_pct", "feedback", "metric", "quantile", "q_gain", "q_baseline", "q_diff",
+         "q_diff_boot_ci_low", "q_diff_boot_ci_high", "n_censored_gain", "n_censored_baseline", "censored"),
+        "The tail, paired: quantile differences W − W/O",
+        "q_gain, q_baseline: the p50 to p99 of W and of W/O on the same samples; q_diff their "
+        "difference with its 95 % paired bootstrap interval (pair indices resampled). A run without "
+        "a settling time counts as the horizon t_end (n_censored_*); censored = the quantile falls "
+        "on such runs, so it is a bound. |x| for the signed steady-state error.")
+    parts += _table_block(
+        tables.get("worse_by"),
+        ("level_pct", "feedback", "metric", "threshold", "n_pairs_compared", "n_worse", "p_worse",
+         "p_worse_wilson_ci_low", "p_worse_wilson_ci_high", "worst_diff"),
+        "How often W is worse on the same sample",
+        "p_worse: share of pairs where W is worse than W/O by more than the threshold (Wilson 95 % "
+        "interval); worst_diff: the worst pair.")
+    parts += _table_block(
+        tables.get("compliance"),
+        ("level_pct", "feedback", "requirement", "n", "successes", "probability", "cp_ci_low", "cp_ci_high"),
+        "Requirements",
+        "Probability of meeting each requirement (a run without a value fails it), with the "
+        "Clopper-Pearson 95 % interval.")
     return _section("headline", "Headline statistics", parts)
 
 
