@@ -30,15 +30,17 @@ import numpy as np
 import pandas as pd
 
 from gimbal_mc.engine._jit import njit
-from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DERR, CFG_DN, CFG_STEP, CFG_VLIM, FILTER_STRIDE,
+from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DERR, CFG_DN, CFG_STEP, CFG_VLIM, CFG_ILIM, FILTER_STRIDE,
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
-from gimbal_mc.engine.control import initial_current
+from gimbal_mc.engine.control import LIMIT_CURRENT, initial_current, voltage_bounds
 from gimbal_mc.engine.kernel_inputs import filter_codes, pack_options
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
-                              armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan)
+                              armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
+                              MODE_SLIP_ILIM, MOTION, current_at_limit)
+from gimbal_mc.engine.control import command_voltage, limit_margin, limit_side
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
 
@@ -135,11 +137,17 @@ def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
         jlin(vc, 1.0, vc, -p[KD], y[BETA_DOT], 0.0)
     if fb >= 0:
         jlin(vc, 1.0, vc, -p[K_S], y[fb], 0.0)
-    lim = cfg[CFG_VLIM]
-    saturated = abs(vc[0]) > lim
+    # the clamp of engine.control.voltage_bounds, decided on the values: at the bus V_M is a
+    # constant, at the current limit K_BEMF*beta_dot +- R_M*i_limit_A (its jets follow beta_dot's)
     vm = tmp[10]
+    lo, hi, lo_kind, hi_kind = voltage_bounds(y[BETA_DOT, 0], p, cfg)
+    saturated = vc[0] > hi or vc[0] < lo
     if saturated:
-        jconst(vm, lim if vc[0] > 0.0 else -lim)
+        bound, kind, side = (hi, hi_kind, 1.0) if vc[0] > hi else (lo, lo_kind, -1.0)
+        if kind == LIMIT_CURRENT:
+            jlin(vm, p[K_BEMF], y[BETA_DOT], 0.0, y[BETA_DOT], side * p[R_M] * cfg[CFG_ILIM])
+        else:
+            jconst(vm, bound)
     else:
         vm[:] = vc
     jlin(f[I_M], 1.0 / p[L_M], vm, -p[K_BEMF] / p[L_M], y[BETA_DOT], 0.0)
@@ -356,10 +364,32 @@ def jet_partial_step(u, h, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filter
 
 
 @njit
+def _limit_margin(y, p, cfg, fb, lside, vals):
+    """engine.control.limit_margin on the values of the jet state y (vals: scratch, (ny,))."""
+    for j in range(y.shape[0]):
+        vals[j] = y[j, 0]
+    return limit_margin(command_voltage(vals, p, cfg, fb), vals, p, cfg, lside)
+
+
+@njit
+def _event_margin(y, p, s, band, cfg, fb, lside, vals):
+    if lside == MOTION:
+        return _margin(y, p, s, band)
+    return _limit_margin(y, p, cfg, fb, lside, vals)
+
+
+@njit
+def _event_switched(y, p, s, band, cfg, fb, lside, vals):
+    if lside == MOTION:
+        return _switched(y, p, s, band)
+    return _limit_margin(y, p, cfg, fb, lside, vals) < 0.0
+
+
+@njit
 def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jac, minv, mwork, g_hi, band,
-            out):
+            out, lside, vals):
     lo = 0.0
-    g_lo = _margin(u, p, s, band)
+    g_lo = _event_margin(u, p, s, band, cfg, fb, lside, vals)
     hi = h
     side = 0
     scale = max(abs(g_lo), abs(g_hi))
@@ -367,8 +397,8 @@ def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work
     for _ in range(80):
         t = illinois_point(lo, hi, g_lo, g_hi)
         jet_partial_step(u, t, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
-        g = _margin(out, p, s, band)
-        crossed = _switched(out, p, s, band)
+        g = _event_margin(out, p, s, band, cfg, fb, lside, vals)
+        crossed = _event_switched(out, p, s, band, cfg, fb, lside, vals)
         lo, hi, g_lo, g_hi, side = illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side)
         if illinois_converged(g, crossed, scale, lo, hi, h):
             break
@@ -415,7 +445,10 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     y_new = np.zeros((ny, kk))
     work = np.zeros((9, ny, kk))
     js = np.zeros((6, ny, kk))
-    n_modes = N_MODES if math.isfinite(cfg[CFG_VLIM]) else 2
+    limits_on = math.isfinite(cfg[CFG_VLIM]) or math.isfinite(cfg[CFG_ILIM])
+    n_modes = N_MODES if limits_on else 2
+    vals_new = np.zeros(ny)
+    lim_events = 0
     jacs = np.zeros((N_MODES, ny, ny))
     minvs = np.zeros((N_MODES, ny, ny))
     mwork = np.zeros((ny, ny))
@@ -454,13 +487,32 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 jet_step(y, h_try, minv_part, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
                          work, y_new)
             event = _switched(y_new, p, s, band_now)
-            if not event:
+            lside = MOTION  # engine.integrate.simulate_sample's saturation events, on the values
+            if limits_on and not event:
+                lside = limit_side(command_voltage(vals, p, cfg, fb), vals, p, cfg)
+                if not _event_switched(y_new, p, s, band_now, cfg, fb, lside, vals_new):
+                    lside = MOTION
+            if not event and lside == MOTION:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
             else:
                 h = _locate(y, h_try, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jacs[mode],
-                            minv_part, mwork, _margin(y_new, p, s, band_now), band_now, y_new)
+                            minv_part, mwork, _event_margin(y_new, p, s, band_now, cfg, fb, lside, vals_new), band_now,
+                            y_new, lside, vals_new)
                 h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
+                if lside != MOTION:
+                    lim_events += 1
+                    if lim_events >= max_events:
+                        return -1
+            if mode >= MODE_SLIP_ILIM:
+                # engine.integrate.current_at_limit: I_M's exact solution at the limit; its
+                # jets decay with it (the limit itself depends on no alpha)
+                i_new = current_at_limit(vals[I_M], h, p_ext, cfg, limit_side(command_voltage(vals, p, cfg, fb), vals,
+                                                                                p, cfg))
+                decay = math.exp(-p[R_M] * h / p[L_M])
+                for q in range(kk):
+                    y_new[I_M, q] = y[I_M, q] * decay
+                y_new[I_M, 0] = i_new
             t += h
             y[:, :] = y_new
             if event and band_now > 0.0 and abs(p[K_T] * y[I_M, 0] - y[T_D, 0]) > max(p[T_S], p[T_C]):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 
 from gimbal_mc.engine._jit import borrow, inline
-from gimbal_mc.engine._layout import (AW_GAIN, BETA, BETA_DOT, CFG_DERR, CFG_DN, CFG_STEP, CFG_VLIM, K_S, KD, KI, KP,
-                                      L_M, Z)
+from gimbal_mc.engine._layout import (AW_GAIN, BETA, BETA_DOT, CFG_DERR, CFG_DN, CFG_ILIM, CFG_STEP, CFG_VLIM, K_BEMF,
+                                      K_S, KD, KI, KP, L_M, R_M, Z)
 
 
 @inline
@@ -45,14 +45,62 @@ def derivative_filter_rate(y, cfg):
     return n_d * (derivative_input(y, cfg) - y[y.shape[0] - 1])
 
 
+#: which bound clamps the command (limit_kind): none, the bus voltage, the current limit
+LIMIT_NONE, LIMIT_BUS, LIMIT_CURRENT = 0, 1, 2
+
+
 @inline
-def limit_voltage(v_cmd, cfg):
+def voltage_bounds(w, p, cfg):
+    """(lo, hi, lo_kind, hi_kind): the range of applied voltage, V, at the rate w (rad/s),
+    and which limit sets each end (LIMIT_BUS or LIMIT_CURRENT). The float stepper and the
+    jets (engine.closed_loop) both call it.
+
+    The bus gives +-v_limit_V. The current limit is a clamp of the voltage to
+    K_BEMF*beta_dot +- R_M*i_limit_A, the voltage that holds I_M at +-i_limit_A: then
+    dI_M/dt <= R_M*(i_limit_A - I_M)/L_M, so |I_M| <= i_limit_A is invariant, and the
+    current approaches its limit with the electrical time constant L_M/R_M. The clamp is
+    a continuous function of the state (no jump, so no jump in the sensitivities either).
+    The bus wins where the two conflict (a back-EMF beyond the bus)."""
     lim = cfg[CFG_VLIM]
-    if v_cmd > lim:
-        return lim
-    if v_cmd < -lim:
-        return -lim
+    hi = lim
+    lo = -lim
+    hi_kind = LIMIT_BUS
+    lo_kind = LIMIT_BUS
+    ilim = cfg[CFG_ILIM]
+    if ilim < math.inf:
+        back = p[K_BEMF] * w
+        ri = p[R_M] * ilim
+        if back + ri < hi:
+            hi = back + ri
+            hi_kind = LIMIT_CURRENT
+        if back - ri > lo:
+            lo = back - ri
+            lo_kind = LIMIT_CURRENT
+        if lo > hi:
+            lo = hi
+    return lo, hi, lo_kind, hi_kind
+
+
+@inline
+def limit_voltage(v_cmd, y, p, cfg):
+    """The applied voltage V_M: the command clamped to :func:`voltage_bounds`."""
+    lo, hi, lo_kind, hi_kind = voltage_bounds(y[BETA_DOT], p, cfg)
+    if v_cmd > hi:
+        return hi
+    if v_cmd < lo:
+        return lo
     return v_cmd
+
+
+@inline
+def limit_kind(v_cmd, y, p, cfg):
+    """LIMIT_NONE, LIMIT_BUS or LIMIT_CURRENT: which bound the command is clamped to."""
+    lo, hi, lo_kind, hi_kind = voltage_bounds(y[BETA_DOT], p, cfg)
+    if v_cmd > hi:
+        return hi_kind
+    if v_cmd < lo:
+        return lo_kind
+    return LIMIT_NONE
 
 
 @inline
@@ -67,8 +115,33 @@ def integrator_rate(y, p, cfg, v, v_cmd):
 @borrow
 def initial_current(p, cfg, derivative_on_error):
     """I_M(0+): the ideal derivative on the error turns the step into an impulse
-    Kd*step*delta(t), which charges the inductance at once; a voltage limit clips it, and
+    Kd*step*delta(t), which charges the inductance at once; a voltage or current limit clips it, and
     a derivative filter makes it a finite voltage step Kd*N*step instead."""
-    if derivative_on_error and not math.isfinite(cfg[CFG_VLIM]) and not math.isfinite(cfg[CFG_DN]):
+    if (derivative_on_error and not math.isfinite(cfg[CFG_VLIM]) and not math.isfinite(cfg[CFG_ILIM])
+            and not math.isfinite(cfg[CFG_DN])):
         return p[KD] * cfg[CFG_STEP] / p[L_M]
     return 0.0
+
+
+@inline
+def limit_side(v_cmd, y, p, cfg):
+    """0 while the command is within :func:`voltage_bounds`, +1 clamped at the upper
+    bound, -1 at the lower."""
+    lo, hi, lo_kind, hi_kind = voltage_bounds(y[BETA_DOT], p, cfg)
+    if v_cmd > hi:
+        return 1
+    if v_cmd < lo:
+        return -1
+    return 0
+
+
+@inline
+def limit_margin(v_cmd, y, p, cfg, side):
+    """>= 0 while the clamp state ``side`` (limit_side) holds, < 0 once it changes: the
+    switching function of a saturation transition (the engine locates its root)."""
+    lo, hi, lo_kind, hi_kind = voltage_bounds(y[BETA_DOT], p, cfg)
+    if side > 0:
+        return v_cmd - hi
+    if side < 0:
+        return lo - v_cmd
+    return min(hi - v_cmd, v_cmd - lo)

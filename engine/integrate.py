@@ -21,12 +21,12 @@ import math
 import numpy as np
 
 from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
-from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_DN, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM,
+from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_DN, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM, CFG_ILIM,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
                             INV_T_DL, N_D, N_EXTENDED, N_PARAMS, SIGMA, T_DL)
-from gimbal_mc.engine.control import (command_voltage, derivative_filter_rate, initial_current, integrator_rate,
-                                      limit_voltage)
+from gimbal_mc.engine.control import (LIMIT_BUS, LIMIT_CURRENT, command_voltage, derivative_filter_rate, initial_current,
+                                      integrator_rate, limit_kind, limit_margin, limit_side, limit_voltage)
 from gimbal_mc.engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
 from gimbal_mc.engine.plant import dahl_shape_slope, holding_limit, holding_torque, plant_rhs
 from gimbal_mc.engine.kernel_inputs import extend_parameters
@@ -70,9 +70,10 @@ ROS_C21, ROS_C31, ROS_C32, ROS_C41, ROS_C42, ROS_C43 = (float(_C[1, 0]), float(_
 ROS_M1, ROS_M2, ROS_M3, ROS_M4 = (float(v) for v in _M)
 del _G, _A, _C, _M
 
-# linear-part modes: slipping or stuck, voltage free or limited
-MODE_SLIP, MODE_STICK, MODE_SLIP_SAT, MODE_STICK_SAT = range(4)
-N_MODES = 4
+# linear-part modes: slipping or stuck; voltage free, at the bus limit (V_M constant) or at
+# the current limit (V_M = K_BEMF*beta_dot +- R_M*i_limit_A, control.voltage_bounds)
+MODE_SLIP, MODE_STICK, MODE_SLIP_SAT, MODE_STICK_SAT, MODE_SLIP_ILIM, MODE_STICK_ILIM = range(6)
+N_MODES = 6
 #: slot of the stage-matrix stack after the N_MODES grid-step matrices: the matrix of a
 #: step of another length (graded, partial or last step), rebuilt when needed
 PARTIAL = N_MODES
@@ -89,7 +90,7 @@ def filters_rhs(y, p, s, filters, nf, out):
 def closed_loop_rhs(y, p, s, cfg, fb, filters, nf, out):
     """d/dt y into out; returns the applied voltage V_M."""
     v_cmd = command_voltage(y, p, cfg, fb)
-    v = limit_voltage(v_cmd, cfg)
+    v = limit_voltage(v_cmd, y, p, cfg)
     plant_rhs(y, p, s, v, out)
     out[Z] = integrator_rate(y, p, cfg, v, v_cmd)
     if filters is not None:
@@ -101,7 +102,7 @@ def closed_loop_rhs(y, p, s, cfg, fb, filters, nf, out):
 
 @inline
 def applied_voltage(y, p, cfg, fb):
-    return limit_voltage(command_voltage(y, p, cfg, fb), cfg)
+    return limit_voltage(command_voltage(y, p, cfg, fb), y, p, cfg)
 
 
 @borrow
@@ -114,10 +115,12 @@ def linear_part(p, cfg, mode, fb, filters, nf, out):
     """
     out[:, :] = 0.0
     inv_l = 1.0 / p[L_M]
-    stuck = mode == MODE_STICK or mode == MODE_STICK_SAT
-    saturated = mode == MODE_SLIP_SAT or mode == MODE_STICK_SAT
+    stuck = mode == MODE_STICK or mode == MODE_STICK_SAT or mode == MODE_STICK_ILIM
+    current_limited = mode == MODE_SLIP_ILIM or mode == MODE_STICK_ILIM
+    saturated = mode == MODE_SLIP_SAT or mode == MODE_STICK_SAT or current_limited
     out[I_M, I_M] = -p[R_M] * inv_l
-    out[I_M, BETA_DOT] = -p[K_BEMF] * inv_l
+    # at the current limit V_M = K_BEMF*beta_dot + const cancels the back-EMF term
+    out[I_M, BETA_DOT] = 0.0 if current_limited else -p[K_BEMF] * inv_l
     # dV_cmd/dy
     n_d = cfg[CFG_DN]
     filtered = n_d < math.inf
@@ -150,6 +153,8 @@ def linear_part(p, cfg, mode, fb, filters, nf, out):
             out[Z, xd] += c * dv_x
         if fb >= 0:
             out[Z, fb] -= c * p[K_S]
+        if current_limited:
+            out[Z, BETA_DOT] -= c * p[K_BEMF]  # dV_M/dbeta_dot = K_BEMF
     if filtered:
         # dx_D/dt = N*(d - x_D): stiff for a large N, so it belongs in the implicit part
         out[xd, BETA] = -n_d
@@ -388,10 +393,22 @@ def mode_after_switch(s, net_torque, limit):
 @inline
 def step_mode(y, p, s, cfg, fb):
     """Which linear part applies from state y: stuck or slipping, voltage limited or not."""
-    sat = abs(command_voltage(y, p, cfg, fb)) > cfg[CFG_VLIM]
-    if s == 0.0:
-        return MODE_STICK_SAT if sat else MODE_STICK
-    return MODE_SLIP_SAT if sat else MODE_SLIP
+    kind = limit_kind(command_voltage(y, p, cfg, fb), y, p, cfg)
+    if kind == LIMIT_BUS:
+        return MODE_STICK_SAT if s == 0.0 else MODE_SLIP_SAT
+    if kind == LIMIT_CURRENT:
+        return MODE_STICK_ILIM if s == 0.0 else MODE_SLIP_ILIM
+    return MODE_STICK if s == 0.0 else MODE_SLIP
+
+
+@inline
+def current_at_limit(i0, h, p, cfg, side):
+    """I_M after h seconds at the current limit, A: there V_M = K_BEMF*beta_dot +
+    side*R_M*i_limit_A, so dI_M/dt = R_M*(side*i_limit_A - I_M)/L_M whatever the rest of
+    the state does, and this is its exact solution. It replaces the W-method's value, whose
+    stability function is negative for some h*R_M/L_M and overshot the limit by 0.1 %."""
+    target = side * cfg[CFG_ILIM]
+    return target + (i0 - target) * math.exp(-p[R_M] * h * p[INV_L_M])
 
 
 @inline
@@ -418,6 +435,30 @@ def armed_band(y, s, band):
 def switched(y, p, s, band):
     g = switching_margin(y, p, s, band)
     return g <= 0.0 if s != 0.0 else g < 0.0
+
+
+#: ``lside`` of a motion event (event_margin): the surfaces of switching_margin
+MOTION = 2
+
+
+@inline
+def event_margin(y, p, s, band, cfg, fb, lside):
+    """The switching function being located: the motion mode's (lside == MOTION) or the
+    voltage clamp's (lside = control.limit_side at the step's start). A saturation
+    transition changes no state and the right-hand side is continuous across it, but its
+    kink inside a step costs the W-method its order (the current overshot its limit by 1 %
+    at a bang-bang reversal), so it is located like a stick or a breakaway."""
+    if lside == MOTION:
+        return switching_margin(y, p, s, band)
+    return limit_margin(command_voltage(y, p, cfg, fb), y, p, cfg, lside)
+
+
+@inline
+def event_switched(y, p, s, band, cfg, fb, lside):
+    g = event_margin(y, p, s, band, cfg, fb, lside)
+    if lside == MOTION:
+        return g <= 0.0 if s != 0.0 else g < 0.0
+    return g < 0.0
 
 
 @inline
@@ -458,22 +499,23 @@ def illinois_converged(g, crossed, scale, lo, hi, h):
 
 
 @borrow
-def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwork, work, ys, f, buf, out):
-    """Step size in (0, h] at which the step map from u crosses the switching surface.
+def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwork, work, ys, f, buf, out, lside):
+    """Step size in (0, h] at which the step map from u crosses the switching surface
+    (:func:`event_margin` with ``lside``).
 
     Illinois regula falsi on g(step(u, t)); leaves the state at the returned step in out,
     taken on the switched side of the surface so the event cannot be found twice.
     """
     lo = 0.0
-    g_lo = switching_margin(u, p, s, band)
+    g_lo = event_margin(u, p, s, band, cfg, fb, lside)
     hi = h
     side = 0
     scale = max(abs(g_lo), abs(g_hi))
     for _ in range(80):
         t = illinois_point(lo, hi, g_lo, g_hi)
         partial_step(u, t, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
-        g = switching_margin(out, p, s, band)
-        crossed = switched(out, p, s, band)
+        g = event_margin(out, p, s, band, cfg, fb, lside)
+        crossed = event_switched(out, p, s, band, cfg, fb, lside)
         lo, hi, g_lo, g_hi, side = illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side)
         if illinois_converged(g, crossed, scale, lo, hi, h):
             break
@@ -505,7 +547,9 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     f = np.zeros(ny)
     buf = np.zeros(ny)
     acc = np.zeros(ACC_SIZE)
-    n_modes = N_MODES if math.isfinite(cfg[CFG_VLIM]) else 2
+    limits_on = math.isfinite(cfg[CFG_VLIM]) or math.isfinite(cfg[CFG_ILIM])
+    n_modes = N_MODES if limits_on else 2
+    lim_events = 0
     jacs = np.zeros((N_MODES, ny, ny))
     minvs = np.zeros((N_MODES + 1, ny, ny))  # one stack: choosing between two arrays costs reference counting
     mwork = np.zeros((ny, ny))
@@ -544,13 +588,24 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 mi = PARTIAL
             ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
             event = switched(y_new, p, s, band_now)
-            if not event:
+            lside = MOTION
+            if limits_on and not event:
+                lside = limit_side(command_voltage(y, p, cfg, fb), y, p, cfg)
+                if not event_switched(y_new, p, s, band_now, cfg, fb, lside):
+                    lside = MOTION
+            if not event and lside == MOTION:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
             else:
-                h = locate_switch(y, h_try, switching_margin(y_new, p, s, band_now), p, s, band_now, cfg, fb,
-                                  filters, nf, jacs[mode], minvs, mwork, work, ys, f, buf, y_new)
+                h = locate_switch(y, h_try, event_margin(y_new, p, s, band_now, cfg, fb, lside), p, s, band_now, cfg,
+                                  fb, filters, nf, jacs[mode], minvs, mwork, work, ys, f, buf, y_new, lside)
                 h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
+                if lside != MOTION:
+                    lim_events += 1
+                    if lim_events >= max_events:
+                        status = ST_EVENT_LIMIT
+            if mode >= MODE_SLIP_ILIM:
+                y_new[I_M] = current_at_limit(y[I_M], h, p, cfg, limit_side(command_voltage(y, p, cfg, fb), y, p, cfg))
             v_new = applied_voltage(y_new, p, cfg, fb)
             metrics_update(acc, t, h, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
                            y_new[I_M], r, q, rw, s == 0.0)
@@ -558,6 +613,8 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             v_prev = v_new
             for j in range(ny):
                 y[j] = y_new[j]
+            if status >= 0:
+                break
             if event and band_now > 0.0 and abs(holding_torque(y, p)) > holding_limit(p):
                 event = False  # into the band but not held: slip on to beta_dot = 0
             if event:

@@ -235,6 +235,8 @@ def model_options(doc: Mapping[str, Any]) -> dict[str, Any]:
     o = doc.get("options", {})
     return {"derivative": str(o.get("derivative", "rate")),
             "v_limit_V": float(o.get("v_limit_V", math.inf)),  # TOML has no inf literal: stored as "inf"
+            "i_limit_A": float(o.get("i_limit_A", math.inf)),
+            "derivative_filter_N": float(o.get("derivative_filter_N", math.inf)),
             "stick_band_rad_s": float(o.get("stick_band_rad_s", 0.0))}
 
 
@@ -247,7 +249,8 @@ def calibrated_model_options() -> dict[str, Any]:
 _CALIBRATED = calibrated_model_options()
 #: the model with none of the calibrated choices: derivative on rate, no voltage limit, the
 #: exact Karnopp stick-slip (zero-width band); pass as ``**EXACT_MODEL_OPTIONS``
-EXACT_MODEL_OPTIONS: dict[str, Any] = {"derivative": "rate", "v_limit_V": math.inf, "stick_band_rad_s": 0.0}
+EXACT_MODEL_OPTIONS: dict[str, Any] = {"derivative": "rate", "v_limit_V": math.inf, "i_limit_A": math.inf,
+                                       "derivative_filter_N": math.inf, "stick_band_rad_s": 0.0}
 
 
 @dataclass(frozen=True)
@@ -262,8 +265,9 @@ class SimOptions:
     S is negative (about -move/J_A), so a positive K_s adds a positive, slowly
     fading bias that helps the integrator through Coulomb friction.
 
-    ``derivative``, ``v_limit_V`` and ``stick_band_rad_s`` default to the calibrated
-    `paper` preset's choices (:func:`calibrated_model_options`).
+    ``derivative``, ``v_limit_V``, ``i_limit_A``, ``derivative_filter_N`` and
+    ``stick_band_rad_s`` default to the default preset's choices
+    (:func:`calibrated_model_options`).
     """
 
     t_end_s: float = 150.0
@@ -271,6 +275,10 @@ class SimOptions:
     step_rad: float = 1.0
     derivative: str = _CALIBRATED["derivative"]  # "rate": -Kd*beta_dot; "error": Kd*de/dt (an impulse at t=0)
     v_limit_V: float = _CALIBRATED["v_limit_V"]  # voltage limit; inf = none (the paper states none)
+    # the drive's current limit, A; inf = none. Modelled as a clamp of the applied voltage to
+    # K_BEMF*beta_dot +- R_M*i_limit_A, the voltage that holds the current at the limit, so
+    # |I_M| <= i_limit_A is invariant (dI_M/dt <= R_M*(i_limit_A - I_M)/L_M); docs/MODEL.md
+    i_limit_A: float = _CALIBRATED["i_limit_A"]
     anti_windup_time_s: float = 1.0  # back-calculation tracking time constant, used only when limited
     feedback_param: str = "K_V"
     feedback_state: str = "beta_dot"
@@ -285,7 +293,7 @@ class SimOptions:
     # derivative filter, 1/s: the derivative term is Kd*s/(1 + s/N) on the error or on the
     # measured angle (``derivative``); tau_d = 1/N. inf (default) = the ideal derivative,
     # the paper's PID as printed (docs/MODEL.md)
-    derivative_filter_N: float = math.inf
+    derivative_filter_N: float = _CALIBRATED["derivative_filter_N"]
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -297,6 +305,9 @@ class SimOptions:
             positive(name)
         if not (isinstance(self.v_limit_V, (int, float)) and self.v_limit_V > 0):
             raise ParameterError("v_limit_V", f"must be > 0 (inf for none), got {self.v_limit_V!r}", "> 0")
+        if not (isinstance(self.i_limit_A, (int, float)) and self.i_limit_A > 0):
+            raise ParameterError("i_limit_A", f"must be > 0 (inf for none), got {self.i_limit_A!r}",
+                                 "> 0 A, or inf for none")
         if not (isinstance(self.step_rad, (int, float)) and math.isfinite(self.step_rad) and self.step_rad != 0):
             raise ParameterError("step_rad", f"must be finite and nonzero, got {self.step_rad!r}", "!= 0")
         if self.dt_s > self.t_end_s:

@@ -50,8 +50,10 @@ Two more event families only split segments so that each segment's integrand is 
 
 * ``beta = step_rad`` crossings while slipping towards the target (|e| has a kink there);
   ``beta`` is monotone within a slip segment, so at most one per segment;
-* with a voltage limit, ``V_cmd = +-v_limit_V`` crossings (the clip has kinks there); the
-  saturation side is tracked as a mode so each crossing has a direction.
+* with a voltage or current limit, crossings of ``V_cmd`` with the bounds of the applied
+  voltage (``+-v_limit_V``, narrowed by the current limit to ``K_BEMF*beta_dot +-
+  R_M*i_limit_A``; the clip has kinks there); the saturation side is tracked as a mode so
+  each crossing has a direction.
 
 Outputs and metrics
 -------------------
@@ -170,7 +172,10 @@ class _Model:
         self.o = options
         self.r = float(options.step_rad)
         self.vlim = float(options.v_limit_V)
-        self.limited = math.isfinite(self.vlim)
+        # the current limit clamps V_M to K_BEMF*beta_dot +- R_M*i_limit_A (docs/MODEL.md)
+        self.ilim = float(options.i_limit_A)
+        self.current_limited = math.isfinite(self.ilim)
+        self.limited = math.isfinite(self.vlim) or self.current_limited
         self.has_P = params.K_s != 0.0
         self.fb_param = options.feedback_param
         self.fb_state = STATE_NAMES.index(options.feedback_state)
@@ -206,7 +211,7 @@ class _Model:
         if self.filtered:
             sc += [r]
         v_scale = max(r * p.Kp, 1.0)
-        if self.limited:
+        if math.isfinite(self.vlim):
             v_scale = min(v_scale, self.vlim)
         sc += [r, r * r, v_scale * v_scale]
         return np.asarray(sc, dtype=float)
@@ -224,9 +229,21 @@ class _Model:
             v = v - p.K_s * y[_P0 + self.fb_state]
         return v
 
+    def v_bounds(self, y) -> tuple[Any, Any]:
+        """(lo, hi) of the applied voltage: the bus, narrowed by the current limit."""
+        lo, hi = -self.vlim, self.vlim
+        if self.current_limited:
+            back, ri = self.p.K_BEMF * y[_W], self.p.R_M * self.ilim
+            hi = np.minimum(hi, back + ri)
+            lo = np.minimum(np.maximum(lo, back - ri), hi)
+        return lo, hi
+
     def v_m(self, y) -> Any:
         v = self.v_cmd(y)
-        return np.clip(v, -self.vlim, self.vlim) if self.limited else v
+        if not self.limited:
+            return v
+        lo, hi = self.v_bounds(y)
+        return np.minimum(np.maximum(v, lo), hi)
 
     def net_torque(self, y) -> float:
         return self.p.K_T * y[_I] - y[_TD]
@@ -238,6 +255,7 @@ class _Model:
         KV, TC, TDL, sigma, nD = p.K_V, p.T_C, p.T_DL, p.sigma, p.n_D
         Kp, Ki, Kd, Ks = p.Kp, p.Ki, p.Kd, p.K_s
         r, vlim, limited, aw = self.r, self.vlim, self.limited, self.aw
+        ilim, current_limited = self.ilim, self.current_limited
         has_P, fb, fb_param = self.has_P, self.fb_state, self.fb_param
         filtered, N_d, on_error, xd = self.filtered, self.N_d, self.on_error, self.xd
         sf = float(s)
@@ -264,7 +282,11 @@ class _Model:
             if has_P:
                 vc -= Ks * v[5 + fb]
             if limited:
-                V = vlim if vc > vlim else (-vlim if vc < -vlim else vc)
+                hi, lo = vlim, -vlim
+                if current_limited:
+                    hi = min(hi, Kb * w + R * ilim)
+                    lo = min(max(lo, Kb * w - R * ilim), hi)
+                V = hi if vc > hi else (lo if vc < lo else vc)
                 dz = e + (V - vc) * aw
             else:
                 V = vc
@@ -344,14 +366,17 @@ def _segment_events(model: _Model, s: int, sign_e: float, sat: int, div: float, 
         evs.append(_event(lambda t, y: KT * y[_I] - y[_TD] - T_eff, 1.0, "break+"))
         evs.append(_event(lambda t, y: -(KT * y[_I] - y[_TD]) - T_eff, 1.0, "break-"))
     if model.limited:
-        vc = model.v_cmd
+        vc, bounds = model.v_cmd, model.v_bounds
         if sat == 0:
-            evs.append(_event(lambda t, y: vc(y) - vlim, 1.0, "sat+"))
-            evs.append(_event(lambda t, y: -vc(y) - vlim, 1.0, "sat-"))
+            evs.append(_event(lambda t, y: vc(y) - bounds(y)[1], 1.0, "sat+"))
+            evs.append(_event(lambda t, y: bounds(y)[0] - vc(y), 1.0, "sat-"))
         elif sat > 0:
-            evs.append(_event(lambda t, y: vc(y) - vlim, -1.0, "unsat"))
+            evs.append(_event(lambda t, y: vc(y) - bounds(y)[1], -1.0, "unsat"))
         else:
-            evs.append(_event(lambda t, y: -vc(y) - vlim, -1.0, "unsat"))
+            evs.append(_event(lambda t, y: bounds(y)[0] - vc(y), -1.0, "unsat"))
+        # the bound's handover between the bus and the current limit (|K_BEMF*beta_dot| =
+        # v_limit_V - R_M*i_limit_A, a kink of the bound) is not an event: the solver's own
+        # error control steps through it
     return evs
 
 
@@ -414,7 +439,8 @@ def reference_run(
     armed = False  # the velocity band's stick test: armed once slipping faster than the band
     sign_e = _sgn(r)
     vc0 = model.v_cmd(y)
-    sat = 0 if (not model.limited or abs(vc0) < model.vlim) else int(_sgn(vc0))
+    lo0, hi0 = model.v_bounds(y)
+    sat = 0 if (not model.limited or lo0 < vc0 < hi0) else int(_sgn(vc0))
     segments: list[_Segment] = []
     events: list[tuple[float, str]] = []
     status = ""
