@@ -186,15 +186,33 @@ def parameter_table(samples: Any, base: Parameters) -> np.ndarray:
 
 # --------------------------------------------------------------------------- preset files
 
-PRESETS = ("paper",)
+#: The shipped presets (docs/CALIBRATION.md): ``paper-fit``, the effective constants fitted
+#: to the paper's tables (a motor that is not energy-consistent, an ideal derivative); and
+#: ``ssf``, a physical plant (energy-consistent motor, 120-160 V bus, current limit,
+#: filtered derivative, an inertia derived from the array's size).
+PRESETS = ("paper-fit", "ssf")
+#: Other names a shipped preset answers to: ``paper`` was paper-fit's name before ssf existed.
+PRESET_ALIASES = {"paper": "paper-fit"}
+#: The preset every command uses unless told otherwise (the choice and its evidence:
+#: docs/CALIBRATION.md, "Which preset is the default").
+DEFAULT_PRESET = "paper-fit"
 
 
-PRESET_ALLOWED = ", ".join(PRESETS) + ", or the path of a preset .toml file"
+PRESET_ALLOWED = ", ".join(PRESETS + tuple(PRESET_ALIASES)) + ", or the path of a preset .toml file"
+
+
+def is_shipped_preset(name: str) -> bool:
+    return str(name) in PRESETS or str(name) in PRESET_ALIASES
+
+
+def canonical_preset(name: str) -> str:
+    """A shipped preset's own name (``paper`` -> ``paper-fit``); other names unchanged."""
+    return PRESET_ALIASES.get(str(name), str(name))
 
 
 def is_preset_file(name: str) -> bool:
     """True when ``name`` names a preset file (a path ending in .toml), not a shipped preset."""
-    return str(name).endswith(".toml") and str(name) not in PRESETS
+    return str(name).endswith(".toml") and not is_shipped_preset(name)
 
 
 def preset_document(name: str) -> dict[str, Any]:
@@ -211,9 +229,9 @@ def preset_document(name: str) -> dict[str, Any]:
         if not isinstance(doc.get("parameters"), dict):
             raise ParameterError("preset", f"{name} has no [parameters] table", PRESET_ALLOWED)
         return doc
-    if name not in PRESETS:
+    if not is_shipped_preset(name):
         raise ParameterError("preset", f"unknown preset {name!r}", PRESET_ALLOWED)
-    text = resources.files("gimbal_mc.engine.presets").joinpath(f"{name}.toml").read_text()
+    text = resources.files("gimbal_mc.engine.presets").joinpath(f"{canonical_preset(name)}.toml").read_text()
     return tomllib.loads(text)
 
 
@@ -237,20 +255,28 @@ def model_options(doc: Mapping[str, Any]) -> dict[str, Any]:
             "v_limit_V": float(o.get("v_limit_V", math.inf)),  # TOML has no inf literal: stored as "inf"
             "i_limit_A": float(o.get("i_limit_A", math.inf)),
             "derivative_filter_N": float(o.get("derivative_filter_N", math.inf)),
+            "anti_windup_time_s": float(o.get("anti_windup_time_s", 1.0)),
             "stick_band_rad_s": float(o.get("stick_band_rad_s", 0.0))}
 
 
 def calibrated_model_options() -> dict[str, Any]:
-    """The `paper` preset's model choices, written by ``gimbal-mc calibrate``. They are
-    SimOptions' defaults, so every command runs the calibrated model unless told otherwise."""
-    return model_options(preset_document("paper"))
+    """The default preset's model choices, written by ``gimbal-mc calibrate``. They are
+    SimOptions' defaults, so every command runs the calibrated model unless told otherwise;
+    a command on another preset takes that preset's (:func:`preset_options`)."""
+    return model_options(preset_document(DEFAULT_PRESET))
+
+
+def preset_options(name: str) -> dict[str, Any]:
+    """The SimOptions keyword arguments of a preset's ``[options]`` (a shipped name or a file)."""
+    return model_options(preset_document(name))
 
 
 _CALIBRATED = calibrated_model_options()
 #: the model with none of the calibrated choices: derivative on rate, no voltage limit, the
 #: exact Karnopp stick-slip (zero-width band); pass as ``**EXACT_MODEL_OPTIONS``
 EXACT_MODEL_OPTIONS: dict[str, Any] = {"derivative": "rate", "v_limit_V": math.inf, "i_limit_A": math.inf,
-                                       "derivative_filter_N": math.inf, "stick_band_rad_s": 0.0}
+                                       "derivative_filter_N": math.inf, "anti_windup_time_s": 1.0,
+                                       "stick_band_rad_s": 0.0}
 
 
 @dataclass(frozen=True)
@@ -279,7 +305,7 @@ class SimOptions:
     # K_BEMF*beta_dot +- R_M*i_limit_A, the voltage that holds the current at the limit, so
     # |I_M| <= i_limit_A is invariant (dI_M/dt <= R_M*(i_limit_A - I_M)/L_M); docs/MODEL.md
     i_limit_A: float = _CALIBRATED["i_limit_A"]
-    anti_windup_time_s: float = 1.0  # back-calculation tracking time constant, used only when limited
+    anti_windup_time_s: float = _CALIBRATED["anti_windup_time_s"]  # back-calculation tracking time, s (only when limited)
     feedback_param: str = "K_V"
     feedback_state: str = "beta_dot"
     plant_sensitivities: tuple[str, ...] = ()  # extra plant-form filters to run (columns on request)
@@ -358,7 +384,7 @@ def make_options(**options: Any) -> SimOptions:
 
 # --------------------------------------------------------------------------- presets
 
-def load_preset(name: str = "paper") -> Parameters:
+def load_preset(name: str = DEFAULT_PRESET) -> Parameters:
     return preset_parameters(preset_document(name))
 
 

@@ -40,7 +40,7 @@ import pandas as pd
 
 from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
 from gimbal_mc.engine.metrics import BANDS
-from gimbal_mc.engine.params import SENSITIVITY_PARAMS, ParameterError, Parameters, make_options
+from gimbal_mc.engine.params import DEFAULT_PRESET, SENSITIVITY_PARAMS, ParameterError, Parameters, make_options
 
 #: Metrics predicted from a trajectory (the subset of METRIC_NAMES that depends on beta alone).
 PREDICTED_METRICS = ("overshoot_pct", "peak_time_s", "rise_time_s", "settling_time_2pct_s",
@@ -101,7 +101,7 @@ class PredictionBasis:
         return np.array([getattr(self.nominal, a) for a in self.params])
 
 
-def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, preset: str | Parameters = "paper",
+def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, preset: str | Parameters = DEFAULT_PRESET,
                      gain: float | None = None, t_end_s: float = 150.0, dt_out_s: float | None = None,
                      sensitivity_params: Sequence[str] = SENSITIVITY_PARAMS, order: int = 2,
                      **options: Any) -> PredictionBasis:
@@ -110,8 +110,9 @@ def prediction_basis(params: Parameters | Mapping[str, float] | None = None, *, 
     Arguments as :func:`engine.trajectory`; ``dt_out_s``, the scan grid, defaults to
     GRID_STEPS x dt_s (a multiple of dt_s). The run itself is recorded on every step.
     """
-    from gimbal_mc.engine.simulate import resolve_parameters, simulate, trajectory
+    from gimbal_mc.engine.simulate import _with_preset_options, resolve_parameters, simulate, trajectory
 
+    options = _with_preset_options(preset, options)
     names = tuple(sensitivity_params)
     if not names or len(set(names)) != len(names) or any(a not in SENSITIVITY_PARAMS for a in names):
         raise ParameterError("sensitivity_params", f"got {list(names)!r}",

@@ -11,7 +11,7 @@ from gimbal_mc.engine._layout import N_METRICS
 from gimbal_mc.engine.integrate import REC_BASE, run_batch
 from gimbal_mc.engine.kernel_inputs import filter_codes, pack_options
 from gimbal_mc.engine.metrics import METRIC_NAMES, STATUS_NAMES
-from gimbal_mc.engine.params import (PARAMETER_NAMES, SENSITIVITY_PARAMS, STATE_NAMES, ParameterError, Parameters,
+from gimbal_mc.engine.params import (DEFAULT_PRESET, preset_options, PARAMETER_NAMES, SENSITIVITY_PARAMS, STATE_NAMES, ParameterError, Parameters,
                            SimOptions, load_preset, make_options, parameter_table)
 
 
@@ -51,7 +51,7 @@ def run_table(table: np.ndarray, opts: SimOptions, *, record: Sequence[int] = ()
     return {"metrics": metrics, "status": status, "events": events, "records": records, "filters": codes}
 
 
-def simulate(samples: Any = None, *, preset: str | Parameters = "paper", gain: float | None = None,
+def simulate(samples: Any = None, *, preset: str | Parameters = DEFAULT_PRESET, gain: float | None = None,
              t_end_s: float = 150.0, **options: Any) -> pd.DataFrame:
     """Step-response metrics of every sample, one row per sample in input order.
 
@@ -62,7 +62,7 @@ def simulate(samples: Any = None, *, preset: str | Parameters = "paper", gain: f
     ``event_count``; a failed sample has NaN metrics and a non-ok status.
     """
     base = _base_parameters(preset)
-    opts = make_options(t_end_s=t_end_s, **options)
+    opts = make_options(t_end_s=t_end_s, **_with_preset_options(preset, options))
     table = parameter_table({} if samples is None else samples, base)
     if gain is not None:
         table[:, PARAMETER_NAMES.index("K_s")] = _gain(gain)
@@ -70,7 +70,7 @@ def simulate(samples: Any = None, *, preset: str | Parameters = "paper", gain: f
 
 
 def simulate_with_trajectories(samples: Any = None, *, record: Sequence[int], dt_out_s: float = 1.0,
-                               preset: str | Parameters = "paper", gain: float | None = None, t_end_s: float = 150.0,
+                               preset: str | Parameters = DEFAULT_PRESET, gain: float | None = None, t_end_s: float = 150.0,
                                **options: Any) -> tuple[pd.DataFrame, pd.DataFrame]:
     """:func:`simulate` plus decimated trajectories of the samples at positions ``record``.
 
@@ -79,7 +79,7 @@ def simulate_with_trajectories(samples: Any = None, *, record: Sequence[int], dt
     grid of ``dt_out_s`` (a multiple of dt_s). Memory is O(len(record) x steps/decimation).
     """
     base = _base_parameters(preset)
-    opts = make_options(t_end_s=t_end_s, **options)
+    opts = make_options(t_end_s=t_end_s, **_with_preset_options(preset, options))
     table = parameter_table({} if samples is None else samples, base)
     if gain is not None:
         table[:, PARAMETER_NAMES.index("K_s")] = _gain(gain)
@@ -113,6 +113,14 @@ def warmup() -> None:
     trajectory(t_end_s=0.2, sensitivity="plant")
 
 
+def _with_preset_options(preset: str | Parameters, options: Mapping[str, Any]) -> dict[str, Any]:
+    """``options`` over a named preset's own ``[options]`` (its derivative, limits, filter,
+    band); a Parameters object takes SimOptions' defaults (the default preset's)."""
+    if isinstance(preset, Parameters):
+        return dict(options)
+    return {**preset_options(preset), **options}
+
+
 def _gain(gain: Any) -> float:
     try:
         g = float(gain)
@@ -130,7 +138,7 @@ def resolve_parameters(params: Parameters | Mapping[str, float] | None, preset: 
     return p if gain is None else p.replace(K_s=_gain(gain))
 
 
-def trajectory(params: Parameters | Mapping[str, float] | None = None, *, preset: str | Parameters = "paper",
+def trajectory(params: Parameters | Mapping[str, float] | None = None, *, preset: str | Parameters = DEFAULT_PRESET,
                gain: float | None = None, t_end_s: float = 150.0, dt_out_s: float = 0.1,
                sensitivity: str | None = "plant", sensitivity_params: Sequence[str] = SENSITIVITY_PARAMS,
                order: int = 1, reference: bool = False, **options: Any) -> pd.DataFrame:
@@ -150,6 +158,7 @@ def trajectory(params: Parameters | Mapping[str, float] | None = None, *, preset
         raise ParameterError("sensitivity", f"got {sensitivity!r}", "plant, closed_loop or None")
     if order not in (1, 2):
         raise ParameterError("order", f"got {order!r}", "1 or 2")
+    options = _with_preset_options(preset, options)
     opts = make_options(t_end_s=t_end_s, **options)
     if reference:
         from gimbal_mc.engine.reference import reference_run

@@ -123,15 +123,16 @@ def simulate_chunk(spec: CampaignSpec, start: int, stop: int) -> pd.DataFrame:
 
 def impulse_current(spec: CampaignSpec, drawn: pd.DataFrame):
     """I_M(0+) = Kd step_rad / L_M per sample (A): the current the ideal derivative on the error
-    puts into the inductance at t = 0 (engine.control.initial_current); 0 with a voltage limit
-    or the derivative on the rate. Shape (len(drawn),)."""
+    puts into the inductance at t = 0 (engine.control.initial_current); 0 with a voltage or
+    current limit, a derivative filter, or the derivative on the rate. Shape (len(drawn),)."""
     import numpy as np
 
     opts = spec.sim_options()
     nominal = spec.nominal()
     n = len(drawn)
-    if opts.derivative != "error" or math.isfinite(opts.v_limit_V):
-        return np.zeros(n)
+    if (opts.derivative != "error" or math.isfinite(opts.v_limit_V) or math.isfinite(opts.i_limit_A)
+            or math.isfinite(opts.derivative_filter_N)):
+        return np.zeros(n)  # a limit clips the impulse; a filter turns it into a finite kick
     kd = drawn["Kd"].to_numpy(float) if "Kd" in drawn else np.full(n, nominal["Kd"])
     lm = drawn["L_M"].to_numpy(float) if "L_M" in drawn else np.full(n, nominal["L_M"])
     return kd * opts.step_rad / lm

@@ -76,7 +76,7 @@ from pydantic import (BaseModel, ConfigDict, Field, ValidationError, WithJsonSch
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from gimbal_mc.engine.metrics import METRIC_NAMES
-from gimbal_mc.engine.params import (PARAMETER_NAMES, PRESETS, SPEC_BY_NAME, ParameterError, ParameterSpec, SimOptions,
+from gimbal_mc.engine.params import (DEFAULT_PRESET, PRESET_ALIASES, is_shipped_preset, preset_options, PARAMETER_NAMES, PRESETS, SPEC_BY_NAME, ParameterError, ParameterSpec, SimOptions,
                            load_preset, make_options)
 from gimbal_mc.jobs.prediction import PredictionOption, check_spec as check_prediction
 
@@ -452,7 +452,7 @@ class CampaignSpec(BaseModel):
     name: Annotated[str, Field(min_length=1, max_length=200)]
     seed: Annotated[int, Field(ge=0, le=MAX_SEED)]
     n_samples: Annotated[int, Field(ge=1, le=MAX_SAMPLES)] | None = None
-    preset: str = "paper"
+    preset: str = DEFAULT_PRESET
     t_end_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] = 150.0
     options: dict[str, Any] = Field(default_factory=dict)
     dispersions: dict[str, Dispersion] = Field(default_factory=dict)
@@ -471,9 +471,9 @@ class CampaignSpec(BaseModel):
     @field_validator("preset")
     @classmethod
     def _preset(cls, v: str) -> str:
-        if v not in PRESETS:
+        if not is_shipped_preset(v):
             raise _custom("unknown_preset", "unknown preset {preset!r} (allowed: {allowed})", preset=v,
-                          allowed=", ".join(PRESETS))
+                          allowed=", ".join(PRESETS + tuple(PRESET_ALIASES)))
         return v
 
     @field_validator("gains")
@@ -535,7 +535,7 @@ class CampaignSpec(BaseModel):
                     problem=problem)
                 return
         try:
-            make_options(t_end_s=self.t_end_s, **self._given_options())
+            make_options(t_end_s=self.t_end_s, **{**preset_options(self.preset), **self._given_options()})
         except ParameterError as e:
             loc = ("t_end_s",) if e.field == "t_end_s" else ("options", e.field)
             message = str(e).removeprefix(f"{e.field}: ")
@@ -732,7 +732,8 @@ class CampaignSpec(BaseModel):
         return {k: v for k, v in self.options.items() if v is not None}
 
     def sim_options(self) -> SimOptions:
-        return make_options(t_end_s=self.t_end_s, **self._given_options())
+        """The options of every run: the spec's own over the preset's [options]."""
+        return make_options(t_end_s=self.t_end_s, **{**preset_options(self.preset), **self._given_options()})
 
     def simulate_kwargs(self) -> dict[str, Any]:
         """Keyword arguments for ``engine.simulate`` (all but ``gain``)."""

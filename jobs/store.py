@@ -49,7 +49,9 @@ def preset_sha256(preset: str) -> str:
     """sha256 of the preset's TOML file as shipped (the preset is recalibrated within a version)."""
     from importlib import resources
 
-    data = resources.files("gimbal_mc.engine.presets").joinpath(f"{preset}.toml").read_bytes()
+    from gimbal_mc.engine.params import canonical_preset
+
+    data = resources.files("gimbal_mc.engine.presets").joinpath(f"{canonical_preset(preset)}.toml").read_bytes()
     return hashlib.sha256(data).hexdigest()
 
 

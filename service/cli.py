@@ -27,7 +27,7 @@ from gimbal_mc.jobs.spec_errors import names_at as _names_at, spec_error_lines  
 from gimbal_mc.service import cli_jobs, cli_paper, cli_validity
 # EXIT_USAGE, _load_spec and sample_progress are re-exported: earlier callers import them from here
 from gimbal_mc.service.cli_common import (EXIT_INTERRUPTED, EXIT_USAGE, FINITE, PARSE_ONLY, PROG,  # noqa: F401
-                                          Choice, InputError, IntRange, _fmt, _jsonable, _load_spec, command,
+                                          Choice, FloatRange, InputError, IntRange, _fmt, _jsonable, _load_spec, command,
                                           error_line, flag, option, preset_model_options, sample_progress)
 
 
@@ -147,12 +147,15 @@ def cmd_simulate(args: SimpleNamespace) -> int:
 
     if args.trajectory:
         _write_trajectory(args, p, opts, kw)
+    limits = _limits_check(args, records, opts, kw) if args.dispersed else None
 
     if args.json:
         if args.compare:
             doc = {"compare": [dict(r, label=label) for label, _, r in records]}
         else:
             doc = records[0][2]
+        if limits is not None:
+            doc["limits"] = limits
         print(json.dumps(_jsonable(doc), indent=2, allow_nan=False))
         return 0
 
@@ -179,7 +182,70 @@ def cmd_simulate(args: SimpleNamespace) -> int:
         console.print("options: " + ", ".join(f"{k}={v}" for k, v in non_default.items()))
     if args.trajectory:
         console.print(f"trajectory written to {args.trajectory}")
+    if limits is not None:
+        d = limits["dispersed"]
+        console.print(f"limits: |V_M| <= {_fmt(limits['v_limit_V'])} V, |I_M| <= {_fmt(limits['i_limit_A'])} A; "
+                      f"{d['samples']} samples within +-{d['level_pct']:g} %: peak |V_M| {_fmt(d['max_peak_voltage_V'])} V, "
+                      f"peak |I_M| {_fmt(d['max_peak_current_A'])} A, "
+                      f"{'within the limits' if limits['within'] else 'LIMITS EXCEEDED'} ({d['engine']} engine)")
     return 0
+
+
+#: the reference model's tolerance in the limits check: on ssf's nominal run its peak current
+#: agrees with rtol 1e-10's to 4e-8 relative, at a tenth of the cost (2.4 s against 26 s)
+LIMITS_REFERENCE_RTOL = 1e-8
+
+
+def _reference_peaks(job: tuple[dict[str, float], dict[str, Any], str]) -> tuple[float, float, str]:
+    """(peak |V_M|, peak |I_M|, status) of one reference run; a process-pool task."""
+    from gimbal_mc.engine.params import Parameters, make_options
+    from gimbal_mc.engine.reference import reference_run
+
+    values, options, _ = job
+    res = reference_run(Parameters(**values), make_options(**options), rtol=LIMITS_REFERENCE_RTOL,
+                        atol=LIMITS_REFERENCE_RTOL * 1e-2)
+    return float(res.metrics["peak_voltage_V"]), float(res.metrics["peak_current_A"]), str(res.status)
+
+
+def _limits_check(args: SimpleNamespace, records, opts, kw: dict[str, Any]) -> dict[str, Any]:
+    """Peak |V_M| and |I_M| of the run(s) and of ``--dispersed`` samples within +-``--level``
+    % on the friction parameters, against the bus and current limits (issue 11)."""
+    import math
+
+    import numpy as np
+
+    from gimbal_mc import engine
+
+    p = records[-1][1]
+    samples = bench_samples(args.dispersed, args.seed, args.preset, level=args.level / 100.0)
+    if args.reference:
+        from concurrent.futures import ProcessPoolExecutor
+
+        opt_dict = dataclasses.asdict(opts)
+        jobs = [({**p.as_dict(), **row}, opt_dict, "") for row in samples.to_dict("records")]
+        with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+            peaks = list(pool.map(_reference_peaks, jobs, chunksize=8))
+        v_pk = np.array([a for a, _, _ in peaks])
+        i_pk = np.array([b for _, b, _ in peaks])
+        statuses = [c for _, _, c in peaks]
+    else:
+        out = engine.simulate(samples, preset=p, **kw)
+        v_pk, i_pk, statuses = out.peak_voltage_V.to_numpy(), out.peak_current_A.to_numpy(), list(out.status.astype(str))
+    nominal_v = max(r["peak_voltage_V"] for _, _, r in records)
+    nominal_i = max(r["peak_current_A"] for _, _, r in records)
+    # the limits hold to round-off: the engine clamps V_M exactly and keeps I_M on its exact
+    # solution at the current limit; the reference clamps exactly and integrates to rtol 1e-10
+    tol = 1e-9
+    within = bool(nominal_v <= opts.v_limit_V * (1 + tol) and np.nanmax(v_pk) <= opts.v_limit_V * (1 + tol)
+                  and nominal_i <= opts.i_limit_A * (1 + tol) and np.nanmax(i_pk) <= opts.i_limit_A * (1 + tol))
+    return {"v_limit_V": opts.v_limit_V if math.isfinite(opts.v_limit_V) else None,
+            "i_limit_A": opts.i_limit_A if math.isfinite(opts.i_limit_A) else None,
+            "nominal": {"peak_voltage_V": nominal_v, "peak_current_A": nominal_i},
+            "dispersed": {"engine": "reference" if args.reference else "fast", "samples": int(args.dispersed),
+                          "level_pct": float(args.level), "seed": int(args.seed),
+                          "max_peak_voltage_V": float(np.nanmax(v_pk)), "max_peak_current_A": float(np.nanmax(i_pk)),
+                          "statuses": {s: statuses.count(s) for s in sorted(set(statuses))}},
+            "within": within}
 
 
 def _preset_value(preset: str, name: str) -> float:
@@ -207,15 +273,15 @@ def _write_trajectory(args: SimpleNamespace, p, opts, kw: dict[str, Any]) -> Non
 
 # --------------------------------------------------------------------------- bench
 
-def bench_samples(n: int, seed: int, preset: str = "paper"):
-    """``n`` samples uniform within +-25% of nominal on the five friction parameters."""
+def bench_samples(n: int, seed: int, preset: str = "paper", level: float = 0.25):
+    """``n`` samples uniform within +-``level`` (a fraction) of nominal on the five friction parameters."""
     import numpy as np
     import pandas as pd
     from gimbal_mc.engine.params import FRICTION_NAMES, load_preset
 
     base = load_preset(preset)
     rng = np.random.default_rng(seed)
-    cols = {name: getattr(base, name) * rng.uniform(0.75, 1.25, size=n) for name in FRICTION_NAMES}
+    cols = {name: getattr(base, name) * rng.uniform(1.0 - level, 1.0 + level, size=n) for name in FRICTION_NAMES}
     return pd.DataFrame(cols)
 
 
@@ -503,6 +569,12 @@ COMMANDS = [
         flag("--compare", "gain 0 (W/O) next to the preset's K_s (W)"),
         option("--trajectory", type=click.Path(dir_okay=False), metavar="FILE.parquet",
              help="also write the trajectory to Parquet"),
+        option("--dispersed", type=IntRange(min=1), default=None, metavar="N",
+               help="also run N samples within +-LEVEL %% of the friction parameters and check peak |V_M| and "
+                    "|I_M| against the bus and current limits (with --reference: on the reference model)"),
+        option("--level", type=FloatRange(min=0.0, max=99.0), default=25.0, metavar="PCT",
+               help="dispersion of --dispersed, %% (default 25)"),
+        option("--seed", type=IntRange(min=0), default=0, help="seed of --dispersed (default 0)"),
         flag("--json", "print JSON (NaN and infinity as null)"),
     ]),
     command("bench", cmd_bench, "fast-engine throughput against the LSODA reference baseline", [

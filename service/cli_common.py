@@ -303,7 +303,7 @@ def sample_progress(description: str, quiet: bool = False):
 
 
 def preset_model_options(preset: str) -> dict:
-    """The model options of a preset file; {} for a shipped preset (SimOptions' defaults)."""
-    from gimbal_mc.engine.params import is_preset_file, model_options, preset_document
+    """The model options of a preset (a shipped name or a file): its [options] table."""
+    from gimbal_mc.engine.params import preset_options
 
-    return model_options(preset_document(preset)) if is_preset_file(preset) else {}
+    return preset_options(preset)

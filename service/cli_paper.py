@@ -46,6 +46,8 @@ def cmd_calibrate(args) -> int:
     from gimbal_mc.jobs.studies import calibration as cal
 
     _preset_out(args.out)  # refuse a shipped preset before the search, not after it
+    if args.plant == "ssf":
+        return _calibrate_ssf(args)
     derivatives = tuple(args.derivative or cal.DERIVATIVES)
     v_limits = list(args.v_limit or cal.V_LIMITS_V)  # VoltageLimit converted each ('none' is inf)
     stick_models = tuple(dict.fromkeys(args.stick_model or cal.STICK_MODELS))
@@ -74,6 +76,33 @@ def cmd_calibrate(args) -> int:
           f"K_s scale {best.K_s_scale:.4g}")
     for k, ok in cal.acceptance(best.values).items():
         print(f"  {'PASS' if ok else 'FAIL'}  {k}")
+    print(f"written {out}")
+    return 0
+
+
+def _calibrate_ssf(args) -> int:
+    from gimbal_mc.jobs.studies import calibration as cal
+    from gimbal_mc.jobs.studies import ssf
+
+    derivatives = tuple(args.derivative or cal.DERIVATIVES)
+    fit = ssf.calibrate(args.seed, popsize=args.popsize, maxiter=args.maxiter, derivatives=derivatives,
+                        progress=_progress(args.quiet))
+    command = (f"gimbal-mc calibrate --plant ssf --seed {args.seed} --popsize {args.popsize} "
+               f"--maxiter {args.maxiter}" + "".join(f" --derivative {d}" for d in args.derivative))
+    out = _preset_out(args.out)
+    out.write_text(ssf.preset_text(fit, command=command))
+    c = fit.candidate
+    acc = cal.acceptance(fit.values)
+    if args.json:
+        print(json.dumps(_jsonable({"score": fit.score, "candidate": c.__dict__, "stall_torque_inlbf": c.stall_torque(),
+                                    "residuals": cal.result_table(fit.values).to_dict("records"),
+                                    "acceptance": acc, "robustness": fit.robustness.rows, "out": str(out)}), indent=2))
+        return 0
+    print(cal.result_table(fit.values).to_string(index=False, float_format=lambda v: f"{v:.2f}"))
+    print(f"score {fit.score:.4f}; plant {c.__dict__}; stall torque {c.stall_torque():.4g} in-lbf")
+    for k, ok in acc.items():
+        print(f"  {'PASS' if ok else 'FAIL'}  {k}")
+    print(fit.robustness.frame().to_string(index=False))
     print(f"written {out}")
     return 0
 
@@ -225,8 +254,12 @@ _GAIN = click.Group("gain", help="design the sensitivity-feedback gain", command
 ])
 
 COMMANDS = [
-    command("calibrate", cmd_calibrate, "fit the paper preset's motor and inertia values to the paper's tables", [
+    command("calibrate", cmd_calibrate, "fit a preset's motor and inertia values to the paper's tables", [
         option("--seed", type=IntRange(min=0), default=0, help="differential evolution seed (default 0)"),
+        option("--plant", type=Choice(("paper-fit", "ssf")), default="paper-fit",
+               help="paper-fit (default): effective constants, free K_BEMF, searched model choices; ssf: a "
+                    "physical plant held to the ranges of docs/CALIBRATION.md (energy-consistent motor, "
+                    "120-160 V bus, current limit, filtered derivative)"),
         option("--out", required=True, type=click.Path(dir_okay=False), metavar="FILE.toml",
                help="preset file to write (never a shipped preset); use it with --preset FILE"),
         # the defaults are the settings the shipped paper preset was made with (its provenance)

@@ -137,7 +137,7 @@ def case_metrics(candidates: pd.DataFrame, gains_w: np.ndarray, choice_options: 
     (None: ``choice_options``' own, one call). Returns {(case, "W" or "W/O"): metrics
     frame of n rows}.
     """
-    base = load_preset("paper") if base is None else base
+    base = load_preset("paper-fit") if base is None else base
     n = len(candidates)
     if stick_bands is not None:
         stick_bands = np.broadcast_to(np.asarray(stick_bands, dtype=float), (n,))
@@ -291,7 +291,7 @@ def search(derivative: str, v_limit_V: float, *, seed: int, popsize: int = 12, m
     if objective not in OBJECTIVES:
         raise engine.ParameterError("objective", f"got {objective!r}", " or ".join(OBJECTIVES))
     stick_bands = tuple(float(b) for b in stick_bands)
-    base = load_preset("paper") if base is None else base
+    base = load_preset("paper-fit") if base is None else base
     opts = {"derivative": derivative, "v_limit_V": v_limit_V}
     weights = target_weights(exclude)
     count = [0]
@@ -332,7 +332,7 @@ def search(derivative: str, v_limit_V: float, *, seed: int, popsize: int = 12, m
 def evaluate(parameters: Mapping[str, float], choice: Choice, *, base: Parameters | None = None,
              t_end_s: float = T_END_S) -> np.ndarray:
     """(20,) model values in TARGETS order for one parameter set (K_s is the W gain)."""
-    base = load_preset("paper") if base is None else base
+    base = load_preset("paper-fit") if base is None else base
     p = dict(parameters)
     gain = float(p.pop("K_s"))
     frame = pd.DataFrame({k: [v] for k, v in p.items()})
@@ -387,7 +387,7 @@ def calibrate(seed: int = 0, *, popsize: int = 12, maxiter: int = 40,
     for m in stick_models:
         if m not in STICK_MODELS:
             raise engine.ParameterError("stick_models", f"got {m!r}", " or ".join(STICK_MODELS))
-    base = load_preset("paper")
+    base = load_preset("paper-fit")
     fits = []
     k = 0
     for m in stick_models:
@@ -469,14 +469,15 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
     parameters' units in a [units] table)."""
     import tomli_w
 
-    base = load_preset("paper")
+    base = load_preset("paper-fit")
     fit = result.best
     params = base.as_dict()
     params.update({k: fit.parameters[k] for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A", "K_s")})
     res = fit.values - paper_values()
     header = [
-        "# The `paper` preset: Space Station Freedom beta gimbal, \"Space Station Freedom beta",
-        "# gimbal control via sensitivity models\" (see shared/paper/).",
+        "# The `paper-fit` preset (alias `paper`): Space Station Freedom beta gimbal, \"Space Station",
+        "# Freedom beta gimbal control via sensitivity models\" (see shared/paper/). EFFECTIVE constants:",
+        "# they reproduce the paper's tables, not a buildable plant (docs/CALIBRATION.md).",
         "#",
         "# Friction and PID gains are the paper's. R_M and L_M are fixed (only K_T/R_M and L_M/R_M",
         "# matter, and L_M/R_M = 1 ms is not identifiable); K_BEMF, K_T, J_A, the effective gain K_s and the",
@@ -528,20 +529,25 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
 
 def preset_options(doc: Mapping | None = None) -> tuple[Choice, dict]:
     """(Choice, SimOptions kwargs) of the preset document's [options] table."""
-    doc = engine.preset_document("paper") if doc is None else doc
+    doc = engine.preset_document("paper-fit") if doc is None else doc
     params = doc["parameters"]
+    options = engine.params.model_options(doc)
     choice = Choice(band_pct=int(doc.get("options", {}).get("settling_band_pct", 2)),
-                    sign=1 if params.get("K_s", 0.0) >= 0 else -1, **engine.params.model_options(doc))
-    return choice, choice.options()
+                    sign=1 if params.get("K_s", 0.0) >= 0 else -1,
+                    **{k: options[k] for k in ("derivative", "v_limit_V", "stick_band_rad_s")})
+    # every model choice of the preset (a current limit, a filter, the anti-windup time too),
+    # not only the three paper-fit's search chooses
+    return choice, options
 
 
 def preset_residuals(doc: Mapping | None = None) -> tuple[np.ndarray, float]:
     """Recompute the preset's (20,) model - paper residuals and objective from its own
     parameters and options (the check that the published residuals are reproducible)."""
-    doc = engine.preset_document("paper") if doc is None else doc
-    choice, _ = preset_options(doc)
+    doc = engine.preset_document("paper-fit") if doc is None else doc
+    choice, options = preset_options(doc)
     p = engine.params.preset_parameters(doc)
-    values = evaluate({k: getattr(p, k) for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A", "K_s")}, choice, base=p)
+    frame = pd.DataFrame({k: [getattr(p, k)] for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A")})
+    values = model_values(case_metrics(frame, np.array([p.K_s]), options, base=p), choice.band_pct)[0]
     return values - paper_values(), float(objective_of_values(values))
 
 

@@ -269,7 +269,10 @@ def hunting_table(t_end_s: float = cal.T_END_S, *, ki_factors: Sequence[float] =
     (columns :data:`COLUMNS`; settling s, angles and margins rad, torques in-lbf, K_s in
     V-in-lbf-s^2/rad)."""
     grid = search(ki_factors, ts_ratios, t_end_s, preset=preset)
-    kf, ratio = hunting_case(grid)
+    try:
+        kf, ratio = hunting_case(grid)
+    except LookupError:
+        return grid  # a finding too: nothing searched hunts on this preset (hunting_lines says so)
     return pd.concat([grid, feedback_runs(kf, ratio, reference=reference, t_end_s=t_end_s, preset=preset)],
                      ignore_index=True)
 
@@ -314,6 +317,15 @@ def hunting_lines(table: pd.DataFrame, t_end_s: float = cal.T_END_S) -> list[str
     """The lines ``gimbal-mc paper`` prints for the hunting experiment."""
     b = boundary(table)
     case = table[table["experiment"] == "case"]
+    if case.empty:
+        runs = table[table["experiment"].isin(("search", "scan"))]
+        late = runs.loc[runs["settling_time_2pct_s"].fillna(t_end_s).idxmax()]
+        return [f"hunting: none of the {len(runs)} searched runs (Ki x 1-16 by T_S/T_C 2.5-12.5 at T_C -20 % W/O, and "
+                "one-direction scans of Ki, T_C, T_S/T_C, the velocity band and the derivative) hunts on this preset "
+                f"(>= {HUNT_MIN_STICKS} sticks across the target and W/O settling >= {HUNT_SETTLING_S:g} s). The latest: "
+                f"{late['direction']} (Ki x {late['Ki_factor']:.4g}, T_C {late['T_C_in_lbf']:.4g}, "
+                f"T_S {late['T_S_in_lbf']:.4g} in-lbf) settles at {_settling(late, t_end_s):.1f} s with "
+                f"{int(late['stick_count'])} sticks, {int(late['side_changes'])} side changes."]
     head = case.iloc[0]
     lines = [f"hunting case (T_C = {head['T_C_in_lbf']:.4g} in-lbf, Ki x {head['Ki_factor']:.4g}, "
              f"T_S/T_C = {head['T_S_over_T_C']:.4g} (T_S = {head['T_S_in_lbf']:.4g} in-lbf), W/O settling >= {HUNT_SETTLING_S:g} s through "

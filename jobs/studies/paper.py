@@ -138,6 +138,21 @@ def paper_tables(t_end_s: float = cal.T_END_S, *, preset: str = "paper") -> pd.D
 
 #: the constants the calibration fits (K_s stands for its K_s_scale)
 FITTED_CONSTANTS: tuple[str, ...] = ("K_T", "J_A", "K_BEMF", "K_s")
+#: an energy-consistent preset (ssf): K_BEMF follows K_T, and R_M is fitted
+CONSISTENT_FITTED_CONSTANTS: tuple[str, ...] = ("K_T", "R_M", "J_A", "K_s")
+#: fitted model options, moved when the preset sets them (finite)
+FITTED_OPTIONS: tuple[str, ...] = ("v_limit_V", "i_limit_A", "derivative_filter_N", "anti_windup_time_s")
+
+
+def fitted_constants(p: engine.Parameters, options: dict) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(parameters, options) a preset was fitted in: paper-fit's K_T, J_A, K_BEMF, K_s; an
+    energy-consistent preset's K_T (K_BEMF following), R_M, J_A, K_s, plus every finite limit,
+    its filter and, when limited, the anti-windup time."""
+    params = CONSISTENT_FITTED_CONSTANTS if p.energy_consistent else FITTED_CONSTANTS
+    limited = math.isfinite(options["v_limit_V"]) or math.isfinite(options["i_limit_A"])
+    opts = tuple(k for k in FITTED_OPTIONS
+                 if (k == "anti_windup_time_s" and limited) or (k != "anti_windup_time_s" and math.isfinite(options[k])))
+    return params, opts
 
 
 def robustness(change_pct: float = 1.0, t_end_s: float = cal.T_END_S, *, preset: str = "paper") -> pd.DataFrame:
@@ -148,23 +163,27 @@ def robustness(change_pct: float = 1.0, t_end_s: float = cal.T_END_S, *, preset:
     ``K_BEMF_ratio`` (K_BEMF / (0.112985*K_T) in that run), one bool
     column per criterion of :func:`jobs.studies.calibration.acceptance`, ``criteria_met`` (of 4),
     and the settling times (s) the criteria turn on: ``T_C+20%_W_s``, ``T_C+20%_WO_s``,
-    ``T_C-20%_W_s``, ``T_C-20%_WO_s``.
+    ``T_C-20%_W_s``, ``T_C-20%_WO_s``. The constants are :func:`fitted_constants`'.
     """
-    doc = engine.preset_document(preset)
-    choice, _ = cal.preset_options(doc)
-    p, _, _ = preset_setup(preset)
-    runs = [("none", 0.0)] + [(c, sgn * change_pct) for c in FITTED_CONSTANTS for sgn in (-1.0, 1.0)]
+    p, options, band = preset_setup(preset)
+    params, opts = fitted_constants(p, options)
+    runs = [("none", 0.0)] + [(c, sgn * change_pct) for c in params + opts for sgn in (-1.0, 1.0)]
     rows = []
     for constant, pct in runs:
-        fitted = {k: getattr(p, k) for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A", "K_s")}
-        if constant != "none":
-            fitted[constant] *= 1.0 + pct / 100.0
-        values = cal.evaluate(fitted, choice, base=p, t_end_s=t_end_s)
+        q, o = p, dict(options)
+        factor = 1.0 + pct / 100.0
+        if constant in params:
+            q = p.replace(**{constant: getattr(p, constant) * factor})  # a consistent K_BEMF follows K_T
+        elif constant in opts:
+            o[constant] = options[constant] * factor
+        frame = pd.DataFrame({k: [getattr(q, k)] for k in ("R_M", "L_M", "K_BEMF", "K_T", "J_A")})
+        values = cal.model_values(cal.case_metrics(frame, np.array([q.K_s]), o, base=q, t_end_s=t_end_s), band,
+                                  t_end_s)[0]
         crit = cal.acceptance(values)
         v = {t: values[i] for i, t in enumerate(cal.TARGETS)}
-        rows.append({"constant": constant, "change_pct": pct,
-                     "value": fitted[constant] if constant != "none" else math.nan,
-                     "K_BEMF_ratio": fitted["K_BEMF"] / engine.params.consistent_K_BEMF(fitted["K_T"]), **crit,
+        value = math.nan if constant == "none" else (getattr(q, constant) if constant in params else o[constant])
+        rows.append({"constant": constant, "change_pct": pct, "value": value,
+                     "K_BEMF_ratio": q.K_BEMF / engine.params.consistent_K_BEMF(q.K_T), **crit,
                      "criteria_met": int(sum(crit.values())),
                      **{f"{c}_{fb.replace('/', '')}_s": float(v[(c, fb, "settling_time_s")])
                         for c in ("T_C+20%", "T_C-20%") for fb in cal.FEEDBACK}})

@@ -146,12 +146,12 @@ def test_examples_load(name, size):
 def test_defaults_and_derived_values():
     s = CampaignSpec.from_mapping(base())
     assert s.gains == [0.0, engine.load_preset().K_s]  # W/O and the preset's own gain
-    assert s.preset == "paper" and s.t_end_s == 150.0 and s.sampler == "random"
+    assert s.preset == "paper-fit" and s.t_end_s == 150.0 and s.sampler == "random"
     assert s.design == "sampled" and s.design_size() == 100 and s.max_size() == 100
-    assert s.simulate_kwargs() == {"preset": "paper", "t_end_s": 150.0}
+    assert s.simulate_kwargs() == {"preset": "paper-fit", "t_end_s": 150.0}
     assert s.sim_options().t_end_s == 150.0
     s = CampaignSpec.from_mapping(base(options={"dt_s": 0.02, "v_limit_V": None}, t_end_s=60))
-    assert s.simulate_kwargs() == {"preset": "paper", "t_end_s": 60.0, "dt_s": 0.02}
+    assert s.simulate_kwargs() == {"preset": "paper-fit", "t_end_s": 60.0, "dt_s": 0.02}
 
 
 def test_design_sizes():

@@ -46,7 +46,7 @@ def test_the_wheel_has_one_top_level_package(wheel):
     assert top - dist_info == {"gimbal_mc"}, sorted(top)
     # the three folders are mapped into it, with their data files
     for needed in ("gimbal_mc/engine/__init__.py", "gimbal_mc/jobs/run.py", "gimbal_mc/service/cli.py",
-                   "gimbal_mc/service/routes/jobs.py", "gimbal_mc/engine/presets/paper.toml",
+                   "gimbal_mc/service/routes/jobs.py", "gimbal_mc/engine/presets/paper-fit.toml", "gimbal_mc/engine/presets/ssf.toml",
                    "gimbal_mc/service/templates/jobs.html", "gimbal_mc/service/static/app.js",
                    "gimbal_mc/jobs/templates/report.html.j2", "gimbal_mc/examples/dispersion-25pct.toml"):
         assert needed in names, needed

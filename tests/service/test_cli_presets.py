@@ -9,7 +9,7 @@ from pathlib import Path
 
 from gimbal_mc.service.cli import main
 
-SHIPPED = Path(str(resources.files("gimbal_mc.engine.presets"))) / "paper.toml"
+SHIPPED = Path(str(resources.files("gimbal_mc.engine.presets"))) / "paper-fit.toml"
 
 
 def _json(capsys) -> dict:

@@ -175,7 +175,7 @@ def test_the_tables_run_on_a_preset_file(tmp_path):
     import tomllib
     from importlib import resources
 
-    text = (resources.files("gimbal_mc.engine.presets") / "paper.toml").read_text()
+    text = (resources.files("gimbal_mc.engine.presets") / "paper-fit.toml").read_text()
     k_s = tomllib.loads(text)["parameters"]["K_s"]
     path = tmp_path / "half.toml"
     path.write_text(text.replace(f"K_s = {k_s!r}", f"K_s = {k_s * 0.5!r}"))
