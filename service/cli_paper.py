@@ -115,6 +115,15 @@ def cmd_paper(args) -> int:
     levels = tuple(args.levels) if args.levels else paper.LEVELS_PCT
     paths = paper.run_paper(args.out, samples=args.samples, seed=args.seed, levels_pct=levels, preset=args.preset)
     paths["hunting"] = hunting.write_hunting(args.out, preset=args.preset)
+    authority = None
+    from gimbal_mc.engine import params as engine_params
+
+    if engine_params.load_preset(args.preset).energy_consistent:
+        from gimbal_mc.jobs.studies import ssf
+
+        authority = ssf.authority_scan(args.preset)
+        paths["authority"] = Path(args.out) / "authority.parquet"
+        authority.to_parquet(paths["authority"], index=False)
     import pandas as pd
 
     from gimbal_mc.engine.params import energy_consistency
@@ -146,6 +155,10 @@ def cmd_paper(args) -> int:
     print(shown.replace({True: "PASS", False: "FAIL"}).to_string(index=False))
     print("\nthe hunting case (repeated stick-slip near the target; docs/CALIBRATION.md):")
     print("\n".join(hunting.hunting_lines(pd.read_parquet(paths["hunting"]))))
+    if authority is not None:
+        print("\nwhy a physical plant cannot reproduce the tables: W/O settling and its friction sensitivity "
+              "against the drive's torque per volt (160 V bus, no current limit; NaN: not settled):")
+        print(authority.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
     curve = pd.read_parquet(paths["benefit_vs_level"])
     print(curve[["level_pct", "benefit_mean_s", "benefit_ci_low_s", "benefit_ci_high_s", "win_rate"]]
           .round(2).to_string(index=False))
@@ -188,7 +201,7 @@ def cmd_gain_sweep(args) -> int:
     from gimbal_mc.jobs.studies.paper import preset_setup
 
     p, options, band = preset_setup(args.preset)
-    gains = args.gains if args.gains else list(np.round(np.linspace(0.0, 2.0, 11) * p.K_s, 6))
+    gains = args.gains if args.gains else list(np.round(np.linspace(0.0, 2.0, 11) * p.K_s, 6) + 0.0)  # + 0.0: no -0
     curve = gain_sweep(gains, level=args.level / 100.0, samples=args.samples, seed=args.seed,
                        statistic_name=args.statistic, base=p, options=options, band_pct=band)
     if args.out:

@@ -279,3 +279,46 @@ def preset_text(fit: SsfFit, command: str) -> str:
            "parameters": {name: float(params[name]) for name in engine.PARAMETER_NAMES if name != "K_BEMF"},
            "units": {s.symbol: s.unit for s in engine.params.PARAMETER_SPECS if s.unit}}
     return "\n".join(header) + tomli_w.dumps(doc)
+
+
+#: torque per volt K_T/R_M (in-lbf/V) of the authority scan: from a drive that cannot break
+#: T_S away at 160 V (0.075) to one 130 times stronger
+AUTHORITY_K_T_OVER_R_M = (0.075, 0.15, 0.3, 1.0, 3.0, 10.0)
+
+
+def authority_scan(preset: str = "ssf", k_t_over_r_m: Sequence[float] = AUTHORITY_K_T_OVER_R_M,
+                   inertias: Sequence[float] = J_A_RANGE, bus_V: float = BUS_RANGE_V[1],
+                   R_M: float = 10.0) -> pd.DataFrame:
+    """Why no physical plant reproduces the tables: the W/O step response and its friction
+    sensitivity against the drive's torque per volt K_T/R_M, at both ends of the J_A range,
+    on the most favourable bus (160 V, no current limit) and the preset's other options.
+
+    One row per (J_A, K_T/R_M): ``stall_torque_inlbf`` (K_T/R_M x bus), nominal
+    ``overshoot_pct`` and ``settling_s`` (the preset's band; NaN: not settled in the
+    horizon), and the settling change at T_C +20 %, T_C -20 % and K_V -20 % (s; the paper:
+    -5, +55 and +7 s). Where friction moves the settling time the drive is too weak to
+    settle a 1 rad step within the tables' 30-40 s, and where it settles in time friction
+    moves it by a fraction of a second.
+    """
+    from gimbal_mc.jobs.studies import paper
+
+    base, options, band = paper.preset_setup(preset)
+    opts = {**options, "v_limit_V": float(bus_V), "i_limit_A": math.inf}
+    cases = ("nominal", "T_C+20%", "T_C-20%", "K_V-20%")
+    col = cal.settling_column(band)
+    rows = []
+    for J in inertias:
+        for ratio in k_t_over_r_m:
+            k_t = ratio * R_M
+            frame = pd.DataFrame({"K_T": [k_t], "K_BEMF": [K_BEMF_PER_K_T * k_t], "R_M": [R_M],
+                                  "L_M": [L_OVER_R_S * R_M], "J_A": [float(J)]})
+            m = cal.case_metrics(frame, np.array([0.0]), opts, base=base, cases=cases)
+            ts = {c: float(m[(c, "W/O")][col].iloc[0]) for c in cases}
+            rows.append({"J_A_inlbf_s2": float(J), "K_T_over_R_M_inlbf_per_V": float(ratio),
+                         "stall_torque_inlbf": float(ratio * bus_V),
+                         "overshoot_pct": float(m[("nominal", "W/O")]["overshoot_pct"].iloc[0]),
+                         "settling_s": ts["nominal"],
+                         "T_C+20%_change_s": ts["T_C+20%"] - ts["nominal"],
+                         "T_C-20%_change_s": ts["T_C-20%"] - ts["nominal"],
+                         "K_V-20%_change_s": ts["K_V-20%"] - ts["nominal"]})
+    return pd.DataFrame(rows)
