@@ -570,10 +570,10 @@ COMMANDS = [
         option("--trajectory", type=click.Path(dir_okay=False), metavar="FILE.parquet",
              help="also write the trajectory to Parquet"),
         option("--dispersed", type=IntRange(min=1), default=None, metavar="N",
-               help="also run N samples within +-LEVEL %% of the friction parameters and check peak |V_M| and "
+               help="also run N samples within +-LEVEL % of the friction parameters and check peak |V_M| and "
                     "|I_M| against the bus and current limits (with --reference: on the reference model)"),
         option("--level", type=FloatRange(min=0.0, max=99.0), default=25.0, metavar="PCT",
-               help="dispersion of --dispersed, %% (default 25)"),
+               help="dispersion of --dispersed, % (default 25)"),
         option("--seed", type=IntRange(min=0), default=0, help="seed of --dispersed (default 0)"),
         flag("--json", "print JSON (NaN and infinity as null)"),
     ]),

@@ -53,12 +53,18 @@ def cmd_calibrate(args) -> int:
     stick_models = tuple(dict.fromkeys(args.stick_model or cal.STICK_MODELS))
     result = cal.calibrate(args.seed, popsize=args.popsize, maxiter=args.maxiter, derivatives=derivatives,
                            v_limits_V=v_limits, stick_models=stick_models, objective=args.objective,
-                           progress=_progress(args.quiet))
+                           progress=_progress(args.quiet), robust=args.robust)
     command = f"gimbal-mc calibrate --seed {args.seed} --popsize {args.popsize} --maxiter {args.maxiter}"
     if args.objective != "residuals":
         command += f" --objective {args.objective}"
     if args.stick_model:
         command += "".join(f" --stick-model {m}" for m in stick_models)
+    if args.derivative:
+        command += "".join(f" --derivative {d}" for d in derivatives)
+    if args.v_limit:
+        command += "".join(f" --v-limit {'none' if math.isinf(v) else f'{v:g}'}" for v in v_limits)
+    if args.robust:
+        command += " --robust"
     text = cal.preset_text(result, command=command)
     out = _preset_out(args.out)
     out.write_text(text)
@@ -288,6 +294,8 @@ COMMANDS = [
         option("--objective", type=Choice(("residuals", "acceptance")), default="acceptance",
                help="residuals: the 20 table numbers; acceptance (default): the four acceptance "
                     "criteria first, the residuals as tie-break"),
+        flag("--robust", "paper-fit: publish the best of the final population's 8 best whose acceptance criteria "
+                         "all survive a +-1 % move of each fitted constant (ssf always does)"),
         flag("--quiet", "no progress lines"),
         flag("--json", "print JSON"),
     ]),

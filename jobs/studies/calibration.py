@@ -279,7 +279,7 @@ class CalibrationResult:
 def search(derivative: str, v_limit_V: float, *, seed: int, popsize: int = 12, maxiter: int = 40,
            base: Parameters | None = None, progress: Callable[[str], None] | None = None,
            exclude: Sequence[tuple[str, str, str]] = (), stick_bands: Sequence[float] = (0.0,),
-           objective: str = "residuals") -> Fit:
+           objective: str = "residuals", robust: bool = False) -> Fit:
     """Differential evolution over the continuous variables, settling band, sign and
     velocity band (one of ``stick_bands``) for one (derivative, voltage limit); the whole
     population is evaluated in one batch call per distinct velocity band.
@@ -317,7 +317,10 @@ def search(derivative: str, v_limit_V: float, *, seed: int, popsize: int = 12, m
                                  integrality=[False] * len(FIT_NAMES) + [True] * (len(dims) - len(FIT_NAMES)),
                                  vectorized=True,
                                  updating="deferred", polish=False, init="sobol", callback=cb)
-    frame, gains, band, stick = decode(res.x, stick_bands)
+    x_best = res.x
+    if robust:
+        x_best = robust_member(res.population, res.population_energies, stick_bands, opts, base)
+    frame, gains, band, stick = decode(x_best, stick_bands)
     params = {k: float(frame[k].iloc[0]) for k in frame.columns}
     choice = Choice(band_pct=int(band[0]), derivative=derivative, sign=int(np.sign(gains[0])),
                     v_limit_V=v_limit_V, stick_band_rad_s=float(stick[0]))
@@ -327,6 +330,40 @@ def search(derivative: str, v_limit_V: float, *, seed: int, popsize: int = 12, m
                objective=float(objective_of_values(vals, weights)),
                violation=float(acceptance_violation(vals[None, :])[0]), values=vals, evaluations=count[0],
                seconds=time.perf_counter() - t0)
+
+
+#: the relative move of each fitted constant in the robustness check (issue 11 item 4)
+ROBUST_CHANGE = 0.01
+#: how many of the final population's best members the robustness check examines
+ROBUST_KEEP = 8
+
+
+def criteria_under_moves(x: np.ndarray, stick_bands: Sequence[float], options: Mapping, base: Parameters
+                         ) -> np.ndarray:
+    """Criteria met (of 4) by decision vector ``x`` and by ``x`` with each FIT_NAMES
+    constant moved by -ROBUST_CHANGE and +ROBUST_CHANGE, shape (1 + 2*len(FIT_NAMES),),
+    the unmoved first; one batch call."""
+    rows = [np.array(x, dtype=float)]
+    for j in range(len(FIT_NAMES)):
+        for f in (1.0 - ROBUST_CHANGE, 1.0 + ROBUST_CHANGE):
+            xm = np.array(x, dtype=float)
+            xm[j] += math.log10(f)  # the continuous variables are log10 of the constants
+            rows.append(xm)
+    frame, gains, band, stick = decode(np.array(rows), stick_bands)
+    vals = model_values(case_metrics(frame, gains, options, base=base, stick_bands=stick), band)
+    return np.array([sum(acceptance(v).values()) for v in vals])
+
+
+def robust_member(population: np.ndarray, energies: np.ndarray, stick_bands: Sequence[float], options: Mapping,
+                  base: Parameters) -> np.ndarray:
+    """Among the final population's ROBUST_KEEP best members, the one whose worst ±1 % move
+    of a fitted constant keeps the most acceptance criteria (ties: the better objective).
+    A member that meets all four under every move therefore wins over a better-scoring one
+    that loses a criterion at some move: fragile optima are rejected."""
+    order = np.argsort(np.asarray(energies))[:ROBUST_KEEP]
+    keys = [(-int(criteria_under_moves(population[i], stick_bands, options, base).min()), rank)
+            for rank, i in enumerate(order)]
+    return population[order[min(range(len(order)), key=lambda k: keys[k])]]
 
 
 def evaluate(parameters: Mapping[str, float], choice: Choice, *, base: Parameters | None = None,
@@ -379,7 +416,7 @@ STICK_MODELS: dict[str, tuple[float, ...]] = {"exact": (0.0,), "band": STICK_BAN
 def calibrate(seed: int = 0, *, popsize: int = 12, maxiter: int = 40,
               derivatives: Sequence[str] = DERIVATIVES, v_limits_V: Sequence[float] = V_LIMITS_V,
               stick_models: Sequence[str] = tuple(STICK_MODELS), objective: str = "residuals",
-              progress: Callable[[str], None] | None = None) -> CalibrationResult:
+              progress: Callable[[str], None] | None = None, robust: bool = False) -> CalibrationResult:
     """Outer loop over (stick-slip model, derivative, voltage limit), inner differential
     evolution seeded with ``seed + k`` for the k-th outer combination (the exact model's
     combinations first, so their seeds do not depend on whether bands are searched);
@@ -394,7 +431,7 @@ def calibrate(seed: int = 0, *, popsize: int = 12, maxiter: int = 40,
         for d in derivatives:
             for v in v_limits_V:
                 fit = search(d, float(v), seed=seed + k, popsize=popsize, maxiter=maxiter, base=base,
-                             progress=progress, stick_bands=STICK_MODELS[m], objective=objective)
+                             progress=progress, stick_bands=STICK_MODELS[m], objective=objective, robust=robust)
                 fits.append(fit)
                 if progress is not None:
                     progress(f"{m}, {d}, v_limit {v:g} V: objective {fit.objective:.3f}, acceptance violation "
@@ -406,7 +443,8 @@ def calibrate(seed: int = 0, *, popsize: int = 12, maxiter: int = 40,
     return CalibrationResult(best=best, fits=fits, seed=seed,
                              settings={"popsize": popsize, "maxiter": maxiter, "derivatives": list(derivatives),
                                        "v_limits_V": [("none" if math.isinf(v) else v) for v in v_limits_V],
-                                       "stick_models": list(stick_models), "objective": objective})
+                                       "stick_models": list(stick_models), "objective": objective,
+                                       "robust": bool(robust)})
 
 
 def fit_key(fit: Fit) -> str:

@@ -174,17 +174,16 @@ class SsfFit:
 
 
 def robust_choice(ranked: Sequence[Candidate], base, keep: int = 6) -> tuple[Candidate, Robustness]:
-    """The first of the ``keep`` best candidates whose criteria survive every +-1 % move,
-    else the one whose worst case keeps the most criteria."""
-    best = None
-    for c in ranked[:keep]:
+    """Among the ``keep`` best candidates, the one whose worst ±1 % move keeps the most
+    acceptance criteria with the stall margin intact (ties: the better score), as
+    calibration.robust_member does for paper-fit."""
+    scored = []
+    for rank, c in enumerate(ranked[:keep]):
         r = robustness(c, base)
-        nominal = r.rows[0]["criteria_met"]
-        if r.min_criteria == nominal and all(row["stall_ok"] for row in r.rows):
-            return c, r
-        if best is None or r.min_criteria > best[1].min_criteria:
-            best = (c, r)
-    return best
+        worst = min(row["criteria_met"] if row["stall_ok"] else -1 for row in r.rows)
+        scored.append(((-worst, rank), c, r))
+    _, c, r = min(scored, key=lambda t: t[0])
+    return c, r
 
 
 def calibrate(seed: int = 0, *, popsize: int = 8, maxiter: int = 40, derivatives: Sequence[str] = ("rate", "error"),

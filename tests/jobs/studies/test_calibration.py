@@ -168,3 +168,30 @@ def test_search_refuses_an_unknown_objective():
     with pytest.raises(engine.ParameterError) as err:
         cal.search("rate", math.inf, seed=0, objective="rms")
     assert err.value.field == "objective"
+
+
+@pytest.mark.slow
+def test_the_robustness_check_agrees_with_the_paper_commands_table():
+    """cal.criteria_under_moves (decision-vector space, what --robust selects with) against
+    jobs.studies.paper.robustness (parameter space, what `gimbal-mc paper` prints) on the
+    shipped paper-fit: two codings of "move each fitted constant by +-1 %"."""
+    from gimbal_mc.jobs.studies import paper
+
+    p = engine.load_preset("paper-fit")
+    choice, options = cal.preset_options()
+    bands = cal.STICK_MODELS["band"]
+    x = np.array([math.log10(p.K_T), math.log10(p.J_A), math.log10(p.K_BEMF),
+                  math.log10(abs(p.K_s) / cal.PAPER_GAIN), 0 if choice.band_pct == 2 else 1,
+                  1 if p.K_s < 0 else 0, bands.index(options["stick_band_rad_s"])])
+    met = cal.criteria_under_moves(x, bands, options, p)
+    table = paper.robustness(preset="paper-fit")
+    assert list(met) == list(table["criteria_met"])
+    assert met[0] == 4 and met.min() < 4  # the shipped fit is fragile: robust_member would reject it
+    other = x.copy()
+    other[1] += 1.0  # ten times the inertia: a worse member
+    pop = np.array([other, x])
+    # the member whose worst move keeps the most criteria, the better objective on a tie
+    picked = cal.robust_member(pop, np.array([1.0, 0.0]), bands, options, p)
+    worst = [cal.criteria_under_moves(m, bands, options, p).min() for m in pop]
+    assert worst[0] != worst[1]
+    assert np.array_equal(picked, pop[int(np.argmax(worst))])
