@@ -515,7 +515,9 @@ def preset_text(result: CalibrationResult, command: str = "gimbal-mc calibrate")
     header = [
         "# The `paper-fit` preset (alias `paper`): Space Station Freedom beta gimbal, \"Space Station",
         "# Freedom beta gimbal control via sensitivity models\" (see shared/paper/). EFFECTIVE constants:",
-        "# they reproduce the paper's tables, not a buildable plant (docs/CALIBRATION.md).",
+        "# they reproduce the paper's tables, not a buildable plant (docs/CALIBRATION.md, \"paper-fit:",
+        "# the effective fit\": a freed K_BEMF, the ideal derivative's impulse, no bus or current limit,",
+        "# an inertia far below an array wing's). The physical preset is `ssf`.",
         "#",
         "# Friction and PID gains are the paper's. R_M and L_M are fixed (only K_T/R_M and L_M/R_M",
         "# matter, and L_M/R_M = 1 ms is not identifiable); K_BEMF, K_T, J_A, the effective gain K_s and the",
