@@ -172,7 +172,7 @@ def linear_part(p, cfg, mode, fb, filters, nf, out):
         out[b + 2, b] = p[K_T] / p[J_A]
         out[b + 2, b + 2] = -p[K_V] / p[J_A]
         out[b + 2, b + 3] = -1.0 / p[J_A]
-        if filters[k] == ALPHA_K_V and not stuck:
+        if filters[k] == ALPHA_K_V:  # -beta_dot/J_A: stays in the right-hand side while stuck (beta_dot = 0)
             out[b + 2, BETA_DOT] = -1.0 / p[J_A]
 
 

@@ -194,23 +194,6 @@ def _dahl_rows(nf):
     return [_layout.T_D] + [_layout.N_BASE + _layout.FILTER_STRIDE * k + 3 for k in range(nf)]
 
 
-def _known_deviations(codes, nf, mode):
-    """Entries where linear_part differs from the probed Jacobian on the current code (a
-    finding, see test_linear_part_stuck_k_v_filter_entry): while stuck, the K_V filter's
-    forcing -beta_dot/J_A (sensitivity.filter_rhs) is still in the right-hand side, but
-    linear_part drops its column (``filters[k] == ALPHA_K_V and not stuck``)."""
-    out = set()
-    if mode in _stuck_modes():
-        for k in range(nf):
-            if codes[k] == _layout.ALPHA_K_V:
-                out.add((_layout.N_BASE + _layout.FILTER_STRIDE * k + 2, _layout.BETA_DOT))
-    return out
-
-
-def _stuck_modes():
-    return {m for name, m in vars(integrate).items() if name.startswith("MODE_STICK")}
-
-
 def _compare(derivative, n_d, filter_set, mode):
     """(linear part, probed Jacobian, tolerance, mask of the compared entries)."""
     found = _probe_point(derivative, n_d, filter_set, mode)
@@ -257,23 +240,9 @@ def test_linear_part_matches_the_probed_jacobian(derivative, n_d, filter_set, mo
     cases), the slip rows kept while stuck, -K_V/J_A written as -K_V, and, at the current
     limit, the back-EMF column not cancelled in the I_M row."""
     a, jac, tol, mask, codes, nf = _compare(derivative, n_d, filter_set, mode)
-    for (i, j) in _known_deviations(codes, nf, mode):
-        mask[i, j] = False  # reported by test_linear_part_stuck_k_v_filter_entry
     bad = np.argwhere(mask & (np.abs(jac - a) > tol))
     assert not len(bad), "linear_part differs from the probed Jacobian at " + "; ".join(
         f"[{i},{j}]: linear_part {a[i, j]!r}, probed {jac[i, j]!r}" for i, j in bad)
-
-
-@pytest.mark.xfail(strict=True, reason="finding (issue 13 item 5): linear_part drops the K_V filter's "
-                   "-1/J_A beta_dot column while stuck; closed_loop_rhs keeps the forcing. Inert (beta_dot is "
-                   "frozen while stuck, so the column multiplies a zero increment), but not the documented "
-                   "'everything but the Dahl law'. When linear_part is changed, delete this test and "
-                   "_known_deviations.")
-@pytest.mark.parametrize("mode", sorted(_stuck_modes()), ids=_mode_name)
-def test_linear_part_stuck_k_v_filter_entry(mode):
-    a, jac, tol, mask, codes, nf = _compare("error", math.inf, "feedback", mode)
-    (i, j), = _known_deviations(codes, nf, mode)
-    assert abs(jac[i, j] - a[i, j]) <= tol[i, j], f"[{i},{j}]: linear_part {a[i, j]!r}, probed {jac[i, j]!r}"
 
 
 # ----------------------------------------------------------------- 3. float vs jet values
