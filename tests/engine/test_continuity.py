@@ -3,8 +3,9 @@
 A located event must land at its instant whatever the last bits of a parameter, so a
 1e-12 relative change of a parameter may change a metric only by round-off amplified
 through the run, not by a different step sequence. Checked on the paper's T_C+20 % W/O
-case (it sticks 6e-6 rad inside its 2 % band edge, a knife edge for the settling time)
-and on 20 random +-25 % samples, W/O and W, against each run's own unperturbed twin.
+case (on the previous, non-robust paper-fit it stuck 6e-6 rad inside its 2 % band edge, a
+knife edge for the settling time) and on 20 random +-25 % samples, W/O and W, against each
+run's own unperturbed twin.
 """
 
 import numpy as np
@@ -38,7 +39,7 @@ def test_T_C_7_2_and_6_times_1_2_settle_alike_and_as_the_reference():
         p = base.replace(T_C=tc)
         ref = reference_run(p, opts, t_out=np.array([35.0]))
         assert abs(t_fast - ref.metrics["settling_time_2pct_s"]) < 0.05
-        # the stuck angle at t = 35 s (the knife edge: 6e-6 rad inside the band edge)
+        # the stuck angle at t = 35 s (on the previous fit, 6e-6 rad inside the band edge)
         beta_ref = ref.states["beta_rad"][0]
         beta_fast = engine.trajectory(p, dt_out_s=5.0, t_end_s=35.0, sensitivity=None).beta_rad.iloc[-1]
         assert abs(beta_fast - beta_ref) < 1e-6

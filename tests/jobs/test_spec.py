@@ -359,3 +359,19 @@ def test_a_non_utf8_spec_file_is_a_spec_file_error(tmp_path):
     path.write_bytes('name = "Düsseldorf"\nseed = 1\n'.encode("latin-1"))
     with pytest.raises(SpecFileError, match="not UTF-8"):
         load_spec(path)
+
+
+def test_a_spec_on_the_physical_preset_runs_its_options_and_an_unknown_preset_lists_the_shipped_ones():
+    from gimbal_mc.engine.params import preset_options
+
+    s = CampaignSpec.from_mapping(base(preset="ssf"))
+    o = preset_options("ssf")
+    opts = s.sim_options()
+    assert (opts.i_limit_A, opts.v_limit_V, opts.derivative_filter_N) == (o["i_limit_A"], o["v_limit_V"],
+                                                                         o["derivative_filter_N"])
+    assert s.gains == [0.0, engine.load_preset("ssf").K_s]
+    mine = CampaignSpec.from_mapping(base(preset="ssf", options={"i_limit_A": 2.0}))
+    assert mine.sim_options().i_limit_A == 2.0  # the spec's own option wins
+    assert CampaignSpec.from_mapping(base(preset="paper")).nominal() == engine.load_preset("paper-fit").as_dict()
+    with pytest.raises(ValueError, match="paper-fit, ssf, paper"):
+        CampaignSpec.from_mapping(base(preset="nope"))
