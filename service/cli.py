@@ -233,11 +233,13 @@ def _limits_check(args: SimpleNamespace, records, opts, kw: dict[str, Any]) -> d
         v_pk, i_pk, statuses = out.peak_voltage_V.to_numpy(), out.peak_current_A.to_numpy(), list(out.status.astype(str))
     nominal_v = max(r["peak_voltage_V"] for _, _, r in records)
     nominal_i = max(r["peak_current_A"] for _, _, r in records)
-    # the limits hold to round-off: the engine clamps V_M exactly and keeps I_M on its exact
-    # solution at the current limit; the reference clamps exactly and integrates to rtol 1e-10
-    tol = 1e-9
-    within = bool(nominal_v <= opts.v_limit_V * (1 + tol) and np.nanmax(v_pk) <= opts.v_limit_V * (1 + tol)
-                  and nominal_i <= opts.i_limit_A * (1 + tol) and np.nanmax(i_pk) <= opts.i_limit_A * (1 + tol))
+    # the fast engine holds the limits to round-off (it clamps V_M exactly and keeps I_M on its
+    # exact solution at the current limit); the reference clamps exactly but its I_M is
+    # integrated, to rtol 1e-10 on the nominal run and LIMITS_REFERENCE_RTOL on the samples,
+    # so it may pass the current limit by that much: measured 8.0e-8 relative on 1,000 samples
+    tol = 100.0 * LIMITS_REFERENCE_RTOL if args.reference else 1e-9
+    v_max, i_max = max(nominal_v, float(np.nanmax(v_pk))), max(nominal_i, float(np.nanmax(i_pk)))
+    within = bool(v_max <= opts.v_limit_V * (1 + tol) and i_max <= opts.i_limit_A * (1 + tol))
     return {"v_limit_V": opts.v_limit_V if math.isfinite(opts.v_limit_V) else None,
             "i_limit_A": opts.i_limit_A if math.isfinite(opts.i_limit_A) else None,
             "nominal": {"peak_voltage_V": nominal_v, "peak_current_A": nominal_i},
@@ -245,6 +247,9 @@ def _limits_check(args: SimpleNamespace, records, opts, kw: dict[str, Any]) -> d
                           "level_pct": float(args.level), "seed": int(args.seed),
                           "max_peak_voltage_V": float(np.nanmax(v_pk)), "max_peak_current_A": float(np.nanmax(i_pk)),
                           "statuses": {s: statuses.count(s) for s in sorted(set(statuses))}},
+            "tolerance_rel": tol,
+            "max_excess_rel": {"voltage": v_max / opts.v_limit_V - 1.0 if math.isfinite(opts.v_limit_V) else None,
+                               "current": i_max / opts.i_limit_A - 1.0 if math.isfinite(opts.i_limit_A) else None},
             "within": within}
 
 
