@@ -64,8 +64,8 @@ def test_current_limited_runs_agree_with_the_reference(gain):
     """Against the independent scipy model, which clamps the same bounds and locates the
     same transitions by its own events."""
     p = plant(K_s=gain)
-    fast = engine.simulate(None, preset=p, **LIMITS).iloc[0]
-    ref = reference_run(p, make_options(**LIMITS))
+    fast = engine.simulate(None, preset=p, t_end_s=60.0, **LIMITS).iloc[0]  # settled by 35 s
+    ref = reference_run(p, make_options(t_end_s=60.0, **LIMITS))
     assert ref.status == "ok" and fast.status == "ok"
     assert ref.metrics["peak_current_A"] <= I_LIMIT * (1 + 1e-9)
     assert abs(fast.overshoot_pct - ref.metrics["overshoot_pct"]) < 2e-3

@@ -37,7 +37,7 @@ def test_results_are_complete_and_carry_provenance(reference_run):
     assert {"sample", "gain", "K_V", "T_C", "T_S", "overshoot_pct", "settling_time_2pct_s", "status"} <= set(df)
     meta = runs.schema.metadata
     assert json.loads(meta[b"gimbal_mc.spec"])["name"] == "small"
-    assert meta[b"gimbal_mc.preset"] == b"paper" and meta[b"gimbal_mc.version"]
+    assert meta[b"gimbal_mc.preset"] == b"paper-fit" and meta[b"gimbal_mc.version"]
     assert json.loads(meta[b"gimbal_mc.parameters"])["nominal"]["K_V"] > 0 and meta[b"gimbal_mc.preset_sha256"]
     assert "feedback" in df and set(df["feedback"]) == {"W", "W/O"}
     assert json.loads((out / "spec.json").read_text())["seed"] == 11

@@ -186,7 +186,7 @@ def test_the_robustness_check_agrees_with_the_paper_commands_table():
     met = cal.criteria_under_moves(x, bands, options, p)
     table = paper.robustness(preset="paper-fit")
     assert list(met) == list(table["criteria_met"])
-    assert met[0] == 4 and met.min() < 4  # the shipped fit is fragile: robust_member would reject it
+    assert met[0] == 4 and met.min() == 4  # the shipped fit is the robust one: every move keeps all four
     other = x.copy()
     other[1] += 1.0  # ten times the inertia: a worse member
     pop = np.array([other, x])

@@ -46,7 +46,9 @@ def test_the_searched_case_hunts_and_the_reference_agrees(table):
         fast, ref = _case(table, "fast", fb), _case(table, "reference", fb)
         assert ref["stick_count"] == fast["stick_count"]
         assert ref["sticks_after_overshoot"] == fast["sticks_after_overshoot"]
-        assert abs(ref["settling_time_2pct_s"] - fast["settling_time_2pct_s"]) <= 0.05
+        # both settle within 0.05 s of each other, or neither settles in the horizon
+        ts_ref, ts_fast = ref["settling_time_2pct_s"], fast["settling_time_2pct_s"]
+        assert abs(ts_ref - ts_fast) <= 0.05 or (np.isnan(ts_ref) and np.isnan(ts_fast))
         assert ref["hunts"] == fast["hunts"]
     # the picked case is not itself on a knife edge
     assert abs(wo["nearest_band_margin_rad"]) >= h.MIN_PICK_MARGIN_RAD
