@@ -20,10 +20,11 @@ pytestmark = pytest.mark.slow
 T_END = 60.0
 
 
-# (200/s, rate) is left out: the reference model needed 405 s for it in CI (a filter pole at
-# 200/s on the measured rate keeps Radau at millisecond steps for the whole horizon), more
-# than the rest of the engine tests together. 200/s is covered on the error, the rate path at 20/s.
-@pytest.mark.parametrize("N, derivative", [(20.0, "error"), (20.0, "rate"), (200.0, "error")])
+# The rate path is checked at 5/s: the reference model needed 405 s for (200/s, rate) and
+# 137 s for (20/s, rate) in CI (a filter pole on the measured rate keeps Radau at short
+# steps for the whole horizon), more than the rest of the engine tests together. 20/s and
+# 200/s are covered on the error.
+@pytest.mark.parametrize("N, derivative", [(20.0, "error"), (5.0, "rate"), (200.0, "error")])
 def test_filtered_derivative_agrees_with_the_reference(derivative, N):
     base = load_preset()
     kw = {"derivative": derivative, "derivative_filter_N": N, "t_end_s": T_END}
