@@ -40,7 +40,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit)
-from gimbal_mc.engine.control import command_voltage, limit_margin, limit_side
+from gimbal_mc.engine.control import command_voltage, limit_margin
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
 
@@ -476,7 +476,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
         while h_left > 0.0:
             for j in range(ny):
                 vals[j] = y[j, 0]
-            mode = step_mode(vals, p, s, cfg, fb)
+            mode, side0 = step_mode(vals, p, s, cfg, fb)
             band_now = armed_band(vals, s, cfg[CFG_BAND])
             h_try, on_grid, whole = step_plan(dahl_step_cap(vals, p_ext, s, dt), grade_h, grade_i, h_left, dt)
             if on_grid:
@@ -489,7 +489,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
             event = _switched(y_new, p, s, band_now)
             lside = MOTION  # engine.integrate.simulate_sample's saturation events, on the values
             if limits_on and not event:
-                lside = limit_side(command_voltage(vals, p, cfg, fb), vals, p, cfg)
+                lside = side0
                 if not _event_switched(y_new, p, s, band_now, cfg, fb, lside, vals_new):
                     lside = MOTION
             if not event and lside == MOTION:
@@ -507,8 +507,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
             if mode >= MODE_SLIP_ILIM:
                 # engine.integrate.current_at_limit: I_M's exact solution at the limit; its
                 # jets decay with it (the limit itself depends on no alpha)
-                i_new = current_at_limit(vals[I_M], h, p_ext, cfg, limit_side(command_voltage(vals, p, cfg, fb), vals,
-                                                                                p, cfg))
+                i_new = current_at_limit(vals[I_M], h, p_ext, cfg, side0)
                 decay = math.exp(-p[R_M] * h / p[L_M])
                 for q in range(kk):
                     y_new[I_M, q] = y[I_M, q] * decay

@@ -45,7 +45,7 @@ def derivative_filter_rate(y, cfg):
     return n_d * (derivative_input(y, cfg) - y[y.shape[0] - 1])
 
 
-#: which bound clamps the command (limit_kind): none, the bus voltage, the current limit
+#: which bound clamps the command (limit_state): none, the bus voltage, the current limit
 LIMIT_NONE, LIMIT_BUS, LIMIT_CURRENT = 0, 1, 2
 
 
@@ -93,14 +93,16 @@ def limit_voltage(v_cmd, y, p, cfg):
 
 
 @inline
-def limit_kind(v_cmd, y, p, cfg):
-    """LIMIT_NONE, LIMIT_BUS or LIMIT_CURRENT: which bound the command is clamped to."""
+def limit_state(v_cmd, y, p, cfg):
+    """(side, kind) of the clamp: side 0 while the command is within :func:`voltage_bounds`,
+    +1 clamped at the upper bound, -1 at the lower; kind LIMIT_NONE, LIMIT_BUS or
+    LIMIT_CURRENT, the limit that sets that bound."""
     lo, hi, lo_kind, hi_kind = voltage_bounds(y[BETA_DOT], p, cfg)
     if v_cmd > hi:
-        return hi_kind
+        return 1, hi_kind
     if v_cmd < lo:
-        return lo_kind
-    return LIMIT_NONE
+        return -1, lo_kind
+    return 0, LIMIT_NONE
 
 
 @inline
@@ -124,20 +126,8 @@ def initial_current(p, cfg, derivative_on_error):
 
 
 @inline
-def limit_side(v_cmd, y, p, cfg):
-    """0 while the command is within :func:`voltage_bounds`, +1 clamped at the upper
-    bound, -1 at the lower."""
-    lo, hi, lo_kind, hi_kind = voltage_bounds(y[BETA_DOT], p, cfg)
-    if v_cmd > hi:
-        return 1
-    if v_cmd < lo:
-        return -1
-    return 0
-
-
-@inline
 def limit_margin(v_cmd, y, p, cfg, side):
-    """>= 0 while the clamp state ``side`` (limit_side) holds, < 0 once it changes: the
+    """>= 0 while the clamp state ``side`` (limit_state's) holds, < 0 once it changes: the
     switching function of a saturation transition (the engine locates its root)."""
     lo, hi, lo_kind, hi_kind = voltage_bounds(y[BETA_DOT], p, cfg)
     if side > 0:

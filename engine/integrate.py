@@ -26,7 +26,7 @@ from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAN
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
                             INV_T_DL, N_D, N_EXTENDED, N_PARAMS, SIGMA, T_DL)
 from gimbal_mc.engine.control import (LIMIT_BUS, LIMIT_CURRENT, command_voltage, derivative_filter_rate, initial_current,
-                                      integrator_rate, limit_kind, limit_margin, limit_side, limit_voltage)
+                                      integrator_rate, limit_margin, limit_state, limit_voltage)
 from gimbal_mc.engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
 from gimbal_mc.engine.plant import dahl_shape_slope, holding_limit, holding_torque, plant_rhs
 from gimbal_mc.engine.kernel_inputs import extend_parameters
@@ -392,13 +392,15 @@ def mode_after_switch(s, net_torque, limit):
 
 @inline
 def step_mode(y, p, s, cfg, fb):
-    """Which linear part applies from state y: stuck or slipping, voltage limited or not."""
-    kind = limit_kind(command_voltage(y, p, cfg, fb), y, p, cfg)
+    """(mode, side) from state y: which linear part applies (stuck or slipping, voltage free,
+    at the bus or at the current limit) and the clamp's side (control.limit_state), which
+    the step's saturation event and the exact current at the limit start from."""
+    side, kind = limit_state(command_voltage(y, p, cfg, fb), y, p, cfg)
     if kind == LIMIT_BUS:
-        return MODE_STICK_SAT if s == 0.0 else MODE_SLIP_SAT
+        return (MODE_STICK_SAT if s == 0.0 else MODE_SLIP_SAT), side
     if kind == LIMIT_CURRENT:
-        return MODE_STICK_ILIM if s == 0.0 else MODE_SLIP_ILIM
-    return MODE_STICK if s == 0.0 else MODE_SLIP
+        return (MODE_STICK_ILIM if s == 0.0 else MODE_SLIP_ILIM), side
+    return (MODE_STICK if s == 0.0 else MODE_SLIP), side
 
 
 @inline
@@ -444,7 +446,7 @@ MOTION = 2
 @inline
 def event_margin(y, p, s, band, cfg, fb, lside):
     """The switching function being located: the motion mode's (lside == MOTION) or the
-    voltage clamp's (lside = control.limit_side at the step's start). A saturation
+    voltage clamp's (lside = the clamp's side at the step's start, step_mode). A saturation
     transition changes no state and the right-hand side is continuous across it, but its
     kink inside a step costs the W-method its order (the current overshot its limit by 1 %
     at a bang-bang reversal), so it is located like a stick or a breakaway."""
@@ -579,7 +581,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     for k in range(n_steps):
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
         while h_left > 0.0:
-            mode = step_mode(y, p, s, cfg, fb)
+            mode, side0 = step_mode(y, p, s, cfg, fb)
             band_now = armed_band(y, s, band)
             h_try, on_grid, whole = step_plan(dahl_step_cap(y, p, s, dt), grade_h, grade_i, h_left, dt)
             mi = mode
@@ -590,7 +592,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             event = switched(y_new, p, s, band_now)
             lside = MOTION
             if limits_on and not event:
-                lside = limit_side(command_voltage(y, p, cfg, fb), y, p, cfg)
+                lside = side0
                 if not event_switched(y_new, p, s, band_now, cfg, fb, lside):
                     lside = MOTION
             if not event and lside == MOTION:
@@ -605,7 +607,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                     if lim_events >= max_events:
                         status = ST_EVENT_LIMIT
             if mode >= MODE_SLIP_ILIM:
-                y_new[I_M] = current_at_limit(y[I_M], h, p, cfg, limit_side(command_voltage(y, p, cfg, fb), y, p, cfg))
+                y_new[I_M] = current_at_limit(y[I_M], h, p, cfg, side0)
             v_new = applied_voltage(y_new, p, cfg, fb)
             metrics_update(acc, t, h, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
                            y_new[I_M], r, q, rw, s == 0.0)

@@ -184,7 +184,7 @@ def _probe_point(derivative, n_d, filter_set, mode):
             for v_target in (0.0, 2e4, -2e4):
                 y = _state(pe, cfg, fb, ny, s, v_target, opts)
                 points = [y] + [y + sg * H * np.eye(ny)[j] for j in range(ny) for sg in (1.0, -1.0)]
-                if all(integrate.step_mode(q, pe, s, cfg, fb) == mode for q in points):
+                if all(integrate.step_mode(q, pe, s, cfg, fb)[0] == mode for q in points):
                     return opts, pe, cfg, codes, nf, fb, ny, s, y
     return None
 
