@@ -15,7 +15,9 @@ Layout of the data directory::
 
 Times are stored as UTC seconds since the epoch (REAL) and returned as tz-aware
 datetimes. Job ids are ``secrets.token_urlsafe(16)``: 22 characters of [A-Za-z0-9_-],
-128 random bits, so they cannot be guessed and can never name a path outside ``jobs/``.
+128 random bits, so they cannot be guessed and can never name a path outside ``jobs/``;
+one that would start with "-" is drawn again, since a command line reads it as an option
+(``gimbal-mc cancel -r...`` failed with "No such option '-r'" in 1 job of 64).
 """
 
 from __future__ import annotations
@@ -287,6 +289,8 @@ class JobQueue:
                     raise QueueFull(queued, self.max_queued)
             now = time.time()
             job_id = secrets.token_urlsafe(16)
+            while job_id.startswith("-"):
+                job_id = secrets.token_urlsafe(16)
             row = db.execute(
                 "INSERT INTO jobs (id, status, name, spec, priority, created, updated, samples_total,"
                 " idempotency_key) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING *",

@@ -411,3 +411,13 @@ def test_a_queue_file_from_before_the_phase_column_gains_it(tmp_path):
     q.finish(job.id, "w", JobStatus.SUCCESSFUL)
     assert q.get(job.id).phase is None
     q.close()
+
+
+def test_a_job_id_never_starts_with_a_dash(queue, monkeypatch):
+    """A command line reads "-r..." as an option (`gimbal-mc cancel -r...` exited 2 in CI):
+    an id that would start with "-" is drawn again."""
+    import secrets
+
+    draws = iter(["-rAAAAAAAAAAAAAAAAAAAAA", "-xBBBBBBBBBBBBBBBBBBBBB", "okCCCCCCCCCCCCCCCCCCCC"])
+    monkeypatch.setattr(secrets, "token_urlsafe", lambda n: next(draws))
+    assert queue.submit(spec())[0].id == "okCCCCCCCCCCCCCCCCCCCC"
