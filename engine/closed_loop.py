@@ -2,7 +2,8 @@
 
 The closed loop (plant, PID integrator, voltage limit, and the plant-form filter that
 is fed back) is integrated with the fast engine's scheme (ROS34PW2, the same step and
-the same in-step event location), but in truncated Taylor arithmetic ("jets"): every
+the same in-step event location, and the same exact flow while stuck, carried to the jets
+by _jet_stuck_flow), but in truncated Taylor arithmetic ("jets"): every
 state carries its value, its gradient with respect to the chosen subset of
 alpha = (K_V, T_C, T_DL) and, for order 2, its Hessian. Differentiating the
 discrete scheme this way gives the derivative of what the engine computes, except
@@ -39,7 +40,9 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
-                              MODE_SLIP_ILIM, MOTION, current_at_limit)
+                              MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
+                              stuck_generator, stuck_slot)
+from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.control import command_voltage, limit_margin
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
@@ -407,6 +410,107 @@ def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work
     return hi
 
 
+# ------------------------------------------------------------------ exact stuck intervals
+
+@njit
+def _k_v_generator(p, cfg, mode, fb, filters, nf, gen_k):
+    """d/dK_V of the stuck generator (engine.integrate.stuck_generator): only the filters'
+    -K_V/J_A entries depend on K_V, linearly, so the difference of the linear part at
+    K_V = 1 and K_V = 0 is exact. Returns whether it is non-zero."""
+    n = gen_k.shape[0] - 1
+    q = p.copy()
+    a1 = np.zeros((n, n))
+    a0 = np.zeros((n, n))
+    q[K_V] = 1.0
+    linear_part(q, cfg, mode, fb, filters, nf, a1)
+    q[K_V] = 0.0
+    linear_part(q, cfg, mode, fb, filters, nf, a0)
+    gen_k[:, :] = 0.0
+    nonzero = False
+    for i in range(n):
+        for j in range(n):
+            gen_k[i, j] = a1[i, j] - a0[i, j]
+            if gen_k[i, j] != 0.0:
+                nonzero = True
+    return nonzero
+
+
+@njit
+def _block_generator(gen, gen_k, out):
+    """[[G, G_K, 0], [0, G, G_K], [0, 0, G]]: its exponential's blocks are exp(G t), the
+    Frechet derivative L of exp(G t) in the direction G_K, and its second-order term, which
+    carry the K_V jets across a stuck interval exactly (a stuck generator depends on no
+    other alpha)."""
+    n1 = gen.shape[0]
+    out[:, :] = 0.0
+    for b in range(3):
+        for i in range(n1):
+            for j in range(n1):
+                out[b * n1 + i, b * n1 + j] = gen[i, j]
+                if b < 2:
+                    out[b * n1 + i, (b + 1) * n1 + j] = gen_k[i, j]
+
+
+@njit
+def _jet_stuck_flow(y, h, dt, lad, lev, gen, blad, blev, bgen, kdir, m, pi, pj, fw, bw, out):
+    """The exact stuck flow over h on jets (out may not alias y).
+
+    Values: engine.integrate.stuck_flow's arithmetic, so they equal the float engine's.
+    Jets: exp(G t) on each component; where the K_V direction is differentiated (kdir >= 0,
+    blev >= 0) the block flow adds the terms of G's K_V dependence:
+    d/dK: Phi y_K + L y~; d2/dK2: Phi y_KK + 2 L y_K + 2 Q y~; d2/dK dj: Phi y_Kj + L y_j.
+    """
+    ny = y.shape[0]
+    n1 = ny + 1
+    kk = y.shape[1]
+    for c in range(kk):
+        # the sources of component c: (top, mid, bottom) for the block flow
+        use_block = False
+        mid = -1
+        bot = -1
+        mid_w = 1.0
+        bot_w = 1.0
+        if c >= 1 and blev >= 0:
+            if c <= m:
+                if c - 1 == kdir:
+                    use_block = True
+                    mid = 0
+            else:
+                a = pi[c - 1 - m]
+                b = pj[c - 1 - m]
+                if a == kdir and b == kdir:
+                    use_block = True
+                    mid = 1 + kdir
+                    mid_w = 2.0
+                    bot = 0
+                    bot_w = 2.0
+                elif a == kdir or b == kdir:
+                    use_block = True
+                    mid = 1 + (b if a == kdir else a)
+        if not use_block:
+            for j in range(ny):
+                fw[0, j] = y[j, c]
+            fw[0, ny] = 1.0 if c == 0 else 0.0
+            flow(lad, lev, gen, dt, h, fw[0], fw[1], fw[2:4])
+            for j in range(ny):
+                out[j, c] = fw[1, j]
+            continue
+        bw[0, :] = 0.0
+        for j in range(ny):
+            bw[0, j] = y[j, c]
+            if mid >= 0:
+                bw[0, n1 + j] = mid_w * y[j, mid]
+            if bot >= 0:
+                bw[0, 2 * n1 + j] = bot_w * y[j, bot]
+        if mid == 0:
+            bw[0, n1 + ny] = 1.0
+        if bot == 0:
+            bw[0, 2 * n1 + ny] = bot_w
+        flow(blad, blev, bgen, dt, h, bw[0], bw[1], bw[2:4])
+        for j in range(ny):
+            out[j, c] = bw[1, j]
+
+
 @njit
 def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, max_events, out_every, order,
              rec):
@@ -458,6 +562,26 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
         invert_stage_matrix(jacs[mode], dt, mwork, minvs[mode])
     vals = np.zeros(ny)
     p_ext = extend_parameters(p, cfg)  # for the Dahl step cap, computed exactly as the float engine does
+    # exact stuck intervals (engine.integrate.simulate_sample), with the K_V jets' block flow
+    kdir = -1
+    for i in range(m):
+        if alphas[i] == ALPHA_K_V:
+            kdir = i
+    n1 = ny + 1
+    gens = np.zeros((N_STUCK_SLOTS, n1, n1))
+    lads = np.empty((N_STUCK_SLOTS, MAX_LEVELS, n1, n1))
+    levels = np.full(N_STUCK_SLOTS, UNBUILT, dtype=np.int64)
+    bgens = np.zeros((N_STUCK_SLOTS, 3 * n1, 3 * n1))
+    blads = np.empty((N_STUCK_SLOTS, MAX_LEVELS, 3 * n1, 3 * n1))
+    blevels = np.full(N_STUCK_SLOTS, -1, dtype=np.int64)
+    gen_k = np.zeros((n1, n1))
+    lwork = np.zeros((2, n1, n1))
+    bwork = np.zeros((2, 3 * n1, 3 * n1))
+    fw = np.zeros((4, n1))
+    bw = np.zeros((4, 3 * n1))
+    fscr = np.zeros(ny)
+    yt = np.zeros(ny)
+    probe = np.zeros(ny)
     y[I_M, 0] = initial_current(p, cfg, derivative_on_error)
     s = 0.0
     n0 = p[K_T] * y[I_M, 0] - y[T_D, 0]
@@ -478,14 +602,30 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 vals[j] = y[j, 0]
             mode, side0 = step_mode(vals, p, s, cfg, fb)
             band_now = armed_band(vals, s, cfg[CFG_BAND])
-            h_try, on_grid, whole = step_plan(dahl_step_cap(vals, p_ext, s, dt), grade_h, grade_i, h_left, dt)
-            if on_grid:
-                jet_step(y, dt, minvs[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
-                         work, y_new)
+            slot = -1
+            if s == 0.0:
+                slot = stuck_slot(mode, side0)
+                if levels[slot] == UNBUILT:
+                    stuck_generator(jacs[mode], vals, p_ext, cfg, fb, filters, nf, fscr, gens[slot])
+                    levels[slot] = build_ladder(gens[slot], dt, lads[slot], lwork)
+                    if kdir >= 0 and _k_v_generator(p, cfg, mode, fb, filters, nf, gen_k):
+                        _block_generator(gens[slot], gen_k, bgens[slot])
+                        blevels[slot] = build_ladder(bgens[slot], dt, blads[slot], bwork)
+                if levels[slot] < 0:
+                    return -1
+                h_try = h_left
+                whole = True
+                _jet_stuck_flow(y, h_try, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
+                                bgens[slot], kdir, m, pi, pj, fw, bw, y_new)
             else:
-                invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
-                jet_step(y, h_try, minv_part, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
-                         work, y_new)
+                h_try, on_grid, whole = step_plan(dahl_step_cap(vals, p_ext, s, dt), grade_h, grade_i, h_left, dt)
+                if on_grid:
+                    jet_step(y, dt, minvs[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
+                             tmp, work, y_new)
+                else:
+                    invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
+                    jet_step(y, h_try, minv_part, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
+                             tmp, work, y_new)
             event = _switched(y_new, p, s, band_now)
             lside = MOTION  # engine.integrate.simulate_sample's saturation events, on the values
             if limits_on and not event:
@@ -495,6 +635,20 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
             if not event and lside == MOTION:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
+            elif slot >= 0:
+                # located on the values with the float engine's search, then the jets carried there
+                for j in range(ny):
+                    vals_new[j] = y_new[j, 0]
+                h = locate_stuck_event(vals, h_try, _event_margin(y_new, p, s, band_now, cfg, fb, lside, fscr), p_ext,
+                                       band_now, cfg, fb, lside, lads[slot], levels[slot], gens[slot], dt, fw, probe,
+                                       yt, vals_new)
+                _jet_stuck_flow(y, h, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
+                                bgens[slot], kdir, m, pi, pj, fw, bw, y_new)
+                h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
+                if lside != MOTION:
+                    lim_events += 1
+                    if lim_events >= max_events:
+                        return -1
             else:
                 h = _locate(y, h_try, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jacs[mode],
                             minv_part, mwork, _event_margin(y_new, p, s, band_now, cfg, fb, lside, vals_new), band_now,

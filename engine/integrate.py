@@ -4,7 +4,10 @@ Per sample, the augmented state y = [I_M, beta, beta_dot, T_D, z, filters...] is
 advanced on a fixed grid of step h = dt_s by ROS34PW2, whose stage matrix
 (I - gamma*h*A)^-1 is built once per sample and mode from the closed loop's linear
 part A: the stiff electrical pole -R_M/L_M and its 1/L_M coupling to the controller
-are treated implicitly, so h is set by the mechanics, not by L_M/R_M. When a step crosses a switching surface
+are treated implicitly, so h is set by the mechanics, not by L_M/R_M. While stuck the loop
+is linear with constant coefficients, and it is not stepped but propagated exactly
+(stuck_generator, engine.linear_flow), with the breakaway located on that exact flow
+(locate_stuck_event). When a slipping step crosses a switching surface
 (beta_dot = 0, or the velocity band's stick test, while slipping; |K_T*I_M - T_D| = T_S_eff while stuck) the crossing is
 located by Illinois regula falsi on the integrator's own step map, the step is split
 there, the mode changes, and the rest of the step is taken in the new mode: the grid
@@ -28,8 +31,9 @@ from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAN
 from gimbal_mc.engine.control import (LIMIT_BUS, LIMIT_CURRENT, command_voltage, derivative_filter_rate, initial_current,
                                       integrator_rate, limit_margin, limit_state, limit_voltage)
 from gimbal_mc.engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
-from gimbal_mc.engine.plant import dahl_shape_slope, holding_limit, holding_torque, plant_rhs
+from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, holding_torque, plant_rhs
 from gimbal_mc.engine.kernel_inputs import extend_parameters
+from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.sensitivity import filter_rhs
 
 # trajectory record columns before the filter states
@@ -174,6 +178,10 @@ def linear_part(p, cfg, mode, fb, filters, nf, out):
         out[b + 2, b + 3] = -1.0 / p[J_A]
         if filters[k] == ALPHA_K_V:  # -beta_dot/J_A: stays in the right-hand side while stuck (beta_dot = 0)
             out[b + 2, BETA_DOT] = -1.0 / p[J_A]
+        if stuck:
+            # the filter's Dahl row tau1*dbeta_dot/dalpha + tau2*dT_D/dalpha: at rest a = 1 and
+            # tau2 = 0, so it is linear, and with it the stuck loop is exactly linear (stuck_generator)
+            out[b + 3, b + 2] = p[SIGMA] * dahl_shape(1.0, p[N_D])
 
 
 @borrow
@@ -526,6 +534,128 @@ def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwor
     return hi
 
 
+#: ladder slots of the stuck modes (stuck_slot): the forcing at a limit depends on its side
+N_STUCK_SLOTS = 5
+#: ``levels`` of a slot whose ladder is not built yet
+UNBUILT = -2
+
+
+@inline
+def stuck_slot(mode, side):
+    """Ladder slot of a stuck mode and clamp side (step_mode)."""
+    if mode == MODE_STICK:
+        return 0
+    if mode == MODE_STICK_SAT:
+        return 1 if side > 0 else 2
+    return 3 if side > 0 else 4
+
+
+@borrow
+def stuck_generator(jac, y, p, cfg, fb, filters, nf, f, gen):
+    """The stuck loop as a linear system: gen = [[A, b], [0, 0]] ((n+1, n+1)).
+
+    While stuck, beta, beta_dot and T_D are frozen, the Dahl and Coulomb terms vanish and
+    the filters' Dahl rows are linear, so the closed loop is affine in y with A = ``jac``,
+    the stuck mode's linear_part (tests/engine/test_model_guards.py checks it against the
+    probed Jacobian, entry by entry), and b = f(y) - A y, read off closed_loop_rhs at a
+    state y in that mode: the forcing is not written a second time.
+    """
+    n = y.shape[0]
+    closed_loop_rhs(y, p, 0.0, cfg, fb, filters, nf, f)
+    for i in range(n):
+        acc = f[i]
+        for j in range(n):
+            gen[i, j] = jac[i, j]
+            acc -= jac[i, j] * y[j]
+        gen[i, n] = acc
+        gen[n, i] = 0.0
+    gen[n, n] = 0.0
+
+
+@borrow
+def stuck_flow(lad, levels, gen, dt, y, h, fw, out):
+    """out = the exact stuck flow over h (0 <= h <= dt) from y; fw: (4, n+1) scratch."""
+    n = y.shape[0]
+    for j in range(n):
+        fw[0, j] = y[j]
+    fw[0, n] = 1.0
+    flow(lad, levels, gen, dt, h, fw[0], fw[1], fw[2:4])
+    for j in range(n):
+        out[j] = fw[1, j]
+
+
+@inline
+def margin_rate(y, h, p, band, cfg, fb, lside, fw, probe):
+    """d/dt of the (affine, while stuck) event margin along the stuck flow at y, whose rate
+    is fw[1] (n entries): the margin's difference over the tangent step h, exact for an
+    affine margin, so no second transcription of its gradient is needed."""
+    n = y.shape[0]
+    for j in range(n):
+        probe[j] = y[j] + h * fw[1, j]
+    return (event_margin(probe, p, 0.0, band, cfg, fb, lside) - event_margin(y, p, 0.0, band, cfg, fb, lside)) / h
+
+
+@borrow
+def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt, fw, probe, yt, out):
+    """Step size in (0, h] at which the exact stuck flow from y crosses the switching
+    surface (event_margin with ``lside``: the breakaway, or a saturation transition while
+    stuck); the state there in out, on the switched side. ``out`` holds the state at h.
+
+    Newton's method on the exact flow, kept inside the bracket (bisection when a Newton
+    step leaves it): the margin is a smooth sum of exponentials in t, so a few flow
+    evaluations reach round-off. Where Newton converges from the unswitched side, the
+    last correction is doubled until the point crosses, so the event is never left at the
+    step's end. The root is a smooth function of the parameters (issue 11 item 5's
+    T_C = 7.2 against 7.199999999999999).
+    """
+    n = y.shape[0]
+    lo = 0.0
+    hi = h
+    g_lo = event_margin(y, p, 0.0, band, cfg, fb, lside)
+    scale = max(abs(g_lo), abs(g_hi))
+    t = illinois_point(lo, hi, g_lo, g_hi)
+    push = 0.0
+    for _ in range(60):
+        stuck_flow(lad, levels, gen, dt, y, t, fw, yt)
+        g = event_margin(yt, p, 0.0, band, cfg, fb, lside)
+        crossed = event_switched(yt, p, 0.0, band, cfg, fb, lside)
+        if crossed:
+            hi = t
+            g_hi = g
+            copy_state(yt, out)
+        else:
+            lo = t
+            g_lo = g
+        if (crossed and abs(g) <= 1e-14 * scale) or hi - lo <= 1e-15 * h + 1e-300:
+            break
+        for j in range(n):
+            fw[0, j] = yt[j]
+        fw[0, n] = 1.0
+        rate_aug(gen, fw)
+        gd = margin_rate(yt, h, p, band, cfg, fb, lside, fw, probe)
+        step = -g / gd if gd != 0.0 else math.nan
+        if not crossed and abs(step) <= 1e-13 * h:
+            # converged from the unswitched side (t = lo): the root is ahead, step over it
+            push = max(2.0 * push, 2.0 * abs(step), 1e-15 * h)
+            step = push
+        tn = t + step
+        if not (lo < tn < hi):
+            tn = illinois_point(lo, hi, g_lo, g_hi) if hi - lo > 1e-3 * h else 0.5 * (lo + hi)
+        t = tn
+    return hi
+
+
+@borrow
+def rate_aug(gen, fw):
+    """fw[1] = gen @ fw[0] (the augmented state's rate)."""
+    n = gen.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += gen[i, j] * fw[0, j]
+        fw[1, i] = acc
+
+
 @inline
 def sign(x):
     return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
@@ -558,6 +688,13 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     for mode in range(n_modes):
         linear_part(p, cfg, mode, fb, filters, nf, jacs[mode])
         invert_stage_matrix(jacs[mode], dt, mwork, minvs[mode])
+    # the stuck modes' exact flows, built on first use (stuck_slot)
+    gens = np.zeros((N_STUCK_SLOTS, ny + 1, ny + 1))
+    lads = np.empty((N_STUCK_SLOTS, MAX_LEVELS, ny + 1, ny + 1))
+    levels = np.full(N_STUCK_SLOTS, UNBUILT, dtype=np.int64)
+    lwork = np.zeros((2, ny + 1, ny + 1))
+    fw = np.zeros((4, ny + 1))
+    yt = np.zeros(ny)
     y[I_M] = initial_current(p, cfg, derivative_on_error)
     r = cfg[CFG_STEP]
     q = cfg[CFG_Q]
@@ -583,12 +720,26 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
         while h_left > 0.0:
             mode, side0 = step_mode(y, p, s, cfg, fb)
             band_now = armed_band(y, s, band)
-            h_try, on_grid, whole = step_plan(dahl_step_cap(y, p, s, dt), grade_h, grade_i, h_left, dt)
-            mi = mode
-            if not on_grid:
-                invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
-                mi = PARTIAL
-            ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
+            slot = -1
+            if s == 0.0:
+                # stuck: the rest of the grid step in one exact flow (no graded sub-steps needed)
+                slot = stuck_slot(mode, side0)
+                if levels[slot] == UNBUILT:
+                    stuck_generator(jacs[mode], y, p, cfg, fb, filters, nf, f, gens[slot])
+                    levels[slot] = build_ladder(gens[slot], dt, lads[slot], lwork)
+                if levels[slot] < 0:
+                    status = ST_NONFINITE
+                    break
+                h_try = h_left
+                whole = True
+                stuck_flow(lads[slot], levels[slot], gens[slot], dt, y, h_try, fw, y_new)
+            else:
+                h_try, on_grid, whole = step_plan(dahl_step_cap(y, p, s, dt), grade_h, grade_i, h_left, dt)
+                mi = mode
+                if not on_grid:
+                    invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
+                    mi = PARTIAL
+                ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
             event = switched(y_new, p, s, band_now)
             lside = MOTION
             if limits_on and not event:
@@ -599,8 +750,13 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
             else:
-                h = locate_switch(y, h_try, event_margin(y_new, p, s, band_now, cfg, fb, lside), p, s, band_now, cfg,
-                                  fb, filters, nf, jacs[mode], minvs, mwork, work, ys, f, buf, y_new, lside)
+                g_end = event_margin(y_new, p, s, band_now, cfg, fb, lside)
+                if slot >= 0:
+                    h = locate_stuck_event(y, h_try, g_end, p, band_now, cfg, fb, lside, lads[slot], levels[slot],
+                                           gens[slot], dt, fw, buf, yt, y_new)
+                else:
+                    h = locate_switch(y, h_try, g_end, p, s, band_now, cfg, fb, filters, nf, jacs[mode], minvs, mwork,
+                                      work, ys, f, buf, y_new, lside)
                 h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
                 if lside != MOTION:
                     lim_events += 1

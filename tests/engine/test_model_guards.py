@@ -218,7 +218,10 @@ def _compare(derivative, n_d, filter_set, mode):
     terms = fmax + np.abs(a) @ (np.abs(y) + H)
     tol = RTOL * np.abs(a) + 8.0 * np.finfo(float).eps * terms[:, None] / H
     mask = np.ones((ny, ny), dtype=bool)
-    mask[_dahl_rows(nf), :] = False
+    if s != 0.0:
+        # while stuck there is nothing to leave out: the Dahl law is frozen and the filters'
+        # Dahl rows are linear, so the stuck flow (integrate.stuck_generator) is exact
+        mask[_dahl_rows(nf), :] = False
     return a, jac, tol, mask, codes, nf
 
 
