@@ -130,13 +130,14 @@ def test_first_order_across_velocity_band_sticks_matches_differences():
     BANDED_PLANT (the motor of an earlier calibration) with a 1e-3 rad/s band sticks and
     breaks away here.
 
-    Known limit: at an in-band stick the rate term of the voltage jumps by Kd*band
-    (17.5 V here) and the current relaxes to it on L_M/R_M = 1 ms, inside the graded
-    sub-steps after the switch. At the first grid point after such a stick, dI_M/dalpha
-    from the jets, from differences of the engine and from differences of the reference
-    model all disagree (dI_M/dT_C: 0.098, 0.063 and 0.024 at t = 19.1 s, 8 ms after the
-    stick; all three 0.0470 at 19.2 s): the derivative of an unresolved stiff transient.
-    That one point per stick is held to 25% of the peak, every other point to 1e-3."""
+    At an in-band stick the rate term of the voltage jumps by Kd*band (17.5 V here) and the
+    current relaxes to it on L_M/R_M = 1 ms. While the stuck loop was stepped, that
+    transient was unresolved, and at the first grid point after a stick the jets, the
+    engine's differences and the reference's differences all disagreed (dI_M/dT_C: 0.098,
+    0.063 and 0.024 at t = 19.1 s, 8 ms after the stick), so that point was held to 25 % of
+    the peak. The stuck flow is now exact: measured, that point is within 2.4e-3 of the
+    peak (dI_M/dT_DL) and every other point within 5e-6. The point after a stick is held to
+    5e-3, every other point to 1e-3."""
     from gimbal_mc.engine.params import make_options
     from gimbal_mc.engine.reference import reference_run
 
@@ -156,6 +157,29 @@ def test_first_order_across_velocity_band_sticks_matches_differences():
             sens = cl[f"d{st}_d{alpha}"].to_numpy()
             if st == "I_M":
                 peak = np.abs(sens).max()
-                assert np.abs(fd[after_stick, j] - sens[after_stick]).max() <= 0.25 * peak, f"d{st}/d{alpha}"
+                assert np.abs(fd[after_stick, j] - sens[after_stick]).max() <= 5e-3 * peak, f"d{st}/d{alpha}"
                 fd[after_stick, j] = sens[after_stick]
             assert_close_to_peak(fd[:, j], sens, 1e-3, f"banded d{st}/d{alpha}")
+
+
+def test_second_order_across_stuck_intervals_matches_differences_of_first_order():
+    """The second-order jets across exactly propagated stuck intervals (and so through the
+    K_V block flow of closed_loop._jet_stuck_flow, whose d2/dK_V2 and d2/dK_V dalpha terms
+    nothing else exercises): BANDED_PLANT sticks three times in 40 s. Measured: within
+    6.5e-5 of the peak everywhere (docs/MODEL.md said ~4e-3 across a stick before the
+    stuck flow was exact)."""
+    p = engine.load_preset().replace(**BANDED_PLANT)
+    kw = dict(t_end_s=T_END, dt_out_s=DT_OUT, stick_band_rad_s=1e-3, derivative="rate")
+    m = engine.simulate({k: [v] for k, v in p.as_dict().items()}, t_end_s=T_END, stick_band_rad_s=1e-3,
+                        derivative="rate")
+    assert m.stick_count.iloc[0] >= 2
+    cl = trajectory(p, sensitivity="closed_loop", order=2, **kw)
+    pairs = [(st, b) for st in ("beta", "beta_dot") for b in ALPHAS]
+    cols = [f"d{st}_d{b}" for st, b in pairs]
+    for alpha in ALPHAS:
+        fd = central_difference(p, alpha, lambda q: trajectory(q, sensitivity="closed_loop", order=1, **kw)[cols]
+                                .to_numpy(), rel=1e-5)
+        for k, (st, b) in enumerate(pairs):
+            pair = sorted((alpha, b), key=ALPHAS.index)
+            sens = cl[f"d2{st}_d{pair[0]}_d{pair[1]}"].to_numpy()
+            assert_close_to_peak(fd[:, k], sens, 1e-3, f"banded d2{st}/d{pair[0]}d{pair[1]}")
