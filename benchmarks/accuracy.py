@@ -41,7 +41,8 @@ def _reference(job: tuple[dict, float]) -> dict:
     return out
 
 
-def measure(samples: int, pct: float, seed: int, workers: int, rtol: float) -> dict:
+def dispersed_runs(samples: int, pct: float, seed: int) -> tuple:
+    """(the sample table, the runs: one dict per sample and gain with its parameter values)."""
     from gimbal_mc import engine
     from gimbal_mc.service.cli import bench_samples
 
@@ -52,17 +53,35 @@ def measure(samples: int, pct: float, seed: int, workers: int, rtol: float) -> d
         df = df.apply(lambda c: getattr(base, c.name) * rng.uniform(1 - pct / 100, 1 + pct / 100, len(c)))
     runs = []
     for gain in (0.0, base.K_s):
-        fast = engine.simulate(df, gain=gain)
         for i in range(samples):
             values = {k: float(df.iloc[i][k]) for k in df.columns} | {"K_s": gain}
-            runs.append({"sample": i, "K_s": gain, "values": values,
-                         "fast": {k: float(fast.iloc[i][k]) for k in COMPARED} | {"status": str(fast.iloc[i]["status"])}})
+            runs.append({"sample": i, "K_s": gain, "values": values})
+    return df, runs
+
+
+def reference_metrics(runs: list, workers: int, rtol: float) -> tuple[list, float]:
+    """(the reference model's metrics for each run, seconds it took)."""
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=workers) as pool:
         refs = list(pool.map(_reference, [(r["values"], rtol) for r in runs], chunksize=4))
-    seconds = time.perf_counter() - t0
-    for r, ref in zip(runs, refs):
-        r["reference"] = ref
+    return refs, time.perf_counter() - t0
+
+
+def fast_metrics(df, runs: list, **options) -> list:
+    """The fast engine's metrics for each run (engine defaults unless ``options`` says)."""
+    from gimbal_mc import engine
+
+    out = []
+    for gain in dict.fromkeys(r["K_s"] for r in runs):
+        fast = engine.simulate(df, gain=gain, **options)
+        out += [{k: float(fast.iloc[i][k]) for k in COMPARED} | {"status": str(fast.iloc[i]["status"])}
+                for i in range(len(df))]
+    return out
+
+
+def compare(runs: list, fast: list, refs: list) -> dict:
+    """The differences of fast against reference, metric by metric, and the mismatched stick counts."""
+    runs = [r | {"fast": f, "reference": ref} for r, f, ref in zip(runs, fast, refs)]
 
     def diff(r, k):
         a, b = r["fast"][k], r["reference"][k]
@@ -70,8 +89,7 @@ def measure(samples: int, pct: float, seed: int, workers: int, rtol: float) -> d
             return 0.0
         return abs(a - b) if not (math.isnan(a) or math.isnan(b)) else math.inf
 
-    out: dict = {"samples": samples, "runs": len(runs), "pct": pct, "seed": seed, "reference_rtol": rtol,
-                 "reference_seconds": seconds, "options": "engine defaults (SimOptions)", "metrics": {}}
+    out: dict = {"runs": len(runs), "metrics": {}}
     for k in ("overshoot_pct", "settling_time_2pct_s", "settling_time_5pct_s", "time_stuck_s"):
         d = np.array([diff(r, k) for r in runs])
         worst = int(np.argmax(d))
@@ -89,6 +107,15 @@ def measure(samples: int, pct: float, seed: int, workers: int, rtol: float) -> d
     out["meets_bars"] = (all(m["runs_over_bar"] == 0 for m in out["metrics"].values() if m["bar"] is not None)
                          and not mismatched)
     return out
+
+
+def measure(samples: int, pct: float, seed: int, workers: int, rtol: float) -> dict:
+    df, runs = dispersed_runs(samples, pct, seed)
+    fast = fast_metrics(df, runs)
+    refs, seconds = reference_metrics(runs, workers, rtol)
+    out = {"samples": samples, "pct": pct, "seed": seed, "reference_rtol": rtol, "reference_seconds": seconds,
+           "options": "engine defaults (SimOptions)"}
+    return out | compare(runs, fast, refs)
 
 
 def main(argv=None) -> int:

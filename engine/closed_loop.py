@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from gimbal_mc.engine._jit import njit
-from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DERR, CFG_DN, CFG_STEP, CFG_VLIM, CFG_ILIM, FILTER_STRIDE,
+from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_RTOL, CFG_BAND, CFG_DERR, CFG_DN, CFG_STEP, CFG_VLIM, CFG_ILIM, FILTER_STRIDE,
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
 from gimbal_mc.engine.control import LIMIT_CURRENT, initial_current, voltage_bounds
@@ -41,7 +41,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
-                              stuck_generator, stuck_slot)
+                              stuck_generator, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.control import command_voltage, limit_margin
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
@@ -582,6 +582,9 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     fscr = np.zeros(ny)
     yt = np.zeros(ny)
     probe = np.zeros(ny)
+    controlled = cfg[CFG_RTOL] < math.inf
+    err_cap = math.inf
+    rejected = 0
     y[I_M, 0] = initial_current(p, cfg, derivative_on_error)
     s = 0.0
     n0 = p[K_T] * y[I_M, 0] - y[T_D, 0]
@@ -618,14 +621,26 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 _jet_stuck_flow(y, h_try, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
                                 bgens[slot], kdir, m, pi, pj, fw, bw, y_new)
             else:
-                h_try, on_grid, whole = step_plan(dahl_step_cap(vals, p_ext, s, dt), grade_h, grade_i, h_left, dt)
+                h_try, on_grid, whole = step_plan(min(dahl_step_cap(vals, p_ext, s, dt), err_cap), grade_h, grade_i,
+                                                  h_left, dt)
                 if on_grid:
-                    jet_step(y, dt, minvs[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
-                             tmp, work, y_new)
+                    minv_used = minvs[mode]
                 else:
                     invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
-                    jet_step(y, h_try, minv_part, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
-                             tmp, work, y_new)
+                    minv_used = minv_part
+                jet_step(y, h_try, minv_used, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
+                         work, y_new)
+                if controlled:
+                    # engine.integrate.simulate_sample's error control, on the values
+                    for j in range(ny):
+                        vals_new[j] = y_new[j, 0]
+                    err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg)
+                    err_cap, err_level = next_step_cap(h_try, err, dt)
+                    if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
+                        rejected += 1
+                        if rejected >= max_events:
+                            return -1
+                        continue
             event = _switched(y_new, p, s, band_now)
             lside = MOTION  # engine.integrate.simulate_sample's saturation events, on the values
             if limits_on and not event:

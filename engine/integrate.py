@@ -25,6 +25,7 @@ import numpy as np
 
 from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
 from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_DN, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM, CFG_ILIM,
+                            CFG_ATOL, CFG_RTOL,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
                             INV_T_DL, N_D, N_EXTENDED, N_PARAMS, SIGMA, T_DL)
@@ -66,6 +67,16 @@ def _transformed_tableau():
 
 
 _G, _A, _C, _M = _transformed_tableau()
+# the embedded second-order solution's weights b_hat, as published (Rang & Angermann 2005),
+# transformed like b: the error estimate is sum (m_i - m_hat_i) u_i
+_B_HAT = np.array([0.37810903145819369, -0.096042292212423178, 0.5, 0.2179332607542295])
+_E = _M - _B_HAT @ np.linalg.inv(np.array([[0.435866521508459, 0, 0, 0],
+                                           [-0.871733043016918, 0.435866521508459, 0, 0],
+                                           [-0.903380570130441, 0.054180672388095, 0.435866521508459, 0],
+                                           [0.242123807060953, -1.223250583904515, 0.545260255335102,
+                                            0.435866521508459]]))
+ROS_E1, ROS_E2, ROS_E3, ROS_E4 = (float(v) for v in _E)
+del _E, _B_HAT
 ROS_GAMMA = float(_G)
 ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43 = (float(_A[1, 0]), float(_A[2, 0]), float(_A[2, 1]),
                                                           float(_A[3, 0]), float(_A[3, 1]), float(_A[3, 2]))
@@ -277,6 +288,71 @@ def ros_step(u, h, minv_t, mi, p, s, cfg, fb, filters, nf, work, ys, f, out):
 
 
 @inline
+def step_error(work, minv_t, h, y, y1, cfg):
+    """The step's local error estimate, scaled: max over states of |err_j| / (atol + rtol*max(|y_j|, |y1_j|));
+    <= 1 accepts the step.
+
+    err = sum (m_i - m_hat_i) u_i, the difference of the step and its embedded second-order
+    solution (u_i in rows 0-3 of ``work`` after ros_step), filtered through (I - gamma h A)^-1
+    = minv/(gamma h) (``minv_t``: the step's stage matrix, transposed). The embedded method is not L-stable (its stability function tends to
+    -0.48 where the main method's tends to 0), so unfiltered, the stiff electrical mode
+    alone would reject every step longer than L_M/R_M; the filter damps it as the step does
+    (Shampine's remedy, as in ode23s and RADAU5).
+    """
+    n = y.shape[0]
+    rtol = cfg[CFG_RTOL]
+    atol = cfg[CFG_ATOL]
+    scale = 1.0 / (ROS_GAMMA * h)
+    worst = 0.0
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += minv_t[j, i] * (ROS_E1 * work[0, j] + ROS_E2 * work[1, j] + ROS_E3 * work[2, j]
+                                       + ROS_E4 * work[3, j])
+        w = atol + rtol * max(abs(y[i]), abs(y1[i]))
+        r = abs(acc) * scale / w
+        if not r <= worst:  # NaN too
+            worst = r
+    return worst
+
+
+#: step-size control: h_new = h * clamp(SAFETY * err^(-1/3), SHRINK_MIN, GROW_MAX)
+ERR_SAFETY = 0.9
+ERR_SHRINK_MIN = 0.2
+ERR_GROW_MAX = 5.0
+
+
+#: error-controlled steps are dt_s/2^level, level <= ERR_MAX_LEVEL: piecewise constant in the
+#: parameters, so finite differences of a run see the steps the run took (which the jets hold
+#: fixed), and their stage matrices can be kept, by mode and level (the first ERR_CACHED_LEVELS)
+ERR_MAX_LEVEL = 20
+ERR_CACHED_LEVELS = 12
+
+
+@inline
+def next_step_cap(h, err, dt):
+    """The step-size cap after a step of h with scaled error err (a third-order method),
+    rounded down to dt/2^level: (cap, level)."""
+    if err == 0.0:
+        f = ERR_GROW_MAX
+    elif err > 0.0:
+        f = min(ERR_GROW_MAX, max(ERR_SHRINK_MIN, ERR_SAFETY * err ** (-1.0 / 3.0)))
+    else:
+        return math.ldexp(dt, -ERR_MAX_LEVEL), ERR_MAX_LEVEL  # not finite: the finite check stops the run
+    want = h * f
+    if want >= dt:
+        return math.inf, 0
+    level = min(ERR_MAX_LEVEL, int(math.ceil(math.log2(dt / want))))
+    return math.ldexp(dt, -level), level
+
+
+@inline
+def level_slot(mode, level):
+    """The stage-matrix stack's slot of an error-controlled step (after the grid and PARTIAL slots)."""
+    return PARTIAL + 1 + mode * ERR_CACHED_LEVELS + level - 1
+
+
+@inline
 def copy_state(src, dst):
     """dst[:] = src, element by element (a slice assignment may allocate a temporary)."""
     for j in range(src.shape[0]):
@@ -339,6 +415,9 @@ def grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next):
 DAHL_STEP = 0.25
 #: ... floored at this fraction of dt_s, which bounds the cost of a pathological run
 DAHL_STEP_FLOOR = 1e-3
+#: a step this small (a fraction of dt_s) is accepted whatever its error estimate, which
+#: bounds the cost of a run the tolerances cannot be met on (it counts its rejections too)
+ERR_STEP_FLOOR = 1e-6
 
 
 @inline
@@ -363,7 +442,7 @@ def step_plan(cap, grade_h, grade_i, h_left, dt):
         h = h_left  # the horizon's last, shorter step, or the rest of a cut grid step
     else:
         h = dt
-    if cap < h:
+    if cap < h and h - cap > 1e-9 * dt:  # (a cap within round-off of the rest takes the rest: no sliver step)
         return cap, False, False
     return h, h == dt and grade_h == 0.0, True
 
@@ -683,7 +762,10 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     n_modes = N_MODES if limits_on else 2
     lim_events = 0
     jacs = np.zeros((N_MODES, ny, ny))
-    minvs = np.zeros((N_MODES + 1, ny, ny))  # one stack: choosing between two arrays costs reference counting
+    # one stack: choosing between two arrays costs reference counting. Slots: the grid step
+    # per mode, PARTIAL, then the error-controlled levels per mode (level_slot), built on use
+    minvs = np.empty((N_MODES + 1 + N_MODES * ERR_CACHED_LEVELS, ny, ny))
+    level_built = np.zeros(N_MODES * ERR_CACHED_LEVELS, dtype=np.bool_)
     mwork = np.zeros((ny, ny))
     for mode in range(n_modes):
         linear_part(p, cfg, mode, fb, filters, nf, jacs[mode])
@@ -695,6 +777,10 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     lwork = np.zeros((2, ny + 1, ny + 1))
     fw = np.zeros((4, ny + 1))
     yt = np.zeros(ny)
+    controlled = cfg[CFG_RTOL] < math.inf
+    err_cap = math.inf  # the error control's step-size cap (step_error, next_step_cap)
+    err_level = 0
+    rejected = 0
     y[I_M] = initial_current(p, cfg, derivative_on_error)
     r = cfg[CFG_STEP]
     q = cfg[CFG_Q]
@@ -734,12 +820,28 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 whole = True
                 stuck_flow(lads[slot], levels[slot], gens[slot], dt, y, h_try, fw, y_new)
             else:
-                h_try, on_grid, whole = step_plan(dahl_step_cap(y, p, s, dt), grade_h, grade_i, h_left, dt)
+                h_try, on_grid, whole = step_plan(min(dahl_step_cap(y, p, s, dt), err_cap), grade_h, grade_i, h_left,
+                                                  dt)
                 mi = mode
                 if not on_grid:
-                    invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
-                    mi = PARTIAL
+                    if h_try == err_cap and 0 < err_level <= ERR_CACHED_LEVELS:
+                        mi = level_slot(mode, err_level)
+                        if not level_built[mi - PARTIAL - 1]:
+                            invert_stage_matrix(jacs[mode], h_try, mwork, minvs[mi])
+                            level_built[mi - PARTIAL - 1] = True
+                    else:
+                        invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
+                        mi = PARTIAL
                 ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
+                if controlled:
+                    err = step_error(work, minvs[mi], h_try, y, y_new, cfg)
+                    err_cap, err_level = next_step_cap(h_try, err, dt)
+                    if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
+                        rejected += 1
+                        if rejected >= max_events:
+                            status = ST_EVENT_LIMIT
+                            break
+                        continue  # retaken smaller
             event = switched(y_new, p, s, band_now)
             lside = MOTION
             if limits_on and not event:

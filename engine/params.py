@@ -272,6 +272,11 @@ def preset_options(name: str) -> dict[str, Any]:
 
 
 _CALIBRATED = calibrated_model_options()
+
+#: the slipping steps' default local error tolerances (SimOptions.rtol, atol), chosen to meet
+#: the accuracy bar of docs/MODEL.md ("Accuracy") at the least cost
+DEFAULT_RTOL = 1e-4
+DEFAULT_ATOL = 1e-9
 #: the model with none of the calibrated choices: derivative on rate, no voltage limit, the
 #: exact Karnopp stick-slip (zero-width band); pass as ``**EXACT_MODEL_OPTIONS``
 EXACT_MODEL_OPTIONS: dict[str, Any] = {"derivative": "rate", "v_limit_V": math.inf, "i_limit_A": math.inf,
@@ -320,6 +325,12 @@ class SimOptions:
     # measured angle (``derivative``); tau_d = 1/N. inf (default) = the ideal derivative,
     # the paper's PID as printed (docs/MODEL.md)
     derivative_filter_N: float = _CALIBRATED["derivative_filter_N"]
+    # local error tolerances of the slipping steps (dt_s is then the largest step): a step
+    # whose embedded error estimate exceeds atol + rtol*|y| per state is retaken smaller
+    # (docs/MODEL.md, "Numerics"); rtol = inf takes every step at dt_s. Stuck intervals are
+    # exact whatever these are.
+    rtol: float = DEFAULT_RTOL
+    atol: float = DEFAULT_ATOL
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -357,6 +368,11 @@ class SimOptions:
                 and not math.isnan(self.derivative_filter_N)):
             raise ParameterError("derivative_filter_N", f"must be > 0 (inf for none), got {self.derivative_filter_N!r}",
                                  "> 0 1/s, or inf for the ideal derivative")
+        if not (isinstance(self.rtol, (int, float)) and self.rtol >= 1e-12 and not math.isnan(self.rtol)):
+            raise ParameterError("rtol", f"must be >= 1e-12 (inf: fixed steps of dt_s), got {self.rtol!r}",
+                                 ">= 1e-12, or inf for fixed steps")
+        if not (isinstance(self.atol, (int, float)) and math.isfinite(self.atol) and self.atol > 0):
+            raise ParameterError("atol", f"must be a finite number > 0, got {self.atol!r}", "> 0")
         if not (isinstance(self.max_events, int) and self.max_events >= 1):
             raise ParameterError("max_events", f"got {self.max_events!r}", "integer >= 1")
 

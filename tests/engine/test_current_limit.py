@@ -11,6 +11,8 @@ it: their accuracy across transitions is first order in dt_s, a documented limit
 as such below.
 """
 
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -129,11 +131,14 @@ def test_jets_across_saturation_transitions_are_first_order_accurate_only():
     follow). The jets are exact before the first transition and converge to the
     differences only as O(dt_s) after it: measured 5.3 % of peak at dt_s = 0.05 s, 1.0 % at
     0.01 s. This test holds that: exact before, within 8 % at 0.05 s, and better by at
-    least 3x at 0.01 s, so a regression or a fix both show."""
+    least 3x at 0.01 s, so a regression or a fix both show. That is the fixed-step scheme
+    (rtol = inf). With the slipping steps error-controlled at the default tolerance the steps
+    around each transition shrink, and at dt_s = 0.05 s the jets agree to 0.34 % of peak
+    (held to 1 %)."""
     p = plant(K_s=0.0)
     errs = []
-    for dt in (0.05, 0.01):
-        kw = dict(t_end_s=30.0, dt_out_s=0.1, dt_s=dt, **LIMITS)
+    for dt, rtol in ((0.05, math.inf), (0.01, math.inf), (0.05, None)):
+        kw = dict(t_end_s=30.0, dt_out_s=0.1, dt_s=dt, **LIMITS) | ({} if rtol is None else {"rtol": rtol})
         cl = engine.trajectory(p, sensitivity="closed_loop", order=1, sensitivity_params=("K_V",), **kw)
         fd = _beta_differences(p, "K_V", lambda q: engine.trajectory(q, sensitivity=None, **kw).beta_rad.to_numpy(),
                                1e-4)
@@ -144,6 +149,7 @@ def test_jets_across_saturation_transitions_are_first_order_accurate_only():
         errs.append(np.abs(fd - sens).max() / peak)
     assert errs[0] <= 0.08
     assert errs[1] <= errs[0] / 3
+    assert errs[2] <= 0.01
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan")])

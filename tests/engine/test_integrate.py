@@ -103,3 +103,49 @@ def test_decimated_trajectories_of_chosen_samples_match_single_runs():
     one = engine.trajectory({k: s.iloc[4][k] for k in s.columns}, gain=50.0, t_end_s=30.0, dt_out_s=1.0,
                             sensitivity=None)
     np.testing.assert_array_equal(traj[traj["sample"] == 4].drop(columns="sample").to_numpy(), one.to_numpy())
+
+
+# --------------------------------------------------------------- error-controlled slipping
+
+#: a grazing stick (issue 13's accuracy benchmark, sample 63 at the W gain): the robust
+#: paper-fit's constants with these frictions, pinned so that a recalibration cannot move
+#: the case. At fixed 0.05 s steps its angle at the fifth stick was 1.8e-5 rad off, so the
+#: integrator's slow ramp reached the holding limit at 147 s and the gimbal broke away a
+#: sixth time; the reference stays stuck to the horizon.
+GRAZING = {"K_V": 84.66952810966484, "T_C": 7.429386965808134, "T_DL": 20.70394130250798,
+           "T_S": 10.536900128567353, "sigma": 961.3276441197568, "R_M": 100.0, "L_M": 0.1,
+           "K_BEMF": 0.028020326833766675, "K_T": 9.64923902465599, "J_A": 1188.4353133216352,
+           "Kp": 7430.0, "Ki": 250.0, "Kd": 17530.0, "K_s": -271192.69952005486, "n_D": 2.0}
+GRAZING_OPTIONS = {"derivative": "error", "stick_band_rad_s": 1e-3, "v_limit_V": float("inf"),
+                   "i_limit_A": float("inf"), "derivative_filter_N": float("inf")}
+
+
+@pytest.mark.slow
+def test_error_control_converges_to_the_reference_and_gets_the_grazing_stick_right():
+    """Against the reference (Radau, rtol 1e-10): fixed steps miscount the sticks, the
+    default tolerance counts them right, and each tenfold tighter rtol brings the stuck time
+    and the 2 % settling time closer. Measured errors (stuck time, 2 % settling, overshoot):
+    fixed 2.36 s, 6.3e-4 s, 7.9e-5 pp; rtol 1e-4: 1.7e-3 s, 3.3e-5 s, 8.0e-5 pp; 1e-5: 2.5e-4 s,
+    7.5e-6 s, 1.6e-5 pp; 1e-6: 4.7e-6 s, 1.0e-6 s, 1.4e-6 pp."""
+    p = load_preset().replace(**GRAZING)
+    ref = reference_run(p, make_options(**GRAZING_OPTIONS)).metrics
+    assert ref["stick_count"] == 5
+
+    def run(rtol):
+        return engine.simulate(None, preset=p, rtol=rtol, **GRAZING_OPTIONS).iloc[0]
+
+    fixed, default, tight = run(float("inf")), run(make_options().rtol), run(1e-6)
+    assert fixed.stick_count == 6, "the case no longer exercises the grazing stick"
+    assert default.stick_count == tight.stick_count == 5
+    stuck_err = [abs(m.time_stuck_s - ref["time_stuck_s"]) for m in (fixed, default, tight)]
+    assert stuck_err[0] > 1.0 and stuck_err[1] < 1e-2 and stuck_err[2] < stuck_err[1] / 10
+    assert abs(tight.settling_time_2pct_s - ref["settling_time_2pct_s"]) <= 5e-6
+    assert abs(tight.overshoot_pct - ref["overshoot_pct"]) <= 1e-5
+
+
+@pytest.mark.parametrize("name,bad", [("rtol", 0.0), ("rtol", -1e-4), ("rtol", float("nan")), ("rtol", 1e-13),
+                                      ("atol", 0.0), ("atol", float("inf")), ("atol", float("nan"))])
+def test_a_bad_tolerance_names_the_field(name, bad):
+    from gimbal_mc.engine.params import ParameterError
+    with pytest.raises(ParameterError, match=name):
+        make_options(**{name: bad})

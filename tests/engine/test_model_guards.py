@@ -263,6 +263,12 @@ DT_OUT = 0.05  # every grid point
 #: of 4 moves I_M by 4e-10, a 1e-9 change of one coefficient by 1.7e-9 (see the test), so a
 #: 1e-9 tolerance would pass both.
 VALUE_RTOL = 1e-11
+#: ... except at the first output point after a stick, where the current is still in the
+#: L_M/R_M = 1 ms transient of the voltage jump (Kd*band) at a stick in the velocity band and
+#: moves at up to ~180 A/s: there the ulps at which the two engines' event searches stop
+#: (about 2e-11 s) show as 3e-9 A (measured 4.7e-11 of the column's size with the slipping
+#: steps error-controlled, at t = 139.4 s; the next point agrees to 1e-14 again).
+AFTER_STICK_RTOL = 1e-9
 
 
 @pytest.fixture(scope="module", params=["K_s=0", "K_s=preset"])
@@ -290,10 +296,14 @@ def test_float_and_jet_values_agree_on_a_run_that_sticks(float_and_jet):
     # stuck on the same samples: both set beta_dot to exactly 0 at a stick and keep it there
     np.testing.assert_array_equal(fast.beta_dot_rad_s.to_numpy() == 0.0, jet.beta_dot_rad_s.to_numpy() == 0.0)
     after_impulse = fast.t_s.to_numpy() >= 1.0  # I_M starts at Kd*step/L_M (~1.8e5 A): not its size
+    stuck = fast.beta_dot_rad_s.to_numpy() == 0.0
+    first_after_stick = np.zeros(len(stuck), dtype=bool)
+    first_after_stick[1:] = stuck[1:] & ~stuck[:-1]
+    tol = np.where(first_after_stick, AFTER_STICK_RTOL, VALUE_RTOL)
     for col in VALUE_COLUMNS:
         f, j = fast[col].to_numpy(), jet[col].to_numpy()
         size = np.abs(f[after_impulse]).max()
         err = np.abs(f - j) / (np.abs(f) + size)
-        k = int(np.argmax(err))
-        assert err[k] <= VALUE_RTOL, (f"{col}: float {f[k]!r} vs jet {j[k]!r} at t = {fast.t_s[k]} s "
+        k = int(np.argmax(err / tol))
+        assert err[k] <= tol[k], (f"{col}: float {f[k]!r} vs jet {j[k]!r} at t = {fast.t_s[k]} s "
                                       f"({err[k]:.2e} of the value plus the column's size {size:.3g})")
