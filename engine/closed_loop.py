@@ -41,7 +41,8 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
-                              stuck_generator, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR)
+                              stuck_generator, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR,
+                              dense_state)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.control import command_voltage, limit_margin
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
@@ -512,11 +513,13 @@ def _jet_stuck_flow(y, h, dt, lad, lev, gen, blad, blev, bgen, kdir, m, pi, pj, 
 
 
 @njit
-def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, max_events, out_every, order,
-             rec):
+def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, max_events, out_every, dt_out,
+             order, rec):
     """Integrate one sample in jets; record [t, value and jets of I_M, beta, beta_dot, T_D, V_M].
 
-    rec: (n_out, 1 + 5*K) float array. alphas: codes of the differentiated parameters.
+    rec: (n_out, 1 + 5*K) float array, every out_every-th grid point or, with out_every = 0, at
+    t = j*dt_out (engine.integrate.dense_state on every jet component). alphas: codes of the
+    differentiated parameters.
     Returns the number of events (or -1 when it stopped at max_events or a non-finite state).
     """
     m = alphas.shape[0]
@@ -593,6 +596,11 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     f = js[0]
     jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
     _record_jets(rec, 0, 0.0, y, tmp[10], kk)
+    dense = out_every == 0
+    j_out = 1
+    yd = np.zeros((ny, kk))
+    f0 = np.zeros((ny, kk))
+    f1 = np.zeros((ny, kk))
     events = 0
     t = 0.0
     grade_h = 0.0  # engine.integrate.simulate_sample's graded sub-steps after a switch
@@ -634,7 +642,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                     # engine.integrate.simulate_sample's error control, on the values
                     for j in range(ny):
                         vals_new[j] = y_new[j, 0]
-                    err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg)
+                    err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb)
                     err_cap, err_level = next_step_cap(h_try, err, dt)
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
                         rejected += 1
@@ -681,6 +689,20 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 for q in range(kk):
                     y_new[I_M, q] = y[I_M, q] * decay
                 y_new[I_M, 0] = i_new
+            if dense:
+                while j_out < rec.shape[0] and j_out * dt_out <= t + h + 1e-9 * dt:
+                    tau = min(max(j_out * dt_out - t, 0.0), h)
+                    if slot >= 0:
+                        _jet_stuck_flow(y, tau, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
+                                        bgens[slot], kdir, m, pi, pj, fw, bw, yd)
+                    else:
+                        jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f0)
+                        jet_rhs(y_new, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f1)
+                        for q in range(kk):
+                            dense_state(y[:, q], y_new[:, q], f0[:, q], f1[:, q], tau, h, yd[:, q])
+                    jet_rhs(yd, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f0)  # V_M into tmp[10]
+                    _record_jets(rec, j_out, j_out * dt_out, yd, tmp[10], kk)
+                    j_out += 1
             t += h
             y[:, :] = y_new
             if event and band_now > 0.0 and abs(p[K_T] * y[I_M, 0] - y[T_D, 0]) > max(p[T_S], p[T_C]):
@@ -695,7 +717,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                     return -1
         if not math.isfinite(y[BETA, 0]):
             return -1
-        if (k + 1) % out_every == 0:
+        if not dense and (k + 1) % out_every == 0:
             jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # leaves V_M in tmp[10]
             _record_jets(rec, (k + 1) // out_every, min((k + 1) * dt, t_end), y, tmp[10], kk)
     return events
@@ -725,18 +747,16 @@ def closed_loop_trajectory(p: Parameters, opts: SimOptions, *, dt_out_s: float, 
         codes = codes[:0]
         fb_rel = -1
     alphas = np.array([SENSITIVITY_PARAMS.index(a) for a in params], dtype=np.int64)
-    out_every = max(1, int(round(dt_out_s / opts.dt_s)))
-    if abs(out_every * opts.dt_s - dt_out_s) > 1e-9 * dt_out_s:
-        raise ParameterError("dt_out_s", f"{dt_out_s} is not a multiple of dt_s={opts.dt_s}",
-                             f"a multiple of {opts.dt_s}")
+    from gimbal_mc.engine.simulate import output_grid
+
+    out_every, n_out = output_grid(opts, dt_out_s)
     m = len(params)
     pairs = [(i, j) for i in range(m) for j in range(i, m)] if order == 2 else []
     kk = 1 + m + len(pairs)
-    n_out = opts.n_steps // out_every + 1
     rec = np.full((n_out, 1 + 5 * kk), np.nan)
     table = np.array([getattr(p, n) for n in PARAMETER_NAMES], dtype=np.float64)
     run_jets(table, alphas, pack_options(opts), opts.derivative == "error", fb_rel, codes, opts.n_steps, opts.dt_s,
-             opts.t_end_s, opts.max_events, out_every, order, rec)
+             opts.t_end_s, opts.max_events, out_every, float(dt_out_s), order, rec)
     value_cols = ["I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]
     states = list(STATE_NAMES) + ["V_M"]
     data = {"t_s": rec[:, 0]}

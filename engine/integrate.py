@@ -1,7 +1,8 @@
 """The fast batch integrator: a linearly implicit Rosenbrock-W method, events inside steps.
 
 Per sample, the augmented state y = [I_M, beta, beta_dot, T_D, z, filters...] is
-advanced on a fixed grid of step h = dt_s by ROS34PW2, whose stage matrix
+advanced on a grid of step dt_s; while slipping by ROS34PW2 steps of at most dt_s, whose
+size the embedded error estimate controls (step_error: steps of dt_s/2^level), with a stage matrix
 (I - gamma*h*A)^-1 is built once per sample and mode from the closed loop's linear
 part A: the stiff electrical pole -R_M/L_M and its 1/L_M coupling to the controller
 are treated implicitly, so h is set by the mechanics, not by L_M/R_M. While stuck the loop
@@ -288,7 +289,7 @@ def ros_step(u, h, minv_t, mi, p, s, cfg, fb, filters, nf, work, ys, f, out):
 
 
 @inline
-def step_error(work, minv_t, h, y, y1, cfg):
+def step_error(work, minv_t, h, y, y1, cfg, fb):
     """The step's local error estimate, scaled: max over states of |err_j| / (atol + rtol*max(|y_j|, |y1_j|));
     <= 1 accepts the step.
 
@@ -304,7 +305,16 @@ def step_error(work, minv_t, h, y, y1, cfg):
     atol = cfg[CFG_ATOL]
     scale = 1.0 / (ROS_GAMMA * h)
     worst = 0.0
+    # only the states that act on the loop are controlled: the plant, the integrator, the
+    # fed-back filter and the derivative filter. The other plant-form filters are outputs
+    # (trajectory(sensitivity="plant")); controlling them too made the response depend on
+    # whether they were recorded. They enter no row of the loop's (block-triangular) stage
+    # matrix, so the controlled rows' estimates do not see them either.
+    filters_end = n - 1 if cfg[CFG_DN] < math.inf else n
+    fb_lo = N_BASE + ((fb - N_BASE) // FILTER_STRIDE) * FILTER_STRIDE if fb >= 0 else n
     for i in range(n):
+        if N_BASE <= i < filters_end and not (fb_lo <= i < fb_lo + FILTER_STRIDE):
+            continue
         acc = 0.0
         for j in range(n):
             acc += minv_t[j, i] * (ROS_E1 * work[0, j] + ROS_E2 * work[1, j] + ROS_E3 * work[2, j]
@@ -742,11 +752,13 @@ def sign(x):
 
 @njit
 def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, dt, t_end, max_events,
-                    rec, out_every, metrics_row):
+                    rec, out_every, dt_out, metrics_row):
     """Integrate one sample; write its metrics; return (status code or -1, event count).
 
     ``fb_rel``: index of the fed-back filter state relative to N_BASE (< 0: none).
-    ``rec``: (n_out, n_cols) trajectory record or a (0, 0) array for none.
+    ``rec``: (n_out, n_cols) trajectory record or a (0, 0) array for none: every
+    ``out_every``-th grid point, or with out_every = 0 at t = j*dt_out (dense output,
+    :func:`dense_state`).
     """
     fb = N_BASE + fb_rel if (fb_rel >= 0 and p[K_S] != 0.0) else -1
     ny = N_BASE + FILTER_STRIDE * nf + (1 if cfg[CFG_DN] < math.inf else 0)  # + the derivative filter
@@ -793,6 +805,10 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     v_prev = applied_voltage(y, p, cfg, fb)
     metrics_start(acc, y[BETA], v_prev, y[I_M])
     recording = rec.shape[0] > 0
+    dense = recording and out_every == 0
+    j_out = 1  # the next dense output point
+    f0 = np.zeros(ny)
+    f1 = np.zeros(ny)
     if recording:
         _record(rec, 0, 0.0, y, v_prev, nf)
     events = 1 if s != 0.0 else 0  # a breakaway at t = 0 (the derivative impulse) is an event too
@@ -834,7 +850,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                         mi = PARTIAL
                 ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
                 if controlled:
-                    err = step_error(work, minvs[mi], h_try, y, y_new, cfg)
+                    err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb)
                     err_cap, err_level = next_step_cap(h_try, err, dt)
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
                         rejected += 1
@@ -869,6 +885,17 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             v_new = applied_voltage(y_new, p, cfg, fb)
             metrics_update(acc, t, h, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
                            y_new[I_M], r, q, rw, s == 0.0)
+            if dense:
+                while j_out < rec.shape[0] and j_out * dt_out <= t + h + 1e-9 * dt:
+                    tau = min(max(j_out * dt_out - t, 0.0), h)
+                    if slot >= 0:
+                        stuck_flow(lads[slot], levels[slot], gens[slot], dt, y, tau, fw, yt)
+                    else:
+                        closed_loop_rhs(y, p, s, cfg, fb, filters, nf, f0)
+                        closed_loop_rhs(y_new, p, s, cfg, fb, filters, nf, f1)
+                        dense_state(y, y_new, f0, f1, tau, h, yt)
+                    _record(rec, j_out, j_out * dt_out, yt, applied_voltage(yt, p, cfg, fb), nf)
+                    j_out += 1
             t += h
             v_prev = v_new
             for j in range(ny):
@@ -901,19 +928,35 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
         if abs(y[BETA]) > cfg[CFG_DIV]:
             status = ST_DIVERGED
             break
-        if recording and (k + 1) % out_every == 0:
+        if recording and not dense and (k + 1) % out_every == 0:
             # the grid time itself, not the running sum of (sub-)steps, which drifts by ulps
             _record(rec, (k + 1) // out_every, min((k + 1) * dt, t_end), y, v_prev, nf)
     if status >= 0:
         for j in range(N_METRICS):
             metrics_row[j] = math.nan
         if recording:
-            row = (k + 1) // out_every + 1
+            row = j_out if dense else (k + 1) // out_every + 1
             for i in range(row, rec.shape[0]):
                 for j in range(rec.shape[1]):
                     rec[i, j] = math.nan
         return status, events
     return metrics_finish(acc, y[BETA], r, metrics_row), events
+
+
+@inline
+def dense_state(y0, y1, f0, f1, tau, h, out):
+    """The state tau into a step of h from y0 to y1 (rates f0, f1 at its ends): the cubic
+    Hermite interpolant, third-order like the step, exact at both ends. (Stuck steps are
+    interpolated on their exact flow instead.)"""
+    th = tau / h
+    t2 = th * th
+    t3 = t2 * th
+    h00 = 2.0 * t3 - 3.0 * t2 + 1.0
+    h10 = (t3 - 2.0 * t2 + th) * h
+    h01 = -2.0 * t3 + 3.0 * t2
+    h11 = (t3 - t2) * h
+    for j in range(y0.shape[0]):
+        out[j] = h00 * y0[j] + h10 * f0[j] + h01 * y1[j] + h11 * f1[j]
 
 
 @borrow
@@ -930,7 +973,7 @@ def _record(rec, row, t, y, v, nf):
 
 @pjit
 def run_batch(table, cfg, derivative_on_error, fb_rel, filters, always_filters, n_steps, dt, t_end, max_events,
-              rec_slot, records, out_every, metrics, status, events):
+              rec_slot, records, out_every, dt_out, metrics, status, events):
     """Integrate every row of ``table`` (n, N_PARAMS) in parallel.
 
     Writes ``metrics`` (n, N_METRICS), ``status`` (n,) int8 and ``events`` (n,) int64.
@@ -944,6 +987,6 @@ def run_batch(table, cfg, derivative_on_error, fb_rel, filters, always_filters, 
         nf = nf_all if (always_filters or p[K_S] != 0.0) else 0
         rec = records[rec_slot[i]] if rec_slot[i] >= 0 else empty
         st, ev = simulate_sample(p, cfg, derivative_on_error, fb_rel if nf > 0 else -1, filters, nf, n_steps, dt,
-                                 t_end, max_events, rec, out_every, metrics[i])
+                                 t_end, max_events, rec, out_every, dt_out, metrics[i])
         status[i] = st
         events[i] = ev

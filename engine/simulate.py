@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -21,21 +23,31 @@ def _base_parameters(preset: str | Parameters) -> Parameters:
     return load_preset(preset)
 
 
+def output_grid(opts: SimOptions, dt_out_s: float | None) -> tuple[int, int]:
+    """(out_every, n_out) of an output grid of dt_out_s (None: every step): every out_every-th
+    step when dt_out_s is a multiple of dt_s, else out_every = 0, the kernels' dense output
+    at t = j*dt_out_s (j < n_out, t <= t_end_s)."""
+    if dt_out_s is None:
+        return 1, opts.n_steps + 1
+    if not (isinstance(dt_out_s, (int, float)) and math.isfinite(dt_out_s) and dt_out_s > 0):
+        raise ParameterError("dt_out_s", f"must be a finite number > 0, got {dt_out_s!r}", "> 0 s")
+    every = int(round(dt_out_s / opts.dt_s))
+    if every >= 1 and abs(every * opts.dt_s - dt_out_s) <= 1e-9 * dt_out_s:
+        return every, opts.n_steps // every + 1
+    return 0, int(math.floor(opts.t_end_s / dt_out_s * (1.0 + 1e-12))) + 1
+
+
 def run_table(table: np.ndarray, opts: SimOptions, *, record: Sequence[int] = (), dt_out_s: float | None = None,
               always_filters: bool = False) -> dict[str, np.ndarray]:
     """Run a validated (n, N_PARAMS) table. Returns metrics, status, events and records.
 
     ``records`` has shape (len(record), n_out, 6 + 4*n_filters): REC_BASE columns then
-    the plant-form filter states, on a grid of ``dt_out_s`` (a multiple of dt_s).
+    the plant-form filter states, on a grid of ``dt_out_s`` (any step: :func:`output_grid`).
     """
     n = table.shape[0]
     codes, fb_rel = filter_codes(opts)
-    out_every = 1 if dt_out_s is None else max(1, int(round(dt_out_s / opts.dt_s)))
-    if dt_out_s is not None and abs(out_every * opts.dt_s - dt_out_s) > 1e-9 * dt_out_s:
-        raise ParameterError("dt_out_s", f"{dt_out_s} is not a multiple of dt_s={opts.dt_s}",
-                             f"a multiple of {opts.dt_s}")
+    out_every, n_out = output_grid(opts, dt_out_s)
     n_steps = opts.n_steps
-    n_out = n_steps // out_every + 1
     rec_slot = np.full(n, -1, dtype=np.int64)
     for slot, i in enumerate(record):
         if not 0 <= i < n:
@@ -47,7 +59,7 @@ def run_table(table: np.ndarray, opts: SimOptions, *, record: Sequence[int] = ()
     events = np.empty(n, dtype=np.int64)
     run_batch(np.ascontiguousarray(table), pack_options(opts), opts.derivative == "error", fb_rel, codes,
               always_filters, n_steps, opts.dt_s, opts.t_end_s, opts.max_events, rec_slot, records, out_every,
-              metrics, status, events)
+              float(dt_out_s or opts.dt_s), metrics, status, events)
     return {"metrics": metrics, "status": status, "events": events, "records": records, "filters": codes}
 
 
@@ -76,7 +88,7 @@ def simulate_with_trajectories(samples: Any = None, *, record: Sequence[int], dt
 
     Returns (metrics, trajectories); trajectories is long format: ``sample`` (position
     in ``samples``) then the trajectory columns of :func:`trajectory` (states only), on a
-    grid of ``dt_out_s`` (a multiple of dt_s). Memory is O(len(record) x steps/decimation).
+    grid of ``dt_out_s`` (any step; between the integrator's steps the state is interpolated). Memory is O(len(record) x steps/decimation).
     """
     base = _base_parameters(preset)
     opts = make_options(t_end_s=t_end_s, **_with_preset_options(preset, options))
@@ -187,5 +199,4 @@ def trajectory(params: Parameters | Mapping[str, float] | None = None, *, preset
 
 
 def _grid(opts: SimOptions, dt_out_s: float) -> np.ndarray:
-    n = int(round(opts.t_end_s / dt_out_s))
-    return np.arange(n + 1) * dt_out_s
+    return np.arange(output_grid(opts, dt_out_s)[1]) * dt_out_s

@@ -91,8 +91,11 @@ def test_trajectory_columns_and_grid():
     # while the gimbal moves forward, more viscous friction slows it: d(beta_dot)/dK_V < 0
     moving = traj.beta_dot_rad_s > 1e-3
     assert moving.any() and (traj.dbeta_dot_dK_V[moving & (traj.t_s < 5.0)] < 0).all()
+    # not a multiple of dt_s: dense output (it used to be refused)
+    odd = engine.trajectory(dt_out_s=0.07, t_end_s=1.0)
+    np.testing.assert_allclose(odd.t_s, np.arange(15) * 0.07, atol=1e-12)
     with pytest.raises(engine.ParameterError, match="dt_out_s"):
-        engine.trajectory(dt_out_s=0.07)
+        engine.trajectory(dt_out_s=-0.07)
 
 
 def test_decimated_trajectories_of_chosen_samples_match_single_runs():
@@ -149,3 +152,67 @@ def test_a_bad_tolerance_names_the_field(name, bad):
     from gimbal_mc.engine.params import ParameterError
     with pytest.raises(ParameterError, match=name):
         make_options(**{name: bad})
+
+
+# --------------------------------------------------------------- dense output
+
+def test_dense_output_on_a_grid_that_is_not_a_multiple_of_the_step():
+    """dt_out_s = 0.03 s with dt_s = 0.05 s (it used to be refused): between the steps the
+    state is the step's cubic Hermite interpolant, or the exact flow while stuck. It equals
+    the grid record where the grids meet, and the reference model's trajectory on the same
+    grid everywhere else (the default preset over 40 s: sticks and breaks away)."""
+    p = load_preset()
+    kw = dict(t_end_s=40.0)
+    dense = engine.trajectory(p, dt_out_s=0.03, **kw)
+    assert len(dense) == 1334 and dense.t_s.iloc[1] == 0.03 and dense.t_s.iloc[-1] <= 40.0
+    assert (dense.beta_dot_rad_s == 0.0).any() and (dense.beta_dot_rad_s != 0.0).any()
+    grid = engine.trajectory(p, dt_out_s=0.15, **kw)
+    cols = ["I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]
+    shared = dense.iloc[::5].reset_index(drop=True)
+    np.testing.assert_allclose(shared.t_s.to_numpy(), grid.t_s.to_numpy()[:len(shared)], rtol=1e-12)
+    after = shared.t_s.to_numpy() >= 1.0
+    for c in cols:
+        a, b = shared[c].to_numpy()[after], grid[c].to_numpy()[:len(shared)][after]
+        assert np.abs(a - b).max() <= 1e-9 * (np.abs(b).max() + 1.0), c
+    ref = engine.trajectory(p, reference=True, dt_out_s=0.03, **kw)
+    assert len(ref) == len(dense)
+    assert np.abs(dense.beta_rad - ref.beta_rad).max() <= 1e-4
+    assert np.abs(dense.beta_dot_rad_s - ref.beta_dot_rad_s).max() <= 1e-3
+
+
+def test_dense_output_of_the_jets_equals_the_float_engine_and_its_differences():
+    from gimbal_mc.engine.closed_loop import closed_loop_trajectory
+
+    p = load_preset()
+    opts = make_options(t_end_s=40.0)
+    fast = engine.trajectory(p, dt_out_s=0.03, t_end_s=40.0)
+    jet = closed_loop_trajectory(p, opts, dt_out_s=0.03, params=("K_V", "T_C"), order=1)
+    after = fast.t_s.to_numpy() >= 1.0
+    for c in ["I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf"]:
+        a, b = fast[c].to_numpy()[after], jet[c].to_numpy()[after]
+        assert np.abs(a - b).max() <= 1e-8 * (np.abs(a).max() + 1.0), c
+    h = 1e-4 * p.T_C
+    fd = (engine.trajectory(p.replace(T_C=p.T_C + h), dt_out_s=0.03, t_end_s=40.0).beta_rad.to_numpy()
+          - engine.trajectory(p.replace(T_C=p.T_C - h), dt_out_s=0.03, t_end_s=40.0).beta_rad.to_numpy()) / (2 * h)
+    sens = jet.dbeta_dT_C.to_numpy()
+    assert np.abs(fd - sens).max() <= 1e-3 * np.abs(sens).max()
+
+
+def test_a_bad_output_step_names_the_field():
+    from gimbal_mc.engine.params import ParameterError
+    for bad in (0.0, -0.1, float("nan"), float("inf")):
+        with pytest.raises(ParameterError, match="dt_out_s"):
+            engine.trajectory(load_preset(), dt_out_s=bad, t_end_s=1.0)
+
+
+@pytest.mark.parametrize("gain", [0.0, None])
+def test_recorded_plant_sensitivities_do_not_change_the_response(gain):
+    """The plant-form filters that are only recorded (sensitivity="plant": all three) are
+    outputs: the error control must not look at them. It did at first, and the response with
+    them recorded moved by up to 0.1 A from the one without."""
+    p = load_preset()
+    kw = dict(gain=gain, dt_out_s=0.05, t_end_s=60.0)
+    recorded = engine.trajectory(p, sensitivity="plant", **kw)
+    bare = engine.trajectory(p, sensitivity=None, **kw)
+    for c in ["I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]:
+        np.testing.assert_array_equal(recorded[c].to_numpy(), bare[c].to_numpy(), err_msg=c)
