@@ -35,7 +35,7 @@ from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BE
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
 from gimbal_mc.engine.control import LIMIT_CURRENT, initial_current, voltage_bounds
-from gimbal_mc.engine.kernel_inputs import filter_codes, pack_options
+from gimbal_mc.engine.kernel_inputs import filter_codes, output_grid, pack_options
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
@@ -747,8 +747,6 @@ def closed_loop_trajectory(p: Parameters, opts: SimOptions, *, dt_out_s: float, 
         codes = codes[:0]
         fb_rel = -1
     alphas = np.array([SENSITIVITY_PARAMS.index(a) for a in params], dtype=np.int64)
-    from gimbal_mc.engine.simulate import output_grid
-
     out_every, n_out = output_grid(opts, dt_out_s)
     m = len(params)
     pairs = [(i, j) for i in range(m) for j in range(i, m)] if order == 2 else []

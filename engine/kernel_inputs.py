@@ -5,11 +5,13 @@ stepper (closed_loop) import them from here, so neither imports the other's call
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from gimbal_mc.engine._jit import njit
 from gimbal_mc.engine._layout import AW_GAIN, CFG_AW, INV_J_A, INV_L_M, INV_T_DL, J_A, KI, L_M, N_EXTENDED, N_PARAMS, T_DL
-from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, SimOptions
+from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, ParameterError, SimOptions
 
 
 def pack_options(opts: SimOptions) -> np.ndarray:
@@ -40,3 +42,16 @@ def extend_parameters(p, cfg):
     pe[AW_GAIN] = 1.0 / (p[KI] * cfg[CFG_AW]) if p[KI] > 0.0 else 0.0
     return pe
 
+
+def output_grid(opts: SimOptions, dt_out_s: float | None) -> tuple[int, int]:
+    """(out_every, n_out) of an output grid of dt_out_s (None: every step): every out_every-th
+    step when dt_out_s is a multiple of dt_s, else out_every = 0, the kernels' dense output
+    at t = j*dt_out_s (j < n_out, t <= t_end_s)."""
+    if dt_out_s is None:
+        return 1, opts.n_steps + 1
+    if not (isinstance(dt_out_s, (int, float)) and math.isfinite(dt_out_s) and dt_out_s > 0):
+        raise ParameterError("dt_out_s", f"must be a finite number > 0, got {dt_out_s!r}", "> 0 s")
+    every = int(round(dt_out_s / opts.dt_s))
+    if every >= 1 and abs(every * opts.dt_s - dt_out_s) <= 1e-9 * dt_out_s:
+        return every, opts.n_steps // every + 1
+    return 0, int(math.floor(opts.t_end_s / dt_out_s * (1.0 + 1e-12))) + 1

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -11,7 +9,7 @@ import pandas as pd
 
 from gimbal_mc.engine._layout import N_METRICS
 from gimbal_mc.engine.integrate import REC_BASE, run_batch
-from gimbal_mc.engine.kernel_inputs import filter_codes, pack_options
+from gimbal_mc.engine.kernel_inputs import filter_codes, output_grid, pack_options
 from gimbal_mc.engine.metrics import METRIC_NAMES, STATUS_NAMES
 from gimbal_mc.engine.params import (DEFAULT_PRESET, preset_options, PARAMETER_NAMES, SENSITIVITY_PARAMS, STATE_NAMES, ParameterError, Parameters,
                            SimOptions, load_preset, make_options, parameter_table)
@@ -21,20 +19,6 @@ def _base_parameters(preset: str | Parameters) -> Parameters:
     if isinstance(preset, Parameters):
         return preset
     return load_preset(preset)
-
-
-def output_grid(opts: SimOptions, dt_out_s: float | None) -> tuple[int, int]:
-    """(out_every, n_out) of an output grid of dt_out_s (None: every step): every out_every-th
-    step when dt_out_s is a multiple of dt_s, else out_every = 0, the kernels' dense output
-    at t = j*dt_out_s (j < n_out, t <= t_end_s)."""
-    if dt_out_s is None:
-        return 1, opts.n_steps + 1
-    if not (isinstance(dt_out_s, (int, float)) and math.isfinite(dt_out_s) and dt_out_s > 0):
-        raise ParameterError("dt_out_s", f"must be a finite number > 0, got {dt_out_s!r}", "> 0 s")
-    every = int(round(dt_out_s / opts.dt_s))
-    if every >= 1 and abs(every * opts.dt_s - dt_out_s) <= 1e-9 * dt_out_s:
-        return every, opts.n_steps // every + 1
-    return 0, int(math.floor(opts.t_end_s / dt_out_s * (1.0 + 1e-12))) + 1
 
 
 def run_table(table: np.ndarray, opts: SimOptions, *, record: Sequence[int] = (), dt_out_s: float | None = None,
