@@ -41,7 +41,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
-                              stuck_generator, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR,
+                              build_stuck_flow, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR,
                               dense_state)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.control import command_voltage, limit_margin
@@ -616,9 +616,8 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
             slot = -1
             if s == 0.0:
                 slot = stuck_slot(mode, side0)
-                if levels[slot] == UNBUILT:
-                    stuck_generator(jacs[mode], vals, p_ext, cfg, fb, filters, nf, fscr, gens[slot])
-                    levels[slot] = build_ladder(gens[slot], dt, lads[slot], lwork)
+                if build_stuck_flow(slot, jacs[mode], vals, p_ext, cfg, fb, filters, nf, dt, fscr, gens, lads, levels,
+                                    lwork):
                     if kdir >= 0 and _k_v_generator(p, cfg, mode, fb, filters, nf, gen_k):
                         _block_generator(gens[slot], gen_k, bgens[slot])
                         blevels[slot] = build_ladder(bgens[slot], dt, blads[slot], bwork)
@@ -690,17 +689,20 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                     y_new[I_M, q] = y[I_M, q] * decay
                 y_new[I_M, 0] = i_new
             if dense:
+                rates = False  # engine.integrate.simulate_sample's: once per step
                 while j_out < rec.shape[0] and j_out * dt_out <= t + h + 1e-9 * dt:
                     tau = min(max(j_out * dt_out - t, 0.0), h)
                     if slot >= 0:
                         _jet_stuck_flow(y, tau, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
                                         bgens[slot], kdir, m, pi, pj, fw, bw, yd)
                     else:
-                        jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f0)
-                        jet_rhs(y_new, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f1)
+                        if not rates:
+                            jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f0)
+                            jet_rhs(y_new, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f1)
+                            rates = True
                         for q in range(kk):
                             dense_state(y[:, q], y_new[:, q], f0[:, q], f1[:, q], tau, h, yd[:, q])
-                    jet_rhs(yd, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f0)  # V_M into tmp[10]
+                    jet_rhs(yd, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # V_M into tmp[10]
                     _record_jets(rec, j_out, j_out * dt_out, yd, tmp[10], kk)
                     j_out += 1
             t += h

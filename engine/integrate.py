@@ -35,7 +35,7 @@ from gimbal_mc.engine.control import (LIMIT_BUS, LIMIT_CURRENT, command_voltage,
 from gimbal_mc.engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, holding_torque, plant_rhs
 from gimbal_mc.engine.kernel_inputs import extend_parameters
-from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
+from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow, rate
 from gimbal_mc.engine.sensitivity import filter_rhs
 
 # trajectory record columns before the filter states
@@ -662,6 +662,17 @@ def stuck_generator(jac, y, p, cfg, fb, filters, nf, f, gen):
 
 
 @borrow
+def build_stuck_flow(slot, jac, y, p, cfg, fb, filters, nf, dt, f, gens, lads, levels, lwork):
+    """Build slot's generator and ladder from a state y in its mode, once (levels[slot] stays
+    UNBUILT until then; -1 after: not finite). Returns whether it was built now."""
+    if levels[slot] != UNBUILT:
+        return False
+    stuck_generator(jac, y, p, cfg, fb, filters, nf, f, gens[slot])
+    levels[slot] = build_ladder(gens[slot], dt, lads[slot], lwork)
+    return True
+
+
+@borrow
 def stuck_flow(lad, levels, gen, dt, y, h, fw, out):
     """out = the exact stuck flow over h (0 <= h <= dt) from y; fw: (4, n+1) scratch."""
     n = y.shape[0]
@@ -674,14 +685,14 @@ def stuck_flow(lad, levels, gen, dt, y, h, fw, out):
 
 
 @inline
-def margin_rate(y, h, p, band, cfg, fb, lside, fw, probe):
-    """d/dt of the (affine, while stuck) event margin along the stuck flow at y, whose rate
-    is fw[1] (n entries): the margin's difference over the tangent step h, exact for an
-    affine margin, so no second transcription of its gradient is needed."""
+def margin_rate(y, g, h, p, band, cfg, fb, lside, fw, probe):
+    """d/dt of the (affine, while stuck) event margin along the stuck flow at y, where the
+    margin is g and the rate fw[1] (n entries): the margin's difference over the tangent
+    step h, exact for an affine margin, so no second transcription of its gradient is needed."""
     n = y.shape[0]
     for j in range(n):
         probe[j] = y[j] + h * fw[1, j]
-    return (event_margin(probe, p, 0.0, band, cfg, fb, lside) - event_margin(y, p, 0.0, band, cfg, fb, lside)) / h
+    return (event_margin(probe, p, 0.0, band, cfg, fb, lside) - g) / h
 
 
 @borrow
@@ -720,8 +731,8 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
         for j in range(n):
             fw[0, j] = yt[j]
         fw[0, n] = 1.0
-        rate_aug(gen, fw)
-        gd = margin_rate(yt, h, p, band, cfg, fb, lside, fw, probe)
+        rate(gen, fw[0], fw[1])
+        gd = margin_rate(yt, g, h, p, band, cfg, fb, lside, fw, probe)
         step = -g / gd if gd != 0.0 else math.nan
         if not crossed and abs(step) <= 1e-13 * h:
             # converged from the unswitched side (t = lo): the root is ahead, step over it
@@ -732,17 +743,6 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
             tn = illinois_point(lo, hi, g_lo, g_hi) if hi - lo > 1e-3 * h else 0.5 * (lo + hi)
         t = tn
     return hi
-
-
-@borrow
-def rate_aug(gen, fw):
-    """fw[1] = gen @ fw[0] (the augmented state's rate)."""
-    n = gen.shape[0]
-    for i in range(n):
-        acc = 0.0
-        for j in range(n):
-            acc += gen[i, j] * fw[0, j]
-        fw[1, i] = acc
 
 
 @inline
@@ -826,9 +826,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             if s == 0.0:
                 # stuck: the rest of the grid step in one exact flow (no graded sub-steps needed)
                 slot = stuck_slot(mode, side0)
-                if levels[slot] == UNBUILT:
-                    stuck_generator(jacs[mode], y, p, cfg, fb, filters, nf, f, gens[slot])
-                    levels[slot] = build_ladder(gens[slot], dt, lads[slot], lwork)
+                build_stuck_flow(slot, jacs[mode], y, p, cfg, fb, filters, nf, dt, f, gens, lads, levels, lwork)
                 if levels[slot] < 0:
                     status = ST_NONFINITE
                     break
@@ -886,13 +884,16 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             metrics_update(acc, t, h, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
                            y_new[I_M], r, q, rw, s == 0.0)
             if dense:
+                rates = False  # the step's end rates, evaluated once for all its output points
                 while j_out < rec.shape[0] and j_out * dt_out <= t + h + 1e-9 * dt:
                     tau = min(max(j_out * dt_out - t, 0.0), h)
                     if slot >= 0:
                         stuck_flow(lads[slot], levels[slot], gens[slot], dt, y, tau, fw, yt)
                     else:
-                        closed_loop_rhs(y, p, s, cfg, fb, filters, nf, f0)
-                        closed_loop_rhs(y_new, p, s, cfg, fb, filters, nf, f1)
+                        if not rates:
+                            closed_loop_rhs(y, p, s, cfg, fb, filters, nf, f0)
+                            closed_loop_rhs(y_new, p, s, cfg, fb, filters, nf, f1)
+                            rates = True
                         dense_state(y, y_new, f0, f1, tau, h, yt)
                     _record(rec, j_out, j_out * dt_out, yt, applied_voltage(yt, p, cfg, fb), nf)
                     j_out += 1
