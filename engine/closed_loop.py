@@ -38,7 +38,7 @@ from gimbal_mc.engine.control import LIMIT_CURRENT, initial_current, voltage_bou
 from gimbal_mc.engine.kernel_inputs import filter_codes, output_grid, pack_options
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
-                              illinois_converged, illinois_point, illinois_update, invert_stage_matrix, linear_part,
+                              invert_stage_matrix, linear_part, locate_switch, event_margin, PARTIAL,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
                               build_stuck_flow, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR,
@@ -389,28 +389,6 @@ def _event_switched(y, p, s, band, cfg, fb, lside, vals):
     return _limit_margin(y, p, cfg, fb, lside, vals) < 0.0
 
 
-@njit
-def _locate(u, h, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jac, minv, mwork, g_hi, band,
-            out, lside, vals):
-    lo = 0.0
-    g_lo = _event_margin(u, p, s, band, cfg, fb, lside, vals)
-    hi = h
-    side = 0
-    scale = max(abs(g_lo), abs(g_hi))
-    t = hi
-    for _ in range(80):
-        t = illinois_point(lo, hi, g_lo, g_hi)
-        jet_partial_step(u, t, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
-        g = _event_margin(out, p, s, band, cfg, fb, lside, vals)
-        crossed = _event_switched(out, p, s, band, cfg, fb, lside, vals)
-        lo, hi, g_lo, g_hi, side = illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side)
-        if illinois_converged(g, crossed, scale, lo, hi, h):
-            break
-    if hi != t:
-        jet_partial_step(u, hi, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
-    return hi
-
-
 # ------------------------------------------------------------------ exact stuck intervals
 
 @njit
@@ -585,6 +563,13 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     fscr = np.zeros(ny)
     yt = np.zeros(ny)
     probe = np.zeros(ny)
+    # the float engine's event search, run on the values (engine.integrate.locate_switch)
+    fminvs = np.zeros((PARTIAL + 1, ny, ny))
+    fwork = np.zeros((4, ny))
+    fys = np.zeros(ny)
+    fbuf = np.zeros(ny)
+    f0v = np.zeros(ny)
+    f1v = np.zeros(ny)
     controlled = cfg[CFG_RTOL] < math.inf
     err_cap = math.inf
     rejected = 0
@@ -672,9 +657,14 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                     if lim_events >= max_events:
                         return -1
             else:
-                h = _locate(y, h_try, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, jacs[mode],
-                            minv_part, mwork, _event_margin(y_new, p, s, band_now, cfg, fb, lside, vals_new), band_now,
-                            y_new, lside, vals_new)
+                # located on the values with the float engine's search, then the jets carried there
+                for j in range(ny):
+                    vals_new[j] = y_new[j, 0]
+                h = locate_switch(vals, h_try, event_margin(vals_new, p_ext, s, band_now, cfg, fb, lside), p_ext, s,
+                                  band_now, cfg, fb, filters, nf, jacs[mode], fminvs, mwork, fwork, fys, fscr, fbuf,
+                                  vals_new, lside, f0v, f1v, yt, probe)
+                jet_partial_step(y, h, jacs[mode], minv_part, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
+                                 tmp, work, y_new)
                 h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
                 if lside != MOTION:
                     lim_events += 1

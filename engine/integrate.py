@@ -10,8 +10,8 @@ is linear with constant coefficients, and it is not stepped but propagated exact
 (stuck_generator, engine.linear_flow), with the breakaway located on that exact flow
 (locate_stuck_event). When a slipping step crosses a switching surface
 (beta_dot = 0, or the velocity band's stick test, while slipping; |K_T*I_M - T_D| = T_S_eff while stuck) the crossing is
-located by Illinois regula falsi on the integrator's own step map, the step is split
-there, the mode changes, and the rest of the step is taken in the new mode: the grid
+located on the integrator's own step map (locate_switch: a Hermite root, then Newton
+and secants), the step is split there, the mode changes, and the rest of the step is taken in the new mode: the grid
 stays aligned and no switching instant is rounded to it.
 
 The batch kernel runs samples in a ``prange``; each sample is independent, so the
@@ -582,43 +582,115 @@ def illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side):
 
 
 @inline
-def illinois_converged(g, crossed, scale, lo, hi, h):
-    """Stop when the bracket is round-off wide, or at a point ON THE SWITCHED SIDE whose
-    margin is round-off small.
+def dense_rate(y0, y1, f0, f1, tau, h, out):
+    """d/dt of :func:`dense_state` at tau (the cubic Hermite interpolant's rate)."""
+    th = tau / h
+    t2 = th * th
+    d00 = (6.0 * t2 - 6.0 * th) / h
+    d10 = 3.0 * t2 - 4.0 * th + 1.0
+    d01 = -d00
+    d11 = 3.0 * t2 - 2.0 * th
+    for j in range(y0.shape[0]):
+        out[j] = d00 * y0[j] + d10 * f0[j] + d01 * y1[j] + d11 * f1[j]
 
-    A small margin on the unswitched side must not stop the search: the located step is
-    the bracket's switched end ``hi``, which may then still be the whole step, and the
-    event lands on the grid point instead of at its instant. Regula falsi on a nearly
-    linear margin (the current ramping while stuck) often hits the root from one side
-    at its first trial, so this happened whenever the last bits of a parameter put that
-    trial on the unswitched side: T_C = 7.2 broke away 8 ms late and settled at 37.65 s,
-    T_C = 6*1.2 = 7.199999999999999 at 30.02 s (issue 11 item 5).
-    """
-    return (crossed and abs(g) <= 1e-14 * scale) or hi - lo <= 1e-15 * h + 1e-300
+
+@inline
+def tangent_slope(y, g, rate, h, p, s, band, cfg, fb, lside, probe):
+    """d/dt of the event margin at y (margin g) moving at ``rate``: its difference over the
+    tangent step h, exact for the affine margins of event_margin, so no second
+    transcription of their gradients is needed."""
+    for j in range(y.shape[0]):
+        probe[j] = y[j] + h * rate[j]
+    return (event_margin(probe, p, s, band, cfg, fb, lside) - g) / h
+
+
+#: Hermite-interpolant iterations before the first step is taken (locate_switch)
+HERMITE_ITERATIONS = 40
+#: a located event is within this fraction of the step of the root of its margin (about
+#: one ulp of t at t ~ 10 s and a 0.05 s step): the margin's own round-off
+ROOT_TIME_TOL = 1e-13
 
 
 @borrow
-def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwork, work, ys, f, buf, out, lside):
+def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwork, work, ys, f, buf, out, lside,
+                  f0, f1, yt, probe):
     """Step size in (0, h] at which the step map from u crosses the switching surface
-    (:func:`event_margin` with ``lside``).
+    (:func:`event_margin` with ``lside``); ``out`` holds the step's end at h on entry and
+    the state at the returned size on exit, taken on the switched side of the surface so
+    the event cannot be found twice.
 
-    Illinois regula falsi on g(step(u, t)); leaves the state at the returned step in out,
-    taken on the switched side of the surface so the event cannot be found twice.
+    The first trial is the root of the margin along the step's cubic Hermite interpolant
+    (rates at both ends, no step taken). From there Newton's method on the step map itself
+    (partial_step), its slope the margin's rate at the trial point, then secants through
+    the last two trials: about three partial steps an event, where Illinois regula falsi
+    took about eight. Kept inside the bracket (bisection when a trial leaves it); where
+    the iteration converges from the unswitched side, the last correction is doubled until
+    the point crosses, so the event never lands on the step's end instead of its instant
+    (issue 11 item 5's T_C = 7.2 against 7.199999999999999).
     """
-    lo = 0.0
     g_lo = event_margin(u, p, s, band, cfg, fb, lside)
-    hi = h
-    side = 0
     scale = max(abs(g_lo), abs(g_hi))
-    for _ in range(80):
-        t = illinois_point(lo, hi, g_lo, g_hi)
-        partial_step(u, t, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
-        g = event_margin(out, p, s, band, cfg, fb, lside)
-        crossed = event_switched(out, p, s, band, cfg, fb, lside)
-        lo, hi, g_lo, g_hi, side = illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side)
-        if illinois_converged(g, crossed, scale, lo, hi, h):
+    tol = 1e-14 * scale  # a crossed point with |margin| <= tol is the event, and so is one
+    # whose root is within ROOT_TIME_TOL of a step away (the margin's round-off is larger
+    # than tol where it is the difference of larger terms)
+    # the root of the margin on the interpolant
+    closed_loop_rhs(u, p, s, cfg, fb, filters, nf, f0)
+    closed_loop_rhs(out, p, s, cfg, fb, filters, nf, f1)
+    lo = 0.0
+    hi = h
+    glo = g_lo
+    ghi = g_hi
+    side = 0
+    t = hi
+    for _ in range(HERMITE_ITERATIONS):
+        t = illinois_point(lo, hi, glo, ghi)
+        dense_state(u, out, f0, f1, t, h, yt)
+        g = event_margin(yt, p, s, band, cfg, fb, lside)
+        lo, hi, glo, ghi, side = illinois_update(t, g, event_switched(yt, p, s, band, cfg, fb, lside), lo, hi, glo,
+                                                 ghi, side)
+        if abs(g) <= 1e-15 * scale or hi - lo <= 1e-15 * h:
             break
-    if hi != t:
+    # Newton, then secants, on the step map
+    lo = 0.0
+    hi = h
+    at_hi = False  # whether out holds a partial step's state at hi
+    push = 0.0
+    t_prev = 0.0
+    g_prev = g_lo
+    for it in range(60):
+        partial_step(u, t, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, yt)
+        g = event_margin(yt, p, s, band, cfg, fb, lside)
+        crossed = event_switched(yt, p, s, band, cfg, fb, lside)
+        if crossed:
+            hi = t
+            copy_state(yt, out)
+            at_hi = True
+        else:
+            lo = t
+        if hi - lo <= 1e-15 * h + 1e-300:
+            break
+        if it == 0 or t == t_prev or g == g_prev:
+            closed_loop_rhs(yt, p, s, cfg, fb, filters, nf, f0)
+            gd = tangent_slope(yt, g, f0, h, p, s, band, cfg, fb, lside, probe)
+        else:
+            gd = (g - g_prev) / (t - t_prev)
+        t_prev = t
+        g_prev = g
+        to_root = -g / gd if gd != 0.0 else math.nan
+        if crossed and (abs(g) <= tol or abs(to_root) <= ROOT_TIME_TOL * h):
+            break  # on the switched side, within round-off of the root
+        # aimed just past the root, so the iteration ends on a crossed point instead of
+        # creeping up to the root from the unswitched side
+        step = to_root + 0.5 * ROOT_TIME_TOL * h
+        if not crossed and abs(to_root) <= ROOT_TIME_TOL * h:
+            # converged from the unswitched side (t = lo) in the margin's round-off: step over it
+            push = max(2.0 * push, ROOT_TIME_TOL * h)
+            step = push
+        tn = t + step
+        if not (lo < tn < hi):
+            tn = 0.5 * (lo + hi)
+        t = tn
+    if not at_hi:
         partial_step(u, hi, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, f, buf, out)
     return hi
 
@@ -685,14 +757,26 @@ def stuck_flow(lad, levels, gen, dt, y, h, fw, out):
 
 
 @inline
+def stuck_grid_step(lads, slot, y, out):
+    """out = the exact stuck flow over a whole grid step from y: the ladder's top rung
+    exp(G dt) times [y, 1], the product :func:`stuck_flow` takes at h = dt, term for term
+    (so bitwise the same), inlined: most steps of a run are stuck ones, and the call with
+    its array arguments and views cost more than the product (measured: an always-stuck
+    run, 105 ns a step at n = 5)."""
+    n = y.shape[0]
+    for i in range(n):
+        acc = 0.0
+        for j in range(n):
+            acc += lads[slot, 0, i, j] * y[j]
+        acc += lads[slot, 0, i, n] * 1.0
+        out[i] = acc
+
+
+@inline
 def margin_rate(y, g, h, p, band, cfg, fb, lside, fw, probe):
     """d/dt of the (affine, while stuck) event margin along the stuck flow at y, where the
-    margin is g and the rate fw[1] (n entries): the margin's difference over the tangent
-    step h, exact for an affine margin, so no second transcription of its gradient is needed."""
-    n = y.shape[0]
-    for j in range(n):
-        probe[j] = y[j] + h * fw[1, j]
-    return (event_margin(probe, p, 0.0, band, cfg, fb, lside) - g) / h
+    margin is g and the rate fw[1] (n entries): :func:`tangent_slope`."""
+    return tangent_slope(y, g, fw[1], h, p, 0.0, band, cfg, fb, lside, probe)
 
 
 @borrow
@@ -789,6 +873,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     lwork = np.zeros((2, ny + 1, ny + 1))
     fw = np.zeros((4, ny + 1))
     yt = np.zeros(ny)
+    probe = np.zeros(ny)
     controlled = cfg[CFG_RTOL] < math.inf
     err_cap = math.inf  # the error control's step-size cap (step_error, next_step_cap)
     err_level = 0
@@ -817,8 +902,23 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     grade_h = 0.0  # > 0: the segment being taken in graded sub-steps after a switch
     grade_i = 0
     grade_next = True  # the start is a switch too: the current rises with L_M/R_M
+    quiet = stuck_slot(MODE_STICK, 0)  # the stuck slot without limits
     for k in range(n_steps):
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
+        if s == 0.0 and not limits_on and not dense and h_left == dt and levels[quiet] >= 0:
+            # A stuck grid step (most steps of a run) without an event: the operations of
+            # the general path below, in its order (so bitwise the same), less its
+            # bookkeeping, which cost as much as the flow. With an event the general path
+            # takes the step again.
+            stuck_grid_step(lads, quiet, y, y_new)
+            if not switched(y_new, p, 0.0, 0.0):
+                v_new = applied_voltage(y_new, p, cfg, fb)
+                metrics_update(acc, t, dt, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
+                               y_new[I_M], r, q, rw, True)
+                t += dt
+                v_prev = v_new
+                copy_state(y_new, y)
+                h_left, grade_h, grade_i = after_accept(dt, True, h_left, grade_h, grade_i)
         while h_left > 0.0:
             mode, side0 = step_mode(y, p, s, cfg, fb)
             band_now = armed_band(y, s, band)
@@ -826,13 +926,17 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             if s == 0.0:
                 # stuck: the rest of the grid step in one exact flow (no graded sub-steps needed)
                 slot = stuck_slot(mode, side0)
-                build_stuck_flow(slot, jacs[mode], y, p, cfg, fb, filters, nf, dt, f, gens, lads, levels, lwork)
+                if levels[slot] == UNBUILT:
+                    build_stuck_flow(slot, jacs[mode], y, p, cfg, fb, filters, nf, dt, f, gens, lads, levels, lwork)
                 if levels[slot] < 0:
                     status = ST_NONFINITE
                     break
                 h_try = h_left
                 whole = True
-                stuck_flow(lads[slot], levels[slot], gens[slot], dt, y, h_try, fw, y_new)
+                if h_try == dt:
+                    stuck_grid_step(lads, slot, y, y_new)
+                else:
+                    stuck_flow(lads[slot], levels[slot], gens[slot], dt, y, h_try, fw, y_new)
             else:
                 h_try, on_grid, whole = step_plan(min(dahl_step_cap(y, p, s, dt), err_cap), grade_h, grade_i, h_left,
                                                   dt)
@@ -872,7 +976,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                                            gens[slot], dt, fw, buf, yt, y_new)
                 else:
                     h = locate_switch(y, h_try, g_end, p, s, band_now, cfg, fb, filters, nf, jacs[mode], minvs, mwork,
-                                      work, ys, f, buf, y_new, lside)
+                                      work, ys, f, buf, y_new, lside, f0, f1, yt, probe)
                 h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
                 if lside != MOTION:
                     lim_events += 1
