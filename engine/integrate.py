@@ -765,6 +765,11 @@ def stuck_grid_step(lads, slot, y, out):
     run, 105 ns a step at n = 5)."""
     n = y.shape[0]
     for i in range(n):
+        if i == BETA or i == BETA_DOT or i == T_D:
+            # frozen while stuck: the generator's rows are zero, so these rows of exp(G dt)
+            # are unit rows, and the product's sum is y[i] exactly (but for a zero's sign)
+            out[i] = y[i]
+            continue
         acc = 0.0
         for j in range(n):
             acc += lads[slot, 0, i, j] * y[j]
