@@ -216,3 +216,22 @@ def test_recorded_plant_sensitivities_do_not_change_the_response(gain):
     bare = engine.trajectory(p, sensitivity=None, **kw)
     for c in ["I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]:
         np.testing.assert_array_equal(recorded[c].to_numpy(), bare[c].to_numpy(), err_msg=c)
+
+
+@pytest.mark.parametrize("gain", [0.0, None])
+def test_the_lean_stuck_step_is_the_general_one_bit_for_bit(gain):
+    """Most stuck grid steps take a lean path in simulate_sample (no event, no limits, no
+    dense output) that must do exactly what the general path does. A voltage limit that is
+    never reached sends every step down the general path, with no other effect on a run
+    whose derivative acts on the rate (on the error, a limit clips the t = 0 impulse). So
+    the two must agree to the bit, on samples that stick several times. Checked to fail
+    with the lean path's metrics update fed the step's start instead of its end voltage."""
+    s = samples(24, seed=5, level=0.25)
+    kw = dict(gain=gain, t_end_s=150.0, derivative="rate")
+    lean = engine.simulate(s, **kw)
+    general = engine.simulate(s, v_limit_V=1e12, **kw)
+    assert lean.stick_count.sum() >= 2 * len(s), "the samples must stick for the stuck path to be exercised"
+    assert lean.peak_voltage_V.max() < 1e11
+    a, sa = as_array(lean)
+    b, sb = as_array(general)
+    assert np.array_equal(a, b, equal_nan=True) and (sa == sb).all()

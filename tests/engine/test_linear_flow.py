@@ -106,3 +106,13 @@ def test_stuck_flow_equals_radau_on_the_closed_loop(limits, mode):
         assert integrate.step_mode(ref, pe, 0.0, cfg, fb)[0] == mode, "the case must stay in its mode"
         err = np.abs(out - ref) / (np.abs(ref) + np.abs(y0) + 1e-12)
         assert err.max() <= 1e-8, (t, int(err.argmax()), out, ref)
+    # the frozen states' rows of exp(G dt) are unit rows, which the lean stuck grid step
+    # relies on to copy them (integrate.stuck_grid_step): a term that moved beta, beta_dot
+    # or T_D while stuck would break this, and the lean step with it
+    frozen = [_layout.BETA, _layout.BETA_DOT, _layout.T_D]
+    np.testing.assert_array_equal(lad[0][frozen], np.eye(ny + 1)[frozen])
+    out = np.zeros(ny)
+    integrate.stuck_flow(lad, levels, gen, dt, y0, dt, np.zeros((4, ny + 1)), out)
+    lean = np.zeros(ny)
+    integrate.stuck_grid_step(lad[None], 0, y0, lean)
+    np.testing.assert_array_equal(lean, out)
