@@ -38,13 +38,13 @@ from gimbal_mc.engine.control import LIMIT_CURRENT, initial_current, voltage_bou
 from gimbal_mc.engine.kernel_inputs import filter_codes, output_grid, pack_options
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
-                              invert_stage_matrix, linear_part, locate_switch, event_margin, PARTIAL,
+                              invert_stage_matrix, linear_part, locate_switch, event_margin, event_switched, switched,
+                              PARTIAL,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
                               build_stuck_flow, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR,
                               dense_state)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
-from gimbal_mc.engine.control import command_voltage, limit_margin
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
 
@@ -251,20 +251,6 @@ def jet_step(u, h, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, p
 # ------------------------------------------------------------------ switching
 
 @njit
-def _margin(y, p, s, band):
-    """Value-level switching margin, as engine.integrate.switching_margin on jets."""
-    if s != 0.0:
-        return s * y[BETA_DOT, 0] - band
-    return max(p[T_S], p[T_C]) - abs(p[K_T] * y[I_M, 0] - y[T_D, 0])
-
-
-@njit
-def _switched(y, p, s, band):
-    g = _margin(y, p, s, band)
-    return g <= 0.0 if s != 0.0 else g < 0.0
-
-
-@njit
 def _event_function(y, p, pja, s, s_n, out):
     """Jet of the switching function g: s*beta_dot (slipping) or T_S_eff - s_n*N (stuck)."""
     if s != 0.0:
@@ -365,28 +351,6 @@ def jet_partial_step(u, h, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filter
     for _ in range(SUBSTEPS - 1):
         buf[:, :] = out
         jet_step(buf, hs, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
-
-
-@njit
-def _limit_margin(y, p, cfg, fb, lside, vals):
-    """engine.control.limit_margin on the values of the jet state y (vals: scratch, (ny,))."""
-    for j in range(y.shape[0]):
-        vals[j] = y[j, 0]
-    return limit_margin(command_voltage(vals, p, cfg, fb), vals, p, cfg, lside)
-
-
-@njit
-def _event_margin(y, p, s, band, cfg, fb, lside, vals):
-    if lside == MOTION:
-        return _margin(y, p, s, band)
-    return _limit_margin(y, p, cfg, fb, lside, vals)
-
-
-@njit
-def _event_switched(y, p, s, band, cfg, fb, lside, vals):
-    if lside == MOTION:
-        return _switched(y, p, s, band)
-    return _limit_margin(y, p, cfg, fb, lside, vals) < 0.0
 
 
 # ------------------------------------------------------------------ exact stuck intervals
@@ -633,20 +597,21 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                         if rejected >= max_events:
                             return -1
                         continue
-            event = _switched(y_new, p, s, band_now)
-            lside = MOTION  # engine.integrate.simulate_sample's saturation events, on the values
+            # engine.integrate.simulate_sample's event tests and searches, on the values
+            for j in range(ny):
+                vals_new[j] = y_new[j, 0]
+            event = switched(vals_new, p_ext, s, band_now)
+            lside = MOTION
             if limits_on and not event:
                 lside = side0
-                if not _event_switched(y_new, p, s, band_now, cfg, fb, lside, vals_new):
+                if not event_switched(vals_new, p_ext, s, band_now, cfg, fb, lside):
                     lside = MOTION
             if not event and lside == MOTION:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
             elif slot >= 0:
                 # located on the values with the float engine's search, then the jets carried there
-                for j in range(ny):
-                    vals_new[j] = y_new[j, 0]
-                h = locate_stuck_event(vals, h_try, _event_margin(y_new, p, s, band_now, cfg, fb, lside, fscr), p_ext,
+                h = locate_stuck_event(vals, h_try, event_margin(vals_new, p_ext, s, band_now, cfg, fb, lside), p_ext,
                                        band_now, cfg, fb, lside, lads[slot], levels[slot], gens[slot], dt, fw, probe,
                                        yt, vals_new)
                 _jet_stuck_flow(y, h, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
@@ -658,8 +623,6 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                         return -1
             else:
                 # located on the values with the float engine's search, then the jets carried there
-                for j in range(ny):
-                    vals_new[j] = y_new[j, 0]
                 h = locate_switch(vals, h_try, event_margin(vals_new, p_ext, s, band_now, cfg, fb, lside), p_ext, s,
                                   band_now, cfg, fb, filters, nf, jacs[mode], fminvs, mwork, fwork, fys, fscr, fbuf,
                                   vals_new, lside, f0v, f1v, yt, probe)
