@@ -46,71 +46,10 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               dense_state)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
-from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
+from gimbal_mc.engine.jets import dahl_derivs, jconst, jdiv, jfun, jlin, jmul
+from gimbal_mc.engine.plant import dahl_shape
 
 N_TMP = 11  # slot 10: the applied voltage
-
-
-# ------------------------------------------------------------------ jet arithmetic
-# A jet is a 1-D array [value, d/dalpha_i (m), d2/dalpha_i dalpha_j (pairs i <= j)].
-# Each operation writes second order first, then first order, then the value, so the
-# output may alias an input.
-
-@njit
-def jconst(o, c):
-    o[:] = 0.0
-    o[0] = c
-
-
-@njit
-def jlin(o, ca, a, cb, b, c0):
-    """o = ca*a + cb*b + c0."""
-    for q in range(o.shape[0]):
-        o[q] = ca * a[q] + cb * b[q]
-    o[0] += c0
-
-
-@njit
-def jmul(o, a, b, m, pi, pj):
-    a0 = a[0]
-    b0 = b[0]
-    for q in range(pi.shape[0]):
-        i = 1 + pi[q]
-        j = 1 + pj[q]
-        o[1 + m + q] = a0 * b[1 + m + q] + b0 * a[1 + m + q] + a[i] * b[j] + a[j] * b[i]
-    for i in range(1, m + 1):
-        o[i] = a0 * b[i] + b0 * a[i]
-    o[0] = a0 * b0
-
-
-@njit
-def jfun(o, a, f0, f1, f2, m, pi, pj):
-    """o = f(a) given f, f', f'' at a's value."""
-    for q in range(pi.shape[0]):
-        o[1 + m + q] = f1 * a[1 + m + q] + f2 * a[1 + pi[q]] * a[1 + pj[q]]
-    for i in range(1, m + 1):
-        o[i] = f1 * a[i]
-    o[0] = f0
-
-
-@njit
-def jdiv(o, a, b, m, pi, pj, tmp):
-    """o = a / b (tmp: scratch jet)."""
-    b0 = b[0]
-    jfun(tmp, b, 1.0 / b0, -1.0 / (b0 * b0), 2.0 / (b0 * b0 * b0), m, pi, pj)
-    jmul(o, a, tmp, m, pi, pj)
-
-
-@njit
-def _dahl_derivs(a, n):
-    """D, D', D'', D''' at a (D(a) = |a|^n sgn a)."""
-    d0 = dahl_shape(a, n)
-    d1 = dahl_shape_slope(a, n)
-    sa = 1.0 if a > 0.0 else (-1.0 if a < 0.0 else 0.0)
-    aa = abs(a)
-    d2 = n * (n - 1.0) * aa ** (n - 2.0) * sa if aa > 0.0 else 0.0
-    d3 = n * (n - 1.0) * (n - 2.0) * aa ** (n - 3.0) if aa > 0.0 and n != 2.0 else 0.0
-    return d0, d1, d2, d3
 
 
 # ------------------------------------------------------------------ jet right-hand side
@@ -169,7 +108,7 @@ def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
         jlin(f[BETA_DOT], 1.0 / p[J_A], t2, -1.0 / p[J_A], y[T_D], 0.0)
         jmul(a, y[T_D], inv_tdl, m, pi, pj)
         jlin(a, -s, a, 0.0, a, 1.0)
-        d0, d1, d2, d3 = _dahl_derivs(a[0], p[N_D])
+        d0, d1, d2, d3 = dahl_derivs(a[0], p[N_D])
         jfun(da, a, d0, d1, d2, m, pi, pj)
         jmul(t2, da, y[BETA_DOT], m, pi, pj)
         jlin(f[T_D], p[SIGMA], t2, 0.0, t2, 0.0)
