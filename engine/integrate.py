@@ -582,19 +582,6 @@ def illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side):
 
 
 @inline
-def dense_rate(y0, y1, f0, f1, tau, h, out):
-    """d/dt of :func:`dense_state` at tau (the cubic Hermite interpolant's rate)."""
-    th = tau / h
-    t2 = th * th
-    d00 = (6.0 * t2 - 6.0 * th) / h
-    d10 = 3.0 * t2 - 4.0 * th + 1.0
-    d01 = -d00
-    d11 = 3.0 * t2 - 2.0 * th
-    for j in range(y0.shape[0]):
-        out[j] = d00 * y0[j] + d10 * f0[j] + d01 * y1[j] + d11 * f1[j]
-
-
-@inline
 def tangent_slope(y, g, rate, h, p, s, band, cfg, fb, lside, probe):
     """d/dt of the event margin at y (margin g) moving at ``rate``: its difference over the
     tangent step h, exact for the affine margins of event_margin, so no second
@@ -630,10 +617,11 @@ def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwor
     """
     g_lo = event_margin(u, p, s, band, cfg, fb, lside)
     scale = max(abs(g_lo), abs(g_hi))
-    tol = 1e-14 * scale  # a crossed point with |margin| <= tol is the event, and so is one
-    # whose root is within ROOT_TIME_TOL of a step away (the margin's round-off is larger
-    # than tol where it is the difference of larger terms)
-    # the root of the margin on the interpolant
+    # a crossed point with |margin| <= tol is the event, and so is one whose root is within
+    # ROOT_TIME_TOL of a step away (the margin's round-off exceeds tol where it is the
+    # difference of larger terms)
+    tol = 1e-14 * scale
+    # the first trial: the root of the margin on the interpolant
     closed_loop_rhs(u, p, s, cfg, fb, filters, nf, f0)
     closed_loop_rhs(out, p, s, cfg, fb, filters, nf, f1)
     lo = 0.0
@@ -760,9 +748,9 @@ def stuck_flow(lad, levels, gen, dt, y, h, fw, out):
 def stuck_grid_step(lads, slot, y, out):
     """out = the exact stuck flow over a whole grid step from y: the ladder's top rung
     exp(G dt) times [y, 1], the product :func:`stuck_flow` takes at h = dt, term for term
-    (so bitwise the same), inlined: most steps of a run are stuck ones, and the call with
-    its array arguments and views cost more than the product (measured: an always-stuck
-    run, 105 ns a step at n = 5)."""
+    in the rows it computes (so bitwise the same, but for the sign of a frozen zero),
+    inlined: most steps of a run are stuck ones, and the call with its array arguments and
+    views cost more than the product (measured: an always-stuck run, 105 ns a step at n = 5)."""
     n = y.shape[0]
     for i in range(n):
         if i == BETA or i == BETA_DOT or i == T_D:
