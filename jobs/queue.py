@@ -474,7 +474,8 @@ class JobQueue:
     def purge_finished(self, older_than_s: float, *, detach_grace_s: float = 3600.0) -> list[str]:
         """Result retention: delete finished jobs (successful, failed, dismissed) that
         finished more than ``older_than_s`` ago, with their result directories; returns
-        their ids. The rows go first, so a crash in between leaves only orphan files.
+        their ids. The rows go first, so a crash in between leaves only orphan files, which
+        the next purge removes.
 
         A job dismissed while running still names its worker until that worker has
         stopped writing (:meth:`detach`); it is kept until then, or until
@@ -489,7 +490,22 @@ class JobQueue:
         ids = [r[0] for r in rows]
         for job_id in ids:
             shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+        self._remove_orphan_dirs()
         return ids
+
+    def _remove_orphan_dirs(self) -> None:
+        """Delete job directories without a row: what a crash between a purge's commit and
+        its rmtree left. The directories are listed before the rows are read, and a row is
+        always inserted before a worker creates its directory, so a job being submitted
+        meanwhile is never taken for an orphan."""
+        dirs = [p for p in self.jobs_root.iterdir() if p.is_dir() and valid_id(p.name)]
+        if not dirs:
+            return
+        with self.transaction() as db:
+            known = {r[0] for r in db.execute("SELECT id FROM jobs")}
+        for path in dirs:
+            if path.name not in known:
+                shutil.rmtree(path, ignore_errors=True)
 
 
 def valid_id(job_id: Any) -> bool:

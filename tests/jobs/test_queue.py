@@ -259,6 +259,23 @@ def test_purge_finished_deletes_old_finished_jobs_and_their_files(queue):
     assert queue.purge_finished(3600.0) == []
 
 
+def test_purge_removes_the_directories_a_crash_left_without_a_row(queue):
+    """A purge commits the rows' deletion, then deletes the directories: a process killed in
+    between leaves directories no row names. The next purge removes them, and only them."""
+    kept = queue.submit(spec())[0]
+    orphan = queue.submit(spec())[0]
+    for job in (kept, orphan):
+        queue.job_dir(job.id).mkdir(parents=True)
+        (queue.job_dir(job.id) / "runs.parquet").write_bytes(b"x")
+    with queue.transaction() as db:  # the crash: the row is gone, its files are not
+        db.execute("DELETE FROM jobs WHERE id = ?", (orphan.id,))
+    stray = queue.jobs_root / "README.txt"  # not a job id's directory: not ours to delete
+    stray.write_text("x")
+    assert queue.purge_finished(3600.0) == []
+    assert not queue.job_dir(orphan.id).exists()
+    assert queue.job_dir(kept.id).exists() and queue.get(kept.id) is not None and stray.exists()
+
+
 def test_a_failed_transaction_rolls_back(queue):
     job = queue.submit(spec())[0]
     with pytest.raises(RuntimeError):

@@ -430,11 +430,15 @@ def test_bearer_token_queue_limit_and_retention(server_factory):
         # retention: a finished job and its directory go once older than the retention
         small = c.post(EXECUTE, json={**SPEC, "n_samples": 4}).json()["jobID"]
         wait_for(c, small, lambda j: j["status"] == "successful")
+        # the purge deletes the row, then the directory (a crash between leaves only orphan
+        # files), so a 404 may precede the directory's removal by the rmtree's duration
+        small_dir = server.data_dir / "jobs" / small
         deadline = time.monotonic() + 30
-        while c.get(f"/jobs/{small}").status_code != 404 and time.monotonic() < deadline:
+        while ((c.get(f"/jobs/{small}").status_code != 404 or small_dir.exists())
+               and time.monotonic() < deadline):
             time.sleep(0.2)
         assert c.get(f"/jobs/{small}").status_code == 404
-        assert not (server.data_dir / "jobs" / small).exists()
+        assert not small_dir.exists()
         assert c.get(f"/jobs/{running}").status_code == 404  # dismissed jobs are purged too
 
 
