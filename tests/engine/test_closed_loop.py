@@ -131,13 +131,13 @@ def test_first_order_across_velocity_band_sticks_matches_differences():
     breaks away here.
 
     At an in-band stick the rate term of the voltage jumps by Kd*band (17.5 V here) and the
-    current relaxes to it on L_M/R_M = 1 ms. While the stuck loop was stepped, that
-    transient was unresolved, and at the first grid point after a stick the jets, the
-    engine's differences and the reference's differences all disagreed (dI_M/dT_C: 0.098,
-    0.063 and 0.024 at t = 19.1 s, 8 ms after the stick), so that point was held to 25 % of
-    the peak. The stuck flow is now exact: measured, that point is within 2.4e-3 of the
-    peak (dI_M/dT_DL) and every other point within 5e-6. The point after a stick is held to
-    5e-3, every other point to 1e-3."""
+    current relaxes to it on L_M/R_M = 1 ms. At the first grid point after a stick (19.1 s,
+    8 ms after it) I_M is e^(-(t - t_stick)/tau) away from its stuck value, and t_stick
+    moves with alpha, so I_M is strongly curved in alpha there: a central difference at
+    1e-4 of alpha is off by 2.4e-3 of the peak at that point, at 1e-3 by 0.51, at 1e-5 by
+    2.4e-5 (a difference's truncation error, shrinking as the square of its step, while
+    the jets stay put). At 1e-5 every point of every state, that one included, agrees to
+    6.3e-5 of the peak (measured); all are held to the bar, 1e-3."""
     from gimbal_mc.engine.params import make_options
     from gimbal_mc.engine.reference import reference_run
 
@@ -148,18 +148,28 @@ def test_first_order_across_velocity_band_sticks_matches_differences():
     assert len(sticks) >= 2
     cl = trajectory(p, sensitivity="closed_loop", order=1, **kw)
     t = cl.t_s.to_numpy()
-    after_stick = np.zeros(len(t), dtype=bool)
-    for ts in sticks:
-        after_stick[np.searchsorted(t, ts)] = True
+    assert all(t[np.searchsorted(t, ts)] - ts < 0.01 for ts in sticks[1:2])  # the case the docstring names
     for alpha in ALPHAS:
-        fd = central_difference(p, alpha, lambda q: trajectory(q, **kw)[list(STATES.values())].to_numpy())
+        fd = central_difference(p, alpha, lambda q: trajectory(q, **kw)[list(STATES.values())].to_numpy(),
+                                rel=1e-5)
         for j, st in enumerate(STATES):
-            sens = cl[f"d{st}_d{alpha}"].to_numpy()
-            if st == "I_M":
-                peak = np.abs(sens).max()
-                assert np.abs(fd[after_stick, j] - sens[after_stick]).max() <= 5e-3 * peak, f"d{st}/d{alpha}"
-                fd[after_stick, j] = sens[after_stick]
-            assert_close_to_peak(fd[:, j], sens, 1e-3, f"banded d{st}/d{alpha}")
+            assert_close_to_peak(fd[:, j], cl[f"d{st}_d{alpha}"].to_numpy(), 1e-3, f"banded d{st}/d{alpha}")
+
+
+@pytest.mark.parametrize("alpha", ALPHAS)
+def test_first_order_across_sticks_matches_reference_model_differences(alpha):
+    """The same jets against differences of the independent scipy model (Radau, rtol
+    1e-10), which locates each stick and breakaway itself. Measured at 1e-5 of alpha: the
+    point 8 ms after the second stick within 3.3e-4 of the peak (dI_M/dT_DL; the
+    reference's own error there, divided by the difference's step, dominates), every
+    other point within 1.5e-5."""
+    p = engine.load_preset().replace(**BANDED_PLANT)
+    kw = dict(t_end_s=T_END, dt_out_s=DT_OUT, stick_band_rad_s=1e-3, derivative="rate")
+    cl = trajectory(p, sensitivity="closed_loop", order=1, sensitivity_params=(alpha,), **kw)
+    fd = central_difference(p, alpha, lambda q: trajectory(q, reference=True, **kw)[list(STATES.values())]
+                            .to_numpy(), rel=1e-5)
+    for j, st in enumerate(STATES):
+        assert_close_to_peak(fd[:, j], cl[f"d{st}_d{alpha}"].to_numpy(), 1e-3, f"banded reference d{st}/d{alpha}")
 
 
 def test_second_order_across_stuck_intervals_matches_differences_of_first_order():
