@@ -515,6 +515,8 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 whole = True
                 _jet_stuck_flow(y, h_try, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
                                 bgens[slot], kdir, m, pi, pj, fw, bw, y_new)
+                for j in range(ny):
+                    vals_new[j] = y_new[j, 0]
             else:
                 h_try, on_grid, whole = step_plan(min(dahl_step_cap(vals, p_ext, s, dt), err_cap), grade_h, grade_i,
                                                   h_left, dt)
@@ -525,10 +527,10 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                     minv_used = minv_part
                 jet_step(y, h_try, minv_used, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
                          work, y_new)
+                for j in range(ny):
+                    vals_new[j] = y_new[j, 0]
                 if controlled:
                     # engine.integrate.simulate_sample's error control, on the values
-                    for j in range(ny):
-                        vals_new[j] = y_new[j, 0]
                     err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb)
                     err_cap, err_level = next_step_cap(h_try, err, dt)
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
@@ -537,8 +539,6 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                             return -1
                         continue
             # engine.integrate.simulate_sample's event tests and searches, on the values
-            for j in range(ny):
-                vals_new[j] = y_new[j, 0]
             event = switched(vals_new, p_ext, s, band_now)
             lside = MOTION
             if limits_on and not event:

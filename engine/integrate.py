@@ -363,6 +363,14 @@ def level_slot(mode, level):
 
 
 @inline
+def graded_slot(mode, i):
+    """The stage-matrix stack's slot of graded sub-step i of a whole grid step (after the
+    error-controlled levels): the step after a switch is graded in sizes that depend on
+    dt_s alone, so their matrices are kept, by mode and sub-step."""
+    return PARTIAL + 1 + N_MODES * ERR_CACHED_LEVELS + mode * GRADED_SUBSTEPS + i
+
+
+@inline
 def copy_state(src, dst):
     """dst[:] = src, element by element (a slice assignment may allocate a temporary)."""
     for j in range(src.shape[0]):
@@ -392,6 +400,10 @@ def partial_step(u, h, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, 
 #: step) is then resolved instead of only damped, so the sensitivities of the current
 #: are right just after the switch too. The sizes are smooth in the switch time.
 GRADED_SUBSTEPS = 8
+
+#: slots of the stage-matrix stack: the grid step per mode, PARTIAL, the error-controlled
+#: levels per mode (level_slot), the graded sub-steps per mode (graded_slot)
+N_STAGE_SLOTS = N_MODES + 1 + N_MODES * (ERR_CACHED_LEVELS + GRADED_SUBSTEPS)
 
 
 @inline
@@ -852,9 +864,12 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     lim_events = 0
     jacs = np.zeros((N_MODES, ny, ny))
     # one stack: choosing between two arrays costs reference counting. Slots: the grid step
-    # per mode, PARTIAL, then the error-controlled levels per mode (level_slot), built on use
-    minvs = np.empty((N_MODES + 1 + N_MODES * ERR_CACHED_LEVELS, ny, ny))
+    # per mode, PARTIAL, then the error-controlled levels per mode (level_slot) and the
+    # graded sub-steps of a whole grid step per mode (graded_slot), built on use
+    minvs = np.empty((N_STAGE_SLOTS, ny, ny))
     level_built = np.zeros(N_MODES * ERR_CACHED_LEVELS, dtype=np.bool_)
+    # the step size each graded slot's matrix was built for (graded_slot; NaN: none yet)
+    graded_h = np.full(N_MODES * GRADED_SUBSTEPS, math.nan)
     mwork = np.zeros((ny, ny))
     for mode in range(n_modes):
         linear_part(p, cfg, mode, fb, filters, nf, jacs[mode])
@@ -940,6 +955,15 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                         if not level_built[mi - PARTIAL - 1]:
                             invert_stage_matrix(jacs[mode], h_try, mwork, minvs[mi])
                             level_built[mi - PARTIAL - 1] = True
+                    elif grade_h == dt and whole:
+                        # a graded sub-step of the grid step after a switch: its size is
+                        # the same at every switch (but the last's, a remainder), so its
+                        # matrix is reused when built for this very size
+                        mi = graded_slot(mode, grade_i)
+                        gi = mi - graded_slot(0, 0)
+                        if graded_h[gi] != h_try:
+                            invert_stage_matrix(jacs[mode], h_try, mwork, minvs[mi])
+                            graded_h[gi] = h_try
                     else:
                         invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
                         mi = PARTIAL
