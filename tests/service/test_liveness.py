@@ -167,6 +167,14 @@ def test_retention_never_races_a_dismissed_jobs_chunk(server_factory):
         while client.get(f"/jobs/{job_id}").status_code != 404:
             assert time.monotonic() < deadline, "the dismissed job was never purged"
             time.sleep(0.05)
-        # the purge came after the worker let go: nothing writes the directory again
-        time.sleep(3.0)
-        assert not job_dir.exists(), sorted(p.name for p in job_dir.rglob("*"))
+        # the row goes first, then the directory
+        while job_dir.exists():
+            assert time.monotonic() < deadline, "the purged job's directory was never deleted"
+            time.sleep(0.02)
+        # the purge came after the worker let go: nothing writes the directory again. Watched,
+        # not sampled once: a purge also removes directories without a row, so one a chunk
+        # recreated would be gone again by the next purge, 0.2 s later
+        watch_end = time.monotonic() + 3.0
+        while time.monotonic() < watch_end:
+            assert not job_dir.exists(), sorted(p.name for p in job_dir.rglob("*"))
+            time.sleep(0.01)
