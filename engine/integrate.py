@@ -839,18 +839,39 @@ def sign(x):
     return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
 
 
+#: The state sizes simulate_sample is compiled for as constants: without the sensitivity
+#: filter (K_s = 0) and with one first-order filter, each without the derivative filter.
+#: A constant size lets LLVM unroll and keep in registers the loops over the state and the
+#: stage matrices (measured: see BENCHMARKS.md, 2026-12-24); any other size takes the
+#: general compilation. Each size is one more compilation of simulate_sample (cold cache).
+SPECIALISED_SIZES = (N_BASE, N_BASE + FILTER_STRIDE)
+SIZE_A = (0,) * SPECIALISED_SIZES[0]
+SIZE_B = (0,) * SPECIALISED_SIZES[1]
+
+
+@inline
+def state_size(cfg, nf):
+    """The state's length: the plant's N_BASE states, FILTER_STRIDE per sensitivity filter,
+    and one for the derivative filter when it is on."""
+    return N_BASE + FILTER_STRIDE * nf + (1 if cfg[CFG_DN] < math.inf else 0)
+
+
 @njit
 def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, dt, t_end, max_events,
-                    rec, out_every, dt_out, metrics_row):
+                    rec, out_every, dt_out, metrics_row, size):
     """Integrate one sample; write its metrics; return (status code or -1, event count).
 
     ``fb_rel``: index of the fed-back filter state relative to N_BASE (< 0: none).
     ``rec``: (n_out, n_cols) trajectory record or a (0, 0) array for none: every
     ``out_every``-th grid point, or with out_every = 0 at t = j*dt_out (dense output,
     :func:`dense_state`).
+    ``size``: a tuple as long as the state (:func:`state_size`), or () for a state size
+    known only at run time; see :data:`SPECIALISED_SIZES`.
     """
     fb = N_BASE + fb_rel if (fb_rel >= 0 and p[K_S] != 0.0) else -1
-    ny = N_BASE + FILTER_STRIDE * nf + (1 if cfg[CFG_DN] < math.inf else 0)  # + the derivative filter
+    ny = state_size(cfg, nf)
+    if len(size) > 0:
+        ny = len(size)  # a constant of this compilation (see run_batch)
     p = extend_parameters(p, cfg)
     y = np.zeros(ny)
     y_new = np.zeros(ny)
@@ -1108,7 +1129,16 @@ def run_batch(table, cfg, derivative_on_error, fb_rel, filters, always_filters, 
         p = table[i]
         nf = nf_all if (always_filters or p[K_S] != 0.0) else 0
         rec = records[rec_slot[i]] if rec_slot[i] >= 0 else empty
-        st, ev = simulate_sample(p, cfg, derivative_on_error, fb_rel if nf > 0 else -1, filters, nf, n_steps, dt,
-                                 t_end, max_events, rec, out_every, dt_out, metrics[i])
+        fb = fb_rel if nf > 0 else -1
+        ny = state_size(cfg, nf)
+        if ny == SPECIALISED_SIZES[0]:
+            st, ev = simulate_sample(p, cfg, derivative_on_error, fb, filters, nf, n_steps, dt, t_end, max_events,
+                                     rec, out_every, dt_out, metrics[i], SIZE_A)
+        elif ny == SPECIALISED_SIZES[1]:
+            st, ev = simulate_sample(p, cfg, derivative_on_error, fb, filters, nf, n_steps, dt, t_end, max_events,
+                                     rec, out_every, dt_out, metrics[i], SIZE_B)
+        else:
+            st, ev = simulate_sample(p, cfg, derivative_on_error, fb, filters, nf, n_steps, dt, t_end, max_events,
+                                     rec, out_every, dt_out, metrics[i], ())
         status[i] = st
         events[i] = ev

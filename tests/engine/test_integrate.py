@@ -248,3 +248,35 @@ def test_the_stage_matrix_stack_slots_do_not_overlap():
     slots += [it.graded_slot.py_func(m, i) for m in range(it.N_MODES) for i in range(it.GRADED_SUBSTEPS)]
     assert sorted(slots) == list(range(it.N_STAGE_SLOTS))
 
+
+
+@pytest.mark.parametrize("gain", [0.0, None])
+def test_the_size_specialised_compilations_equal_the_general_one_bit_for_bit(gain):
+    # run_batch calls simulate_sample compiled for a constant state size where it can;
+    # the general compilation (size only known at run time) must give the same bits
+    from gimbal_mc.engine.integrate import SIZE_A, SIZE_B, simulate_sample, state_size
+    from gimbal_mc.engine.kernel_inputs import filter_codes, pack_options
+    from gimbal_mc.engine.params import PARAMETER_NAMES, parameter_table
+
+    base = load_preset()
+    opts = make_options()
+    table = parameter_table(samples(6, seed=11, level=0.25), base)
+    if gain is not None:
+        table[:, PARAMETER_NAMES.index("K_s")] = gain
+    codes, fb_rel = filter_codes(opts)
+    cfg = pack_options(opts)
+    nf = len(codes) if base.K_s != 0.0 and gain is None else 0
+    size = SIZE_A if nf == 0 else SIZE_B
+    assert state_size(cfg, nf) == len(size)
+    rec = np.zeros((0, 0))
+    for p in table:
+        rows = []
+        for tag in (size, ()):
+            m = np.empty(engine.integrate.N_METRICS)
+            st, ev = simulate_sample(p, cfg, opts.derivative == "error", fb_rel if nf > 0 else -1, codes, nf,
+                                     opts.n_steps, opts.dt_s, opts.t_end_s, opts.max_events, rec, 1, opts.dt_s, m,
+                                     tag)
+            rows.append((st, ev, m))
+        (st1, ev1, m1), (st2, ev2, m2) = rows
+        assert st1 == st2 and ev1 == ev2 and ev1 > 0
+        assert np.array_equal(m1.view(np.int64), m2.view(np.int64))
