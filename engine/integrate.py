@@ -196,11 +196,14 @@ def linear_part(p, cfg, mode, fb, filters, nf, out):
             out[b + 3, b + 2] = p[SIGMA] * dahl_shape(1.0, p[N_D])
 
 
-@borrow
-def invert_stage_matrix(jac, h, work, out):
+@inline
+def invert_stage_matrix_inline(jac, h, work, out):
     """out = ((I/(gamma*h) - jac)^-1)^T by Gauss-Jordan with partial pivoting; work: (n, n).
 
-    Transposed, for the column-by-column product in _stage.
+    Transposed, for the column-by-column product in _stage. Inlined at its one site in
+    simulate_sample's stepping loop, where the state size is a compile-time constant
+    (run_batch), it is unrolled: half the time (benchmarks/step_cost.py). Elsewhere (a
+    run's start, partial steps, the jets) :func:`invert_stage_matrix` calls it once.
     """
     n = jac.shape[0]
     gh = ROS_GAMMA * h
@@ -235,6 +238,12 @@ def invert_stage_matrix(jac, h, work, out):
     for i in range(n):
         for j in range(i + 1, n):
             out[i, j], out[j, i] = out[j, i], out[i, j]
+
+
+@borrow
+def invert_stage_matrix(jac, h, work, out):
+    """:func:`invert_stage_matrix_inline` as a call (one compiled copy, sizes at run time)."""
+    invert_stage_matrix_inline(jac, h, work, out)
 
 
 @inline
@@ -971,23 +980,22 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                                                   dt)
                 mi = mode
                 if not on_grid:
+                    mi = PARTIAL
+                    build = True
                     if h_try == err_cap and 0 < err_level <= ERR_CACHED_LEVELS:
                         mi = level_slot(mode, err_level)
-                        if not level_built[mi - PARTIAL - 1]:
-                            invert_stage_matrix(jacs[mode], h_try, mwork, minvs[mi])
-                            level_built[mi - PARTIAL - 1] = True
+                        build = not level_built[mi - PARTIAL - 1]
+                        level_built[mi - PARTIAL - 1] = True
                     elif grade_h == dt and whole:
                         # a graded sub-step of the grid step after a switch: its size is
                         # the same at every switch (but the last's, a remainder), so its
                         # matrix is reused when built for this very size
                         mi = graded_slot(mode, grade_i)
                         gi = mi - graded_slot(0, 0)
-                        if graded_h[gi] != h_try:
-                            invert_stage_matrix(jacs[mode], h_try, mwork, minvs[mi])
-                            graded_h[gi] = h_try
-                    else:
-                        invert_stage_matrix(jacs[mode], h_try, mwork, minvs[PARTIAL])
-                        mi = PARTIAL
+                        build = graded_h[gi] != h_try
+                        graded_h[gi] = h_try
+                    if build:
+                        invert_stage_matrix_inline(jacs[mode], h_try, mwork, minvs[mi])
                 ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
                 if controlled:
                     err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb)
