@@ -202,8 +202,8 @@ def invert_stage_matrix_inline(jac, h, work, out):
 
     Transposed, for the column-by-column product in _stage. Inlined at its one site in
     simulate_sample's stepping loop, where the state size is a compile-time constant
-    (run_batch), it is unrolled: half the time (benchmarks/step_cost.py). Elsewhere (a
-    run's start, partial steps, the jets) :func:`invert_stage_matrix` calls it once.
+    (run_batch), it is unrolled: 1.35-2x faster (benchmarks/step_cost.py). Elsewhere (a
+    run's start, partial steps, the jets) :func:`invert_stage_matrix` calls it.
     """
     n = jac.shape[0]
     gh = ROS_GAMMA * h
