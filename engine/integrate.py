@@ -849,13 +849,16 @@ def sign(x):
 
 
 #: The state sizes simulate_sample is compiled for as constants: without the sensitivity
-#: filter (K_s = 0) and with one first-order filter, each without the derivative filter.
-#: A constant size lets LLVM unroll and keep in registers the loops over the state and the
-#: stage matrices (measured: see BENCHMARKS.md, 2026-12-24); any other size takes the
-#: general compilation. Each size is one more compilation of simulate_sample (cold cache).
-SPECIALISED_SIZES = (N_BASE, N_BASE + FILTER_STRIDE)
+#: filter (K_s = 0) and with one first-order filter, each without and with the derivative
+#: filter (paper-fit; ssf). A constant size lets LLVM unroll and keep in registers the
+#: loops over the state and the stage matrices (measured: see BENCHMARKS.md, 2026-12-24);
+#: any other size takes the general compilation. Each size is one more compilation of
+#: simulate_sample (cold cache).
+SPECIALISED_SIZES = (N_BASE, N_BASE + FILTER_STRIDE, N_BASE + 1, N_BASE + FILTER_STRIDE + 1)
 SIZE_A = (0,) * SPECIALISED_SIZES[0]
 SIZE_B = (0,) * SPECIALISED_SIZES[1]
+SIZE_C = (0,) * SPECIALISED_SIZES[2]
+SIZE_D = (0,) * SPECIALISED_SIZES[3]
 
 
 @inline
@@ -1145,6 +1148,12 @@ def run_batch(table, cfg, derivative_on_error, fb_rel, filters, always_filters, 
         elif ny == SPECIALISED_SIZES[1]:
             st, ev = simulate_sample(p, cfg, derivative_on_error, fb, filters, nf, n_steps, dt, t_end, max_events,
                                      rec, out_every, dt_out, metrics[i], SIZE_B)
+        elif ny == SPECIALISED_SIZES[2]:
+            st, ev = simulate_sample(p, cfg, derivative_on_error, fb, filters, nf, n_steps, dt, t_end, max_events,
+                                     rec, out_every, dt_out, metrics[i], SIZE_C)
+        elif ny == SPECIALISED_SIZES[3]:
+            st, ev = simulate_sample(p, cfg, derivative_on_error, fb, filters, nf, n_steps, dt, t_end, max_events,
+                                     rec, out_every, dt_out, metrics[i], SIZE_D)
         else:
             st, ev = simulate_sample(p, cfg, derivative_on_error, fb, filters, nf, n_steps, dt, t_end, max_events,
                                      rec, out_every, dt_out, metrics[i], ())

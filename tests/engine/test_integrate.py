@@ -250,24 +250,26 @@ def test_the_stage_matrix_stack_slots_do_not_overlap():
 
 
 
+@pytest.mark.parametrize("preset", ["paper-fit", "ssf"])
 @pytest.mark.parametrize("gain", [0.0, None])
-def test_the_size_specialised_compilations_equal_the_general_one_bit_for_bit(gain):
+def test_the_size_specialised_compilations_equal_the_general_one_bit_for_bit(preset, gain):
     # run_batch calls simulate_sample compiled for a constant state size where it can;
     # the general compilation (size only known at run time) must give the same bits
-    from gimbal_mc.engine.integrate import SIZE_A, SIZE_B, simulate_sample, state_size
+    from gimbal_mc.engine.integrate import SIZE_A, SIZE_B, SIZE_C, SIZE_D, SPECIALISED_SIZES, simulate_sample, state_size
     from gimbal_mc.engine.kernel_inputs import filter_codes, pack_options
-    from gimbal_mc.engine.params import PARAMETER_NAMES, parameter_table
+    from gimbal_mc.engine.params import PARAMETER_NAMES, parameter_table, preset_options
 
-    base = load_preset()
-    opts = make_options()
+    base = load_preset(preset)
+    opts = make_options(**preset_options(preset))
     table = parameter_table(samples(6, seed=11, level=0.25), base)
     if gain is not None:
         table[:, PARAMETER_NAMES.index("K_s")] = gain
     codes, fb_rel = filter_codes(opts)
     cfg = pack_options(opts)
     nf = len(codes) if base.K_s != 0.0 and gain is None else 0
-    size = SIZE_A if nf == 0 else SIZE_B
-    assert state_size(cfg, nf) == len(size)
+    sizes = {len(t): t for t in (SIZE_A, SIZE_B, SIZE_C, SIZE_D)}
+    assert sorted(sizes) == sorted(SPECIALISED_SIZES)
+    size = sizes[state_size(cfg, nf)]
     rec = np.zeros((0, 0))
     for p in table:
         rows = []
