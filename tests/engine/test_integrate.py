@@ -249,7 +249,6 @@ def test_the_stage_matrix_stack_slots_do_not_overlap():
     assert sorted(slots) == list(range(it.N_STAGE_SLOTS))
 
 
-
 @pytest.mark.parametrize("preset", ["paper-fit", "ssf"])
 @pytest.mark.parametrize("gain", [0.0, None])
 def test_the_size_specialised_compilations_equal_the_general_one_bit_for_bit(preset, gain):
