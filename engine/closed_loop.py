@@ -436,6 +436,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     limits_on = math.isfinite(cfg[CFG_VLIM]) or math.isfinite(cfg[CFG_ILIM])
     n_modes = N_MODES if limits_on else 2
     vals_new = np.zeros(ny)
+    comb = np.zeros(ny)
     lim_events = 0
     jacs = np.zeros((N_MODES, ny, ny))
     minvs = np.zeros((N_MODES, ny, ny))
@@ -531,7 +532,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                     vals_new[j] = y_new[j, 0]
                 if controlled:
                     # engine.integrate.simulate_sample's error control, on the values
-                    err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb)
+                    err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb, comb)
                     err_cap, err_level = next_step_cap(h_try, err, dt)
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
                         rejected += 1

@@ -298,7 +298,7 @@ def ros_step(u, h, minv_t, mi, p, s, cfg, fb, filters, nf, work, ys, f, out):
 
 
 @inline
-def step_error(work, minv_t, h, y, y1, cfg, fb):
+def step_error(work, minv_t, h, y, y1, cfg, fb, comb):
     """The step's local error estimate, scaled: max over states of |err_j| / (atol + rtol*max(|y_j|, |y1_j|));
     <= 1 accepts the step.
 
@@ -308,6 +308,9 @@ def step_error(work, minv_t, h, y, y1, cfg, fb):
     -0.48 where the main method's tends to 0), so unfiltered, the stiff electrical mode
     alone would reject every step longer than L_M/R_M; the filter damps it as the step does
     (Shampine's remedy, as in ode23s and RADAU5).
+
+    ``comb``: (n,) scratch for err, formed once: written inside the product, it was formed
+    again for every row (n times the work; measured 6-10 % of a run), with the same bits.
     """
     n = y.shape[0]
     rtol = cfg[CFG_RTOL]
@@ -321,13 +324,14 @@ def step_error(work, minv_t, h, y, y1, cfg, fb):
     # matrix, so the controlled rows' estimates do not see them either.
     filters_end = n - 1 if cfg[CFG_DN] < math.inf else n
     fb_lo = N_BASE + ((fb - N_BASE) // FILTER_STRIDE) * FILTER_STRIDE if fb >= 0 else n
+    for j in range(n):
+        comb[j] = ROS_E1 * work[0, j] + ROS_E2 * work[1, j] + ROS_E3 * work[2, j] + ROS_E4 * work[3, j]
     for i in range(n):
         if N_BASE <= i < filters_end and not (fb_lo <= i < fb_lo + FILTER_STRIDE):
             continue
         acc = 0.0
         for j in range(n):
-            acc += minv_t[j, i] * (ROS_E1 * work[0, j] + ROS_E2 * work[1, j] + ROS_E3 * work[2, j]
-                                       + ROS_E4 * work[3, j])
+            acc += minv_t[j, i] * comb[j]
         w = atol + rtol * max(abs(y[i]), abs(y1[i]))
         r = abs(acc) * scale / w
         if not r <= worst:  # NaN too
@@ -1001,7 +1005,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                         invert_stage_matrix_inline(jacs[mode], h_try, mwork, minvs[mi])
                 ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
                 if controlled:
-                    err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb)
+                    err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb, ys)
                     err_cap, err_level = next_step_cap(h_try, err, dt)
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
                         rejected += 1
