@@ -43,7 +43,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
                               build_stuck_flow, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR,
-                              dense_state)
+                              dense_state, GRADED_SUBSTEPS)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.jets import dahl_derivs, jconst, jdiv, jfun, jlin, jmul
@@ -495,6 +495,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     grade_h = 0.0  # engine.integrate.simulate_sample's graded sub-steps after a switch
     grade_i = 0
     grade_next = True  # the start is a switch too: the current rises with L_M/R_M
+    grade_n = GRADED_SUBSTEPS
     for k in range(n_steps):
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
         while h_left > 0.0:
@@ -520,7 +521,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                     vals_new[j] = y_new[j, 0]
             else:
                 h_try, on_grid, whole = step_plan(min(dahl_step_cap(vals, p_ext, s, dt), err_cap), grade_h, grade_i,
-                                                  h_left, dt)
+                                                  grade_n, h_left, dt)
                 if on_grid:
                     minv_used = minvs[mode]
                 else:
@@ -556,7 +557,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                                        yt, vals_new)
                 _jet_stuck_flow(y, h, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
                                 bgens[slot], kdir, m, pi, pj, fw, bw, y_new)
-                h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
+                h_left, grade_h, grade_i, grade_next, grade_n = after_switch(h, h_left, lside)
                 if lside != MOTION:
                     lim_events += 1
                     if lim_events >= max_events:
@@ -568,7 +569,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                                   vals_new, lside, f0v, f1v, yt, probe)
                 jet_partial_step(y, h, jacs[mode], minv_part, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
                                  tmp, work, y_new)
-                h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
+                h_left, grade_h, grade_i, grade_next, grade_n = after_switch(h, h_left, lside)
                 if lside != MOTION:
                     lim_events += 1
                     if lim_events >= max_events:

@@ -407,12 +407,19 @@ def partial_step(u, h, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, 
         ros_step(buf, hs, minvs, PARTIAL, p, s, cfg, fb, filters, nf, work, ys, f, out)
 
 
-#: After a switch, the rest of the step and the whole next step are taken in this many
-#: geometrically growing sub-steps (ratio 2, the first 1/255 of the segment): the
+#: After a switch, the rest of the step and the whole next step are taken in graded,
+#: geometrically growing sub-steps (ratio 2, the first 1/(2^n - 1) of the segment): the
 #: electrical transient that a switch starts (time constant L_M/R_M, far below the
 #: step) is then resolved instead of only damped, so the sensitivities of the current
 #: are right just after the switch too. The sizes are smooth in the switch time.
+#: GRADED_SUBSTEPS of them at the start (the t = 0 current impulse, whose voltage peak
+#: they sample) and after a saturation transition, whose jets are only first-order
+#: accurate (four left 7.9 % of peak in
+#: test_jets_across_saturation_transitions_are_first_order_accurate_only, against 1 %) ...
 GRADED_SUBSTEPS = 8
+#: ... and four after a stick or a breakaway (MOTION events): 6-11 % less CPU a run than
+#: eight, with the accuracy and the sensitivities within their bars (BENCHMARKS.md, 2026-12-24)
+GRADED_SUBSTEPS_MOTION = 4
 
 #: slots of the stage-matrix stack: the grid step per mode, PARTIAL, the error-controlled
 #: levels per mode (level_slot), the graded sub-steps per mode (graded_slot)
@@ -420,11 +427,11 @@ N_STAGE_SLOTS = N_MODES + 1 + N_MODES * (ERR_CACHED_LEVELS + GRADED_SUBSTEPS)
 
 
 @inline
-def graded_size(grade_h, grade_i, h_left):
-    """Size of graded sub-step ``grade_i`` of a segment of length grade_h (the last ends it)."""
-    if grade_i >= GRADED_SUBSTEPS - 1:
+def graded_size(grade_h, grade_i, grade_n, h_left):
+    """Size of graded sub-step ``grade_i`` of ``grade_n`` of a segment of length grade_h (the last ends it)."""
+    if grade_i >= grade_n - 1:
         return h_left
-    h = grade_h * (2.0 ** grade_i) / (2.0 ** GRADED_SUBSTEPS - 1.0)
+    h = grade_h * (2.0 ** grade_i) / (2.0 ** grade_n - 1.0)
     return h if h < h_left else h_left
 
 
@@ -468,11 +475,11 @@ def dahl_step_cap(y, p, s, dt):
 
 
 @inline
-def step_plan(cap, grade_h, grade_i, h_left, dt):
+def step_plan(cap, grade_h, grade_i, grade_n, h_left, dt):
     """(size of the next (sub-)step, whether it is a full grid step with its stored matrix,
     whether it is the whole planned (graded) sub-step rather than a piece cut by ``cap``)."""
     if grade_h > 0.0:
-        h = graded_size(grade_h, grade_i, h_left)
+        h = graded_size(grade_h, grade_i, grade_n, h_left)
     elif h_left != dt:
         h = h_left  # the horizon's last, shorter step, or the rest of a cut grid step
     else:
@@ -497,11 +504,11 @@ def after_accept(h, whole, h_left, grade_h, grade_i):
 
 
 @inline
-def after_switch(h, h_left):
-    """After a switch h into the step: the rest of the step is graded, and so is the next one.
-    Returns (h_left, grade_h, grade_i, grade_next)."""
+def after_switch(h, h_left, lside):
+    """After a switch h into the step (``lside``: event_margin's), the rest of the step is
+    graded, and so is the next one. Returns (h_left, grade_h, grade_i, grade_next, grade_n)."""
     h_left = h_left - h if h < h_left else 0.0
-    return h_left, h_left, 0, True
+    return h_left, h_left, 0, True, GRADED_SUBSTEPS_MOTION if lside == MOTION else GRADED_SUBSTEPS
 
 
 @inline
@@ -947,6 +954,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     grade_h = 0.0  # > 0: the segment being taken in graded sub-steps after a switch
     grade_i = 0
     grade_next = True  # the start is a switch too: the current rises with L_M/R_M
+    grade_n = GRADED_SUBSTEPS
     quiet = stuck_slot(MODE_STICK, 0)  # the stuck slot without limits
     for k in range(n_steps):
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
@@ -983,8 +991,8 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 else:
                     stuck_flow(lads[slot], levels[slot], gens[slot], dt, y, h_try, fw, y_new)
             else:
-                h_try, on_grid, whole = step_plan(min(dahl_step_cap(y, p, s, dt), err_cap), grade_h, grade_i, h_left,
-                                                  dt)
+                h_try, on_grid, whole = step_plan(min(dahl_step_cap(y, p, s, dt), err_cap), grade_h, grade_i, grade_n,
+                                                  h_left, dt)
                 mi = mode
                 if not on_grid:
                     mi = PARTIAL
@@ -1030,7 +1038,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 else:
                     h = locate_switch(y, h_try, g_end, p, s, band_now, cfg, fb, filters, nf, jacs[mode], minvs, mwork,
                                       work, ys, f, buf, y_new, lside, f0, f1, yt, probe)
-                h_left, grade_h, grade_i, grade_next = after_switch(h, h_left)
+                h_left, grade_h, grade_i, grade_next, grade_n = after_switch(h, h_left, lside)
                 if lside != MOTION:
                     lim_events += 1
                     if lim_events >= max_events:
