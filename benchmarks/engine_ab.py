@@ -56,6 +56,8 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=300)
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--held", action="store_true",
+                    help="T_S and T_C x 1e4: every run stuck for the whole horizon (benchmarks/stuck_cost.py)")
     a = ap.parse_args(argv)
 
     from gimbal_mc.service.cli import bench_samples
@@ -81,6 +83,9 @@ def main(argv=None) -> int:
         importlib.import_module(f"{n}.engine._jit").set_threads(1)
     gain = engines[0].load_preset().K_s
     df = bench_samples(a.samples, a.seed)
+    if a.held:
+        df["T_S"] *= 1e4
+        df["T_C"] *= 1e4
     for e in engines:
         for g in (0.0, gain):
             e.simulate(df.iloc[:4], gain=g)  # compile (or load the cache) before timing
@@ -92,7 +97,7 @@ def main(argv=None) -> int:
                 engines[i].simulate(df, gain=g)
                 cpu[(i, g)].append((time.process_time() - t0) / len(df) * 1e6)
     labels = [a.base, a.new or "working tree"]
-    print(f"{a.samples} samples (seed {a.seed}), 1 thread, {a.reps} interleaved repetitions; CPU per run, us")
+    print(f"{a.samples} samples (seed {a.seed}{', held stuck' if a.held else ''}), 1 thread, {a.reps} interleaved repetitions; CPU per run, us")
     for g in (0.0, gain):
         base = np.array(cpu[(0, g)])
         new = np.array(cpu[(1, g)])
