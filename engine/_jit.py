@@ -1,6 +1,7 @@
 """Every Numba setting of the project, in one place.
 
-- ``cache=True``: compiled kernels persist in ``__pycache__`` so a new process (a CLI
+- ``cache=True``: compiled kernels persist (in ``engine/__pycache__/gimbal_mc-<digest>``, or
+  under ``NUMBA_CACHE_DIR`` where it is set; :func:`cache_dir`) so a new process (a CLI
   call, a Dask worker) pays compilation once per machine, not once per process.
 - ``fastmath=False``: results must be bitwise identical whatever the batch size, the
   chunking and the thread count; fast-math lets LLVM reassociate and vectorise
@@ -16,14 +17,72 @@
   to allocate (even a slice assignment that may need a temporary) fails to compile.
 - ``parallel``: only the batch kernel's outer loop over samples is a ``prange``;
   each sample is integrated independently, so thread scheduling cannot change a bit.
+- The cache's folder is named by a digest of every engine source (:func:`cache_dir`).
+  Numba keys a cached function by its own file's time stamp only, while a kernel in one
+  module compiles in the helpers and constants of the others: the jets of
+  engine/closed_loop.py carry engine/integrate.py's stepping helpers. A change to
+  integrate.py alone left closed_loop.py's cached machine code valid to Numba and stale in
+  fact (seen 2026-12-24: ``SUBSTEPS`` changed in integrate.py, and seven float-against-jet
+  tests failed until ``__pycache__`` was removed). The same happens to an installation
+  upgraded in place, whose old cache files pip leaves behind. With the digest in the folder
+  name, any change to any engine source starts a new cache.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+
 import numba
+import numba.core.config
 
 CACHE = True
 FASTMATH = False
+
+ENGINE_DIR = os.path.dirname(os.path.abspath(__file__))
+#: the environment variable Numba reads its cache folder from (here: the base of cache_dir's)
+CACHE_ENV = "NUMBA_CACHE_DIR"
+
+
+def source_digest(folder: str = ENGINE_DIR) -> str:
+    """16 hex digits of SHA-256 over the names and bytes of every ``.py`` file in ``folder``."""
+    h = hashlib.sha256()
+    for name in sorted(os.listdir(folder)):
+        if name.endswith(".py"):
+            h.update(name.encode() + b"\0")
+            with open(os.path.join(folder, name), "rb") as f:
+                h.update(f.read() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def cache_dir(base: str | None, digest: str) -> str:
+    """The kernels' cache folder: ``gimbal_mc-<digest>`` under ``base`` (the user's
+    NUMBA_CACHE_DIR; None: the engine's ``__pycache__`` where it is writable, else the
+    user's cache home). A base that already is such a folder (inherited by a worker process
+    from its parent) is kept."""
+    leaf = f"gimbal_mc-{digest}"
+    if base:
+        return base if os.path.basename(os.path.normpath(base)) == leaf else os.path.join(base, leaf)
+    in_tree = os.path.join(ENGINE_DIR, "__pycache__")
+    if os.access(ENGINE_DIR, os.W_OK):
+        os.makedirs(in_tree, exist_ok=True)
+    if os.access(in_tree, os.W_OK):
+        return os.path.join(in_tree, leaf)
+    home = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(home, "gimbal_mc", leaf)
+
+
+def _use_cache_dir() -> str:
+    # set before any kernel below is decorated (each module of the engine imports this one
+    # first), and in the environment too: the compiler reloads Numba's configuration from
+    # it, and worker processes inherit it
+    path = cache_dir(os.environ.get(CACHE_ENV) or None, source_digest())
+    os.environ[CACHE_ENV] = path
+    numba.core.config.reload_config()
+    return path
+
+
+CACHE_PATH = _use_cache_dir()
 
 
 def _options(**kw):

@@ -1,0 +1,59 @@
+"""The kernels' cache is keyed by every engine source (engine/_jit.py, cache_dir)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import numba.core.config
+
+from gimbal_mc.engine import _jit, closed_loop, integrate
+
+
+def test_the_digest_moves_with_any_byte_of_any_engine_source(tmp_path):
+    for name in os.listdir(_jit.ENGINE_DIR):
+        if name.endswith(".py"):
+            shutil.copy(os.path.join(_jit.ENGINE_DIR, name), tmp_path / name)
+    base = _jit.source_digest(str(tmp_path))
+    assert base == _jit.source_digest()
+    (tmp_path / "notes.txt").write_text("not a source")
+    assert _jit.source_digest(str(tmp_path)) == base
+    # one byte of the module whose helpers other modules' kernels compile in: the case a
+    # cache keyed by each function's own file missed
+    src = (tmp_path / "integrate.py").read_text()
+    assert "\nSUBSTEPS = 4\n" in src
+    (tmp_path / "integrate.py").write_text(src.replace("\nSUBSTEPS = 4\n", "\nSUBSTEPS = 5\n"))
+    changed = _jit.source_digest(str(tmp_path))
+    assert changed != base
+    (tmp_path / "integrate.py").write_text(src)
+    assert _jit.source_digest(str(tmp_path)) == base
+
+
+def test_every_kernel_caches_under_the_digest_of_the_sources_it_was_built_from():
+    leaf = f"gimbal_mc-{_jit.source_digest()}"
+    assert os.path.basename(_jit.CACHE_PATH) == leaf
+    assert numba.core.config.CACHE_DIR == os.environ[_jit.CACHE_ENV] == _jit.CACHE_PATH
+    for kernel in (integrate.run_batch, closed_loop.run_jets):
+        assert kernel._cache._cache_path.startswith(_jit.CACHE_PATH + os.sep), kernel._cache._cache_path
+
+
+def test_a_users_cache_dir_is_the_base_and_a_workers_inherited_one_is_kept(tmp_path):
+    d = "0123456789abcdef"
+    assert _jit.cache_dir(str(tmp_path), d) == os.path.join(str(tmp_path), f"gimbal_mc-{d}")
+    inherited = _jit.cache_dir(str(tmp_path), d)
+    assert _jit.cache_dir(inherited, d) == inherited
+    assert _jit.cache_dir(inherited + os.sep, d) == inherited + os.sep
+    # another digest under an inherited folder is a new folder, not the stale one
+    assert _jit.cache_dir(inherited, "f" * 16) == os.path.join(inherited, "gimbal_mc-" + "f" * 16)
+
+
+def test_a_child_process_uses_its_parents_folder_and_a_user_base_is_honoured(tmp_path):
+    code = "from gimbal_mc.engine import _jit; print(_jit.CACHE_PATH)"
+    env = dict(os.environ)
+    child = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert child.stdout.strip() == _jit.CACHE_PATH  # inherited through NUMBA_CACHE_DIR, not nested
+    env[_jit.CACHE_ENV] = str(tmp_path / "user-cache")
+    child = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert child.stdout.strip() == str(tmp_path / "user-cache" / f"gimbal_mc-{_jit.source_digest()}")
