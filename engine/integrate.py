@@ -339,6 +339,15 @@ def step_error(work, minv_t, h, y, y1, cfg, fb, comb):
     return worst
 
 
+#: The first grid step is error-controlled at this many times the tolerances. It holds
+#: the start's transient: with the ideal derivative on the error, the current impulse
+#: Kd*step/L_M (1.75e5 A for the calibrated preset, an artifact of the ideal derivative,
+#: docs/MODEL.md) decaying on L_M/R_M = 1 ms. At rtol 1e-4 the control tracked it to the
+#: end in 160-170 steps of about 0.05 L_M/R_M, a tenth of a run's CPU, and the metrics
+#: did not need it: at ten times the tolerances benchmarks/accuracy.py gives 8.8e-5 pp of
+#: overshoot against 9.1e-5 (BENCHMARKS.md, 2026-12-24).
+START_TOLERANCE_FACTOR = 10.0
+
 #: step-size control: h_new = h * clamp(SAFETY * err^(-1/3), SHRINK_MIN, GROW_MAX)
 ERR_SAFETY = 0.9
 ERR_SHRINK_MIN = 0.2
@@ -1014,6 +1023,8 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
                 if controlled:
                     err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb, ys)
+                    if k == 0:
+                        err /= START_TOLERANCE_FACTOR
                     err_cap, err_level = next_step_cap(h_try, err, dt)
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
                         rejected += 1

@@ -281,3 +281,24 @@ def test_the_size_specialised_compilations_equal_the_general_one_bit_for_bit(pre
         (st1, ev1, m1), (st2, ev2, m2) = rows
         assert st1 == st2 and ev1 == ev2 and ev1 > 0
         assert np.array_equal(m1.view(np.int64), m2.view(np.int64))
+
+
+@pytest.mark.parametrize("gain", [0.0, None])
+def test_the_start_at_ten_times_the_tolerances_still_follows_the_reference(gain):
+    """The first grid step is error-controlled at START_TOLERANCE_FACTOR times the
+    tolerances (the t = 0 current impulse). Over the first second, against the reference
+    model on a 5 ms grid, as fractions of each state's peak: measured 1.4e-6 (beta), 5.2e-6
+    (beta_dot) and 6.5e-5 (T_D) at K_s = 0, against 1.4e-6, 7.3e-7 and 2.1e-5 at the factor
+    1. The bars hold a factor of 100 out (beta_dot then about 5e-5)."""
+    from gimbal_mc.engine import integrate
+
+    assert integrate.START_TOLERANCE_FACTOR == 10.0
+    p = load_preset()
+    if gain is not None:
+        p = p.replace(K_s=gain)
+    kw = dict(t_end_s=1.0, dt_out_s=0.005)
+    fast = engine.trajectory(p, **kw)
+    ref = engine.trajectory(p, reference=True, **kw)
+    for col, bar in (("beta_rad", 1e-5), ("beta_dot_rad_s", 2e-5), ("T_D_inlbf", 2e-4)):
+        a, b = fast[col].to_numpy(), ref[col].to_numpy()
+        assert np.abs(a - b).max() <= bar * np.abs(b).max(), (col, np.abs(a - b).max() / np.abs(b).max())
