@@ -289,7 +289,7 @@ def test_the_start_at_ten_times_the_tolerances_still_follows_the_reference(gain)
     tolerances (the t = 0 current impulse). Over the first second, against the reference
     model on a 5 ms grid, as fractions of each state's peak: measured 1.4e-6 (beta), 5.2e-6
     (beta_dot) and 6.5e-5 (T_D) at K_s = 0, against 1.4e-6, 7.3e-7 and 2.1e-5 at the factor
-    1. The bars hold a factor of 100 out (beta_dot then about 5e-5)."""
+    1. At a factor of 100 beta_dot was off by 3.8e-5, which fails its bar."""
     from gimbal_mc.engine import integrate
 
     assert integrate.START_TOLERANCE_FACTOR == 10.0
