@@ -43,7 +43,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
                               build_stuck_flow, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR,
-                              dense_state, GRADED_SUBSTEPS, START_TOLERANCE_FACTOR)
+                              dense_state, GRADED_SUBSTEPS)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.jets import dahl_derivs, jconst, jdiv, jfun, jlin, jmul
@@ -533,9 +533,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                     vals_new[j] = y_new[j, 0]
                 if controlled:
                     # engine.integrate.simulate_sample's error control, on the values
-                    err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb, comb)
-                    if k == 0:
-                        err /= START_TOLERANCE_FACTOR
+                    err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb, comb, k == 0)
                     err_cap, err_level = next_step_cap(h_try, err, dt)
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
                         rejected += 1

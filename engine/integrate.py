@@ -298,7 +298,7 @@ def ros_step(u, h, minv_t, mi, p, s, cfg, fb, filters, nf, work, ys, f, out):
 
 
 @inline
-def step_error(work, minv_t, h, y, y1, cfg, fb, comb):
+def step_error(work, minv_t, h, y, y1, cfg, fb, comb, start):
     """The step's local error estimate, scaled: max over states of |err_j| / (atol + rtol*max(|y_j|, |y1_j|));
     <= 1 accepts the step.
 
@@ -310,7 +310,10 @@ def step_error(work, minv_t, h, y, y1, cfg, fb, comb):
     (Shampine's remedy, as in ode23s and RADAU5).
 
     ``comb``: (n,) scratch for err, formed once: written inside the product, it was formed
-    again for every row (n times the work; measured 6-10 % of a run), with the same bits.
+    again for every row (n times the work; 7 % of a run at the preset's K_s, state size 9,
+    none measurable at size 5: benchmarks/engine_ab.py), with the same bits.
+    ``start``: the step is in the first grid step, controlled at START_TOLERANCE_FACTOR
+    times the tolerances.
     """
     n = y.shape[0]
     rtol = cfg[CFG_RTOL]
@@ -336,6 +339,8 @@ def step_error(work, minv_t, h, y, y1, cfg, fb, comb):
         r = abs(acc) * scale / w
         if not r <= worst:  # NaN too
             worst = r
+    if start:
+        return worst / START_TOLERANCE_FACTOR
     return worst
 
 
@@ -426,8 +431,9 @@ def partial_step(u, h, jac, minvs, mwork, p, s, cfg, fb, filters, nf, work, ys, 
 #: accurate (four left 7.9 % of peak in
 #: test_jets_across_saturation_transitions_are_first_order_accurate_only, against 1 %) ...
 GRADED_SUBSTEPS = 8
-#: ... and four after a stick or a breakaway (MOTION events): 6-11 % less CPU a run than
-#: eight, with the accuracy and the sensitivities within their bars (BENCHMARKS.md, 2026-12-24)
+#: ... and four after a stick or a breakaway (MOTION events): 4-6 % less CPU a run than
+#: eight (benchmarks/engine_ab.py), with the accuracy and the sensitivities within their
+#: bars (BENCHMARKS.md, 2026-12-24)
 GRADED_SUBSTEPS_MOTION = 4
 
 #: slots of the stage-matrix stack: the grid step per mode, PARTIAL, the error-controlled
@@ -1022,9 +1028,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                         invert_stage_matrix_inline(jacs[mode], h_try, mwork, minvs[mi])
                 ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
                 if controlled:
-                    err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb, ys)
-                    if k == 0:
-                        err /= START_TOLERANCE_FACTOR
+                    err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb, ys, k == 0)
                     err_cap, err_level = next_step_cap(h_try, err, dt)
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
                         rejected += 1
