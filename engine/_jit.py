@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 
 import numba
 import numba.core.config
@@ -40,8 +41,12 @@ CACHE = True
 FASTMATH = False
 
 ENGINE_DIR = os.path.dirname(os.path.abspath(__file__))
-#: the environment variable Numba reads its cache folder from (here: the base of cache_dir's)
+#: the environment variable Numba reads its cache folder from (set to cache_dir's)
 CACHE_ENV = "NUMBA_CACHE_DIR"
+#: the user's own NUMBA_CACHE_DIR ("": none), kept for worker processes, which inherit the
+#: derived folder in NUMBA_CACHE_DIR and must not take it for a base of their own
+BASE_ENV = "GIMBAL_MC_NUMBA_CACHE_BASE"
+_DERIVED = re.compile(r"gimbal_mc-[0-9a-f]{16}")
 
 
 def source_digest(folder: str = ENGINE_DIR) -> str:
@@ -58,11 +63,10 @@ def source_digest(folder: str = ENGINE_DIR) -> str:
 def cache_dir(base: str | None, digest: str) -> str:
     """The kernels' cache folder: ``gimbal_mc-<digest>`` under ``base`` (the user's
     NUMBA_CACHE_DIR; None: the engine's ``__pycache__`` where it is writable, else the
-    user's cache home). A base that already is such a folder (inherited by a worker process
-    from its parent) is kept."""
+    user's cache home)."""
     leaf = f"gimbal_mc-{digest}"
     if base:
-        return base if os.path.basename(os.path.normpath(base)) == leaf else os.path.join(base, leaf)
+        return os.path.join(base, leaf)
     in_tree = os.path.join(ENGINE_DIR, "__pycache__")
     if os.access(ENGINE_DIR, os.W_OK):
         os.makedirs(in_tree, exist_ok=True)
@@ -72,11 +76,23 @@ def cache_dir(base: str | None, digest: str) -> str:
     return os.path.join(home, "gimbal_mc", leaf)
 
 
+def user_base(environ=os.environ) -> str | None:
+    """The user's cache base: NUMBA_CACHE_DIR as the user set it, or the one a parent
+    process recorded in BASE_ENV when NUMBA_CACHE_DIR holds a derived folder (the parent's,
+    whose sources may differ from this process's)."""
+    current = environ.get(CACHE_ENV) or None
+    if current and BASE_ENV in environ and _DERIVED.fullmatch(os.path.basename(os.path.normpath(current))):
+        return environ[BASE_ENV] or None
+    return current
+
+
 def _use_cache_dir() -> str:
     # set before any kernel below is decorated (each module of the engine imports this one
     # first), and in the environment too: the compiler reloads Numba's configuration from
     # it, and worker processes inherit it
-    path = cache_dir(os.environ.get(CACHE_ENV) or None, source_digest())
+    base = user_base()
+    os.environ[BASE_ENV] = base or ""
+    path = cache_dir(base, source_digest())
     os.environ[CACHE_ENV] = path
     numba.core.config.reload_config()
     return path

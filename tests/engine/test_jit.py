@@ -39,21 +39,34 @@ def test_every_kernel_caches_under_the_digest_of_the_sources_it_was_built_from()
         assert kernel._cache._cache_path.startswith(_jit.CACHE_PATH + os.sep), kernel._cache._cache_path
 
 
-def test_a_users_cache_dir_is_the_base_and_a_workers_inherited_one_is_kept(tmp_path):
+def test_a_users_cache_dir_is_the_base(tmp_path):
     d = "0123456789abcdef"
     assert _jit.cache_dir(str(tmp_path), d) == os.path.join(str(tmp_path), f"gimbal_mc-{d}")
-    inherited = _jit.cache_dir(str(tmp_path), d)
-    assert _jit.cache_dir(inherited, d) == inherited
-    assert _jit.cache_dir(inherited + os.sep, d) == inherited + os.sep
-    # another digest under an inherited folder is a new folder, not the stale one
-    assert _jit.cache_dir(inherited, "f" * 16) == os.path.join(inherited, "gimbal_mc-" + "f" * 16)
+
+
+def _child_cache_path(env):
+    code = "from gimbal_mc.engine import _jit; print(_jit.CACHE_PATH)"
+    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                          check=True).stdout.strip()
 
 
 def test_a_child_process_uses_its_parents_folder_and_a_user_base_is_honoured(tmp_path):
-    code = "from gimbal_mc.engine import _jit; print(_jit.CACHE_PATH)"
     env = dict(os.environ)
-    child = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert child.stdout.strip() == _jit.CACHE_PATH  # inherited through NUMBA_CACHE_DIR, not nested
+    assert _child_cache_path(env) == _jit.CACHE_PATH  # inherited through NUMBA_CACHE_DIR, not nested
     env[_jit.CACHE_ENV] = str(tmp_path / "user-cache")
-    child = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert child.stdout.strip() == str(tmp_path / "user-cache" / f"gimbal_mc-{_jit.source_digest()}")
+    assert _child_cache_path(env) == str(tmp_path / "user-cache" / f"gimbal_mc-{_jit.source_digest()}")
+
+
+def test_a_child_of_other_sources_caches_beside_its_parents_folder_not_inside_it(tmp_path):
+    """A parent whose engine sources differ (another checkout in the same process tree, a
+    file edited since the parent started) exports its own derived folder; the child's folder
+    is its own digest's under the same base. Checked to fail with the base taken from
+    NUMBA_CACHE_DIR alone: the folders nested, gimbal_mc-<a>/gimbal_mc-<b>/..."""
+    env = dict(os.environ)
+    base = tmp_path / "base"
+    env[_jit.BASE_ENV] = str(base)
+    env[_jit.CACHE_ENV] = str(base / "gimbal_mc-0123456789abcdef")
+    assert _child_cache_path(env) == str(base / f"gimbal_mc-{_jit.source_digest()}")
+    env[_jit.BASE_ENV] = ""  # a parent without a user base: the child's own default
+    default = _jit.cache_dir(None, _jit.source_digest())
+    assert _child_cache_path(env) == default
