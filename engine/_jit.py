@@ -43,9 +43,7 @@ FASTMATH = False
 ENGINE_DIR = os.path.dirname(os.path.abspath(__file__))
 #: the environment variable Numba reads its cache folder from (set to cache_dir's)
 CACHE_ENV = "NUMBA_CACHE_DIR"
-#: the user's own NUMBA_CACHE_DIR ("": none), kept for worker processes, which inherit the
-#: derived folder in NUMBA_CACHE_DIR and must not take it for a base of their own
-BASE_ENV = "GIMBAL_MC_NUMBA_CACHE_BASE"
+#: the name of a folder cache_dir derived (a worker process inherits it in NUMBA_CACHE_DIR)
 _DERIVED = re.compile(r"gimbal_mc-[0-9a-f]{16}")
 
 
@@ -77,12 +75,12 @@ def cache_dir(base: str | None, digest: str) -> str:
 
 
 def user_base(environ=os.environ) -> str | None:
-    """The user's cache base: NUMBA_CACHE_DIR as the user set it, or the one a parent
-    process recorded in BASE_ENV when NUMBA_CACHE_DIR holds a derived folder (the parent's,
-    whose sources may differ from this process's)."""
+    """The cache base: NUMBA_CACHE_DIR as the user set it, or, where it holds a folder
+    cache_dir derived (inherited from a parent process, whose sources may differ from this
+    process's), that folder's parent."""
     current = environ.get(CACHE_ENV) or None
-    if current and BASE_ENV in environ and _DERIVED.fullmatch(os.path.basename(os.path.normpath(current))):
-        return environ[BASE_ENV] or None
+    if current and _DERIVED.fullmatch(os.path.basename(os.path.normpath(current))):
+        return os.path.dirname(os.path.normpath(current))
     return current
 
 
@@ -90,9 +88,7 @@ def _use_cache_dir() -> str:
     # set before any kernel below is decorated (each module of the engine imports this one
     # first), and in the environment too: the compiler reloads Numba's configuration from
     # it, and worker processes inherit it
-    base = user_base()
-    os.environ[BASE_ENV] = base or ""
-    path = cache_dir(base, source_digest())
+    path = cache_dir(user_base(), source_digest())
     os.environ[CACHE_ENV] = path
     numba.core.config.reload_config()
     return path

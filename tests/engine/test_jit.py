@@ -60,13 +60,13 @@ def test_a_child_process_uses_its_parents_folder_and_a_user_base_is_honoured(tmp
 def test_a_child_of_other_sources_caches_beside_its_parents_folder_not_inside_it(tmp_path):
     """A parent whose engine sources differ (another checkout in the same process tree, a
     file edited since the parent started) exports its own derived folder; the child's folder
-    is its own digest's under the same base. Checked to fail with the base taken from
-    NUMBA_CACHE_DIR alone: the folders nested, gimbal_mc-<a>/gimbal_mc-<b>/..."""
-    env = dict(os.environ)
+    is its own digest's beside it. Checked to fail with NUMBA_CACHE_DIR taken as the base
+    as it is: the folders nested, gimbal_mc-<a>/gimbal_mc-<b>/... The environment is the
+    service tests' (tests/service/servers.py: no GIMBAL_MC_ variable), where a base kept in
+    a GIMBAL_MC_ variable was lost and the server compiled every kernel again."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("GIMBAL_MC_")}
     base = tmp_path / "base"
-    env[_jit.BASE_ENV] = str(base)
     env[_jit.CACHE_ENV] = str(base / "gimbal_mc-0123456789abcdef")
     assert _child_cache_path(env) == str(base / f"gimbal_mc-{_jit.source_digest()}")
-    env[_jit.BASE_ENV] = ""  # a parent without a user base: the child's own default
-    default = _jit.cache_dir(None, _jit.source_digest())
-    assert _child_cache_path(env) == default
+    env[_jit.CACHE_ENV] = _jit.CACHE_PATH
+    assert _child_cache_path(env) == _jit.CACHE_PATH
