@@ -25,18 +25,21 @@ import math
 import numpy as np
 
 from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
-from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_DN, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM, CFG_ILIM,
+from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_DN, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM, CFG_ILIM, CFG_LEAPS,
                             CFG_ATOL, CFG_RTOL,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
                             INV_T_DL, N_D, N_EXTENDED, N_PARAMS, SIGMA, T_DL)
 from gimbal_mc.engine.control import (LIMIT_BUS, LIMIT_CURRENT, command_voltage, derivative_filter_rate, initial_current,
                                       integrator_rate, limit_margin, limit_state, limit_voltage)
-from gimbal_mc.engine.metrics import ACC_SIZE, metrics_finish, metrics_start, metrics_stick, metrics_update
+from gimbal_mc.engine.metrics import (ACC_SIZE, metrics_finish, metrics_leap, metrics_peaks, metrics_start, metrics_stick,
+                                      metrics_update)
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, holding_torque, plant_rhs
 from gimbal_mc.engine.kernel_inputs import extend_parameters
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow, rate
 from gimbal_mc.engine.sensitivity import filter_rhs
+from gimbal_mc.engine.stuck_leaps import (F_CURRENT, F_TORQUE, F_VOLTAGE, LEAP_LEVELS, LEAP_SLACK, N_FUNCTIONALS,
+                                          build_leap_tables, chord_bound, leap_energy_sum, leap_state)
 
 # trajectory record columns before the filter states
 REC_BASE = ("t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V")
@@ -869,6 +872,79 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
     return hi
 
 
+@borrow
+def leap_rows(p, cfg, fb, probe, rows):
+    """The functional rows of engine.stuck_leaps on the augmented state [y, 1] of the quiet
+    stuck slot (no limits: all three are affine in y), probed from holding_torque and
+    applied_voltage at unit states, so the model is not written a second time."""
+    n = probe.shape[0]
+    for j in range(n):
+        probe[j] = 0.0
+    t_base = holding_torque(probe, p)
+    v_base = applied_voltage(probe, p, cfg, fb)
+    for j in range(n):
+        probe[j] = 1.0
+        rows[F_TORQUE, j] = holding_torque(probe, p) - t_base
+        rows[F_CURRENT, j] = probe[I_M]
+        rows[F_VOLTAGE, j] = applied_voltage(probe, p, cfg, fb) - v_base
+        probe[j] = 0.0
+    rows[F_TORQUE, n] = t_base
+    rows[F_CURRENT, n] = 0.0
+    rows[F_VOLTAGE, n] = v_base
+
+
+@inline
+def _inside(a, b, spread, limit):
+    """Whether a chord from a to b, widened by spread, stays strictly within +-limit."""
+    return max(abs(a), abs(b)) + spread < limit
+
+
+#: the most leap lengths tried with a product (the first is the longest the end values'
+#: extrapolation allows)
+LEAP_TRIES = 2
+#: after a stuck grid step that could not leap, the next try waits this many grid steps
+LEAP_COOLDOWN = 8
+
+
+@borrow
+def try_leap(y_prev, y, p, cfg, fb, v0, acc, room, powers, bounds, out):
+    """The level q of the longest leap (2^q stuck grid steps, engine.stuck_leaps) from the
+    grid state y that no switch or new peak can interrupt, with its end state in out and
+    the end voltage; (0, 0.0): none. y_prev: the state a stuck grid step before y; v0:
+    V_M at y; room: the most grid steps the leap may cover."""
+    limit = holding_limit(p) * (1.0 - LEAP_SLACK)
+    pv, pi = metrics_peaks(acc)
+    pv *= 1.0 - LEAP_SLACK
+    pi *= 1.0 - LEAP_SLACK
+    t0 = holding_torque(y, p)
+    i0 = y[I_M]
+    d_t = t0 - holding_torque(y_prev, p)
+    d_i = i0 - y_prev[I_M]
+    d_v = v0 - applied_voltage(y_prev, p, cfg, fb)
+    q = LEAP_LEVELS
+    while q >= 1 and 2 ** q > room:
+        q -= 1
+    # the longest leap whose end values, extrapolated from the last step, would pass
+    while q >= 1:
+        n_steps = 2.0 ** q
+        if (_inside(t0, t0 + n_steps * d_t, chord_bound(bounds, q, F_TORQUE, y_prev), limit)
+                and _inside(i0, i0 + n_steps * d_i, chord_bound(bounds, q, F_CURRENT, y_prev), pi)
+                and _inside(v0, v0 + n_steps * d_v, chord_bound(bounds, q, F_VOLTAGE, y_prev), pv)):
+            break
+        q -= 1
+    tries = 0
+    while q >= 1 and tries < LEAP_TRIES:
+        leap_state(powers, q, y, out)
+        v1 = applied_voltage(out, p, cfg, fb)
+        if (_inside(t0, holding_torque(out, p), chord_bound(bounds, q, F_TORQUE, y_prev), limit)
+                and _inside(i0, out[I_M], chord_bound(bounds, q, F_CURRENT, y_prev), pi)
+                and _inside(v0, v1, chord_bound(bounds, q, F_VOLTAGE, y_prev), pv)):
+            return q, v1
+        q -= 1
+        tries += 1
+    return 0, 0.0
+
+
 @inline
 def sign(x):
     return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
@@ -971,7 +1047,19 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     grade_next = True  # the start is a switch too: the current rises with L_M/R_M
     grade_n = GRADED_SUBSTEPS
     quiet = stuck_slot(MODE_STICK, 0)  # the stuck slot without limits
-    for k in range(n_steps):
+    # leaps over stuck grid steps (engine.stuck_leaps): the quiet slot's tables, built on
+    # first use (leap_built 1; -1: not finite), and the grid step before which none is tried
+    leaps_on = cfg[CFG_LEAPS] != 0.0 and not recording
+    leap_built = 0
+    leap_next = 0
+    n_aug = ny + 1 if leaps_on else 1
+    lrows = np.zeros((N_FUNCTIONALS, n_aug))
+    powers = np.empty((LEAP_LEVELS + 1, n_aug, n_aug))
+    quad = np.empty((LEAP_LEVELS + 1, n_aug, n_aug))
+    bounds = np.empty((LEAP_LEVELS + 1, N_FUNCTIONALS, n_aug))
+    k = 0
+    while k < n_steps:
+        leapt = 0
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
         if s == 0.0 and not limits_on and not dense and h_left == dt and levels[quiet] >= 0:
             # A stuck grid step (most steps of a run) without an event: the operations of
@@ -985,6 +1073,25 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                                y_new[I_M], r, q, rw, True)
                 t += dt
                 v_prev = v_new
+                # room: the leap's grid steps k+1 .. k+2^q must all be whole ones
+                if leaps_on and k >= leap_next and n_steps - 2 - k >= 2:
+                    if leap_built == 0:
+                        leap_rows(p, cfg, fb, probe, lrows)
+                        ok = build_leap_tables(lads[quiet, 0], lrows, powers, quad, bounds, lwork, fw[0:3])
+                        leap_built = 1 if ok else -1
+                    lq = 0
+                    v_end = 0.0
+                    if leap_built > 0:
+                        lq, v_end = try_leap(y, y_new, p, cfg, fb, v_new, acc, n_steps - 2 - k, powers, bounds, yt)
+                    if lq > 0:
+                        leapt = 2 ** lq
+                        metrics_leap(acc, leapt, dt, y_new[BETA], v_new, v_end, leap_energy_sum(quad, lq, y_new),
+                                     r, q, rw)
+                        t += leapt * dt
+                        v_prev = v_end
+                        copy_state(yt, y_new)
+                    else:
+                        leap_next = k + LEAP_COOLDOWN
                 copy_state(y_new, y)
                 h_left, grade_h, grade_i = after_accept(dt, True, h_left, grade_h, grade_i)
         while h_left > 0.0:
@@ -1112,6 +1219,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
         if recording and not dense and (k + 1) % out_every == 0:
             # the grid time itself, not the running sum of (sub-)steps, which drifts by ulps
             _record(rec, (k + 1) // out_every, min((k + 1) * dt, t_end), y, v_prev, nf)
+        k += 1 + leapt
     if status >= 0:
         for j in range(N_METRICS):
             metrics_row[j] = math.nan

@@ -115,6 +115,30 @@ def metrics_update(acc, t0, h, b0, b1, w0, w1, v0, v1, i1, r, q, rw, stuck):
 
 
 @inline
+def metrics_leap(acc, steps, h, b, v0, v1, sum_v2, r, q, rw):
+    """Fold ``steps`` stuck steps of h at the frozen angle b in, as :func:`metrics_update`
+    would one by one: V_M is v0 at the start and v1 at the end, and sum_v2 is the sum of
+    V_M^2 at the steps' ends (engine.stuck_leaps). The peaks are not touched: a leap is
+    only taken below them."""
+    e = r - b
+    dise = 0.5 * (e * e + e * e) * h * steps
+    # trapezoids: 0.5*V_0^2 + V_1^2 + ... + V_{L-1}^2 + 0.5*V_L^2
+    den = (sum_v2 + 0.5 * (v0 * v0 - v1 * v1)) * h
+    acc[A_IAE] += _abs_integral(e, e, h) * steps
+    acc[A_ISE] += dise
+    acc[A_EN] += den
+    acc[A_COST] += q * dise + rw * den
+    if acc[A_MOVED] > 0.0:
+        acc[A_STUCK] += h * steps
+
+
+@inline
+def metrics_peaks(acc):
+    """(peak |V_M|, peak |I_M|) so far."""
+    return acc[A_PV], acc[A_PI]
+
+
+@inline
 def metrics_stick(acc):
     acc[A_STICK] += 1.0
 

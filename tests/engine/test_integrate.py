@@ -225,10 +225,12 @@ def test_the_lean_stuck_step_is_the_general_one_bit_for_bit(gain):
     never reached sends every step down the general path, with no other effect on a run
     whose derivative acts on the rate (on the error, a limit clips the t = 0 impulse). So
     the two must agree to the bit, on samples that stick several times. Checked to fail
-    with the lean path's metrics update fed the step's start instead of its end voltage."""
+    with the lean path's metrics update fed the step's start instead of its end voltage.
+    The lean path's leaps (engine.stuck_leaps) are off here: they agree with it to
+    round-off only (tests/engine/test_stuck_leaps.py)."""
     s = samples(24, seed=5, level=0.25)
     kw = dict(gain=gain, t_end_s=150.0, derivative="rate")
-    lean = engine.simulate(s, **kw)
+    lean = engine.simulate(s, stuck_leaps=False, **kw)
     general = engine.simulate(s, v_limit_V=1e12, **kw)
     assert lean.stick_count.sum() >= 2 * len(s), "the samples must stick for the stuck path to be exercised"
     assert lean.peak_voltage_V.max() < 1e11

@@ -1,0 +1,216 @@
+"""Leaps over stuck grid steps (engine.stuck_leaps): the tables against numpy's matrix
+powers and brute-force sums on the kernel's own stuck grid map, the chord bound against the
+grid sequences it bounds, the leap against the grid steps it replaces, and whole runs with
+leaps against the same runs stepped one by one."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from gimbal_mc import engine
+from gimbal_mc.engine import _layout, integrate, metrics
+from gimbal_mc.engine.kernel_inputs import extend_parameters, filter_codes, pack_options
+from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder
+from gimbal_mc.engine.params import FRICTION_NAMES, PARAMETER_NAMES, SimOptions, load_preset
+from gimbal_mc.engine.stuck_leaps import (F_CURRENT, F_TORQUE, F_VOLTAGE, LEAP_LEVELS, N_FUNCTIONALS,
+                                          build_leap_tables, chord_bound, leap_energy_sum, leap_state)
+
+DT = 0.05
+
+
+class Stuck:
+    """The quiet stuck slot of the default preset at K_s = gain, as simulate_sample builds it."""
+
+    def __init__(self, gain):
+        self.opts = SimOptions(v_limit_V=np.inf, i_limit_A=np.inf)
+        p = load_preset().replace(K_s=gain)
+        self.cfg = pack_options(self.opts)
+        self.codes, fb_rel = filter_codes(self.opts)
+        self.nf = len(self.codes)
+        self.fb = _layout.N_BASE + fb_rel if gain != 0.0 else -1
+        self.ny = integrate.state_size(self.cfg, self.nf)
+        self.pe = extend_parameters(np.array([getattr(p, n) for n in PARAMETER_NAMES], dtype=np.float64), self.cfg)
+        # a state stuck well inside the holding limit, the filter ringing, the current at
+        # the voltage's (the integrator then ramps the torque to the limit in ~15 s)
+        y = np.zeros(self.ny)
+        y[_layout.BETA] = 0.97 * self.opts.step_rad
+        y[_layout.T_D] = 1.5
+        y[_layout.Z] = -0.83
+        y[_layout.N_BASE:_layout.N_BASE + 4] = [0.0, -4e-5, 2e-5, 5e-3]
+        y[_layout.I_M] = integrate.applied_voltage(y, self.pe, self.cfg, self.fb) / self.pe[_layout.R_M]
+        self.y0 = y
+        assert integrate.step_mode(y, self.pe, 0.0, self.cfg, self.fb)[0] == integrate.MODE_STICK
+        jac = np.zeros((self.ny, self.ny))
+        integrate.linear_part(self.pe, self.cfg, integrate.MODE_STICK, self.fb, self.codes, self.nf, jac)
+        gen = np.zeros((self.ny + 1, self.ny + 1))
+        integrate.stuck_generator(jac, y, self.pe, self.cfg, self.fb, self.codes, self.nf, np.zeros(self.ny), gen)
+        self.lad = np.empty((MAX_LEVELS, self.ny + 1, self.ny + 1))
+        assert build_ladder(gen, DT, self.lad, np.zeros((2, self.ny + 1, self.ny + 1))) > 0
+        self.e = self.lad[0].copy()
+        m = self.ny + 1
+        self.rows = np.zeros((N_FUNCTIONALS, m))
+        integrate.leap_rows(self.pe, self.cfg, self.fb, np.zeros(self.ny), self.rows)
+        self.powers = np.empty((LEAP_LEVELS + 1, m, m))
+        self.quad = np.empty((LEAP_LEVELS + 1, m, m))
+        self.bounds = np.empty((LEAP_LEVELS + 1, N_FUNCTIONALS, m))
+        assert build_leap_tables(self.e, self.rows, self.powers, self.quad, self.bounds, np.zeros((2, m, m)),
+                                 np.zeros((3, m)))
+
+    def grid(self, y, n):
+        """The states of n stuck grid steps from y, one by one as the lean path takes them ((n+1, ny))."""
+        out = [y.copy()]
+        for _ in range(n):
+            nxt = np.zeros(self.ny)
+            integrate.stuck_grid_step(self.lad[None], 0, out[-1], nxt)
+            out.append(nxt)
+        return np.array(out)
+
+    def functionals(self, states):
+        """(holding torque, I_M, V_M) at each state, from the model's own functions."""
+        t = np.array([self.pe[_layout.K_T] * s[_layout.I_M] - s[_layout.T_D] for s in states])
+        v = np.array([integrate.applied_voltage(s, self.pe, self.cfg, self.fb) for s in states])
+        return t, states[:, _layout.I_M], v
+
+
+@pytest.fixture(scope="module", params=[0.0, None], ids=["K_s=0", "preset K_s"])
+def stuck(request):
+    return Stuck(load_preset().K_s if request.param is None else request.param)
+
+
+def test_the_functional_rows_are_the_model_functions(stuck):
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        y = stuck.y0 * (1 + 0.3 * rng.standard_normal(stuck.ny))
+        aug = np.append(y, 1.0)
+        t, i, v = stuck.functionals(y[None])
+        assert stuck.rows[F_TORQUE] @ aug == pytest.approx(t[0], rel=1e-12, abs=1e-12)
+        assert stuck.rows[F_CURRENT] @ aug == pytest.approx(i[0], rel=1e-12, abs=1e-15)
+        assert stuck.rows[F_VOLTAGE] @ aug == pytest.approx(v[0], rel=1e-11, abs=1e-9)
+
+
+def test_the_tables_are_the_powers_sums_and_second_differences_they_claim(stuck):
+    e = stuck.e
+    m = e.shape[0]
+    aug = np.append(stuck.y0, 1.0)
+    c = stuck.rows[F_VOLTAGE]
+    for q in range(LEAP_LEVELS + 1):
+        want = np.linalg.matrix_power(e, 2 ** q)
+        scale = np.abs(want).max()
+        assert np.abs(stuck.powers[q] - want).max() <= 1e-12 * scale, q
+        ek = [np.linalg.matrix_power(e, k) for k in range(2 ** q + 2)]
+        energy = sum((c @ ek[k] @ aug) ** 2 for k in range(1, 2 ** q + 1))
+        assert leap_energy_sum(stuck.quad, q, stuck.y0) == pytest.approx(energy, rel=1e-10)
+        if q == 0:
+            continue
+        d2 = np.eye(m)
+        d2 = (e - d2) @ (e - d2)
+        for f in range(N_FUNCTIONALS):
+            rho = np.array([stuck.rows[f] @ d2 @ ek[k] for k in range(1, 2 ** q)])
+            want = np.abs(rho).max(axis=0)
+            np.testing.assert_allclose(stuck.bounds[q, f], want, rtol=1e-8, atol=1e-12 * np.abs(stuck.rows[f]).max())
+
+
+def test_the_chord_bound_holds_and_is_not_vacuous(stuck):
+    """Every interior grid value of every functional lies within the chord bound of its
+    chord, on the lean path's own grid states. At K_s = 0 (the filter runs but is not fed back) nothing bends the sequences (a
+    ramp, the transient dead after a step): the bound is round-off. At the preset's K_s
+    the ringing filter bends them, and the bound is within a small factor of the real
+    departure, or leaps would seldom pass."""
+    states = stuck.grid(stuck.y0, 2 ** LEAP_LEVELS + 1)
+    seqs = stuck.functionals(states[1:])
+    limit = integrate.holding_limit(stuck.pe)
+    for q in range(1, LEAP_LEVELS + 1):
+        n = 2 ** q
+        for f, seq in zip((F_TORQUE, F_CURRENT, F_VOLTAGE), seqs):
+            s = seq[:n + 1]
+            chord = s[0] + (s[-1] - s[0]) * np.arange(n + 1) / n
+            departure = np.abs(s - chord).max()
+            bound = chord_bound(stuck.bounds, q, f, states[0])
+            scale = np.abs(s).max()
+            assert departure <= bound + 1e-11 * scale, (q, f, departure, bound)
+            if stuck.fb < 0:
+                assert bound <= 1e-11 * scale + 1e-12, (q, f, bound)
+            elif q >= 2:
+                assert bound <= 10.0 * departure + 1e-11 * scale, (q, f, departure, bound)
+        if stuck.fb < 0:
+            assert chord_bound(stuck.bounds, q, F_TORQUE, states[0]) <= 1e-9 * limit
+
+
+def _acc(peak_v, peak_i):
+    acc = np.zeros(metrics.ACC_SIZE)
+    acc[metrics.A_PV] = peak_v
+    acc[metrics.A_PI] = peak_i
+    return acc
+
+
+def test_a_leap_lands_where_the_grid_steps_it_replaces_land(stuck):
+    states = stuck.grid(stuck.y0, 2 ** LEAP_LEVELS + 1)
+    y_prev, y = states[0], states[1]
+    v0 = integrate.applied_voltage(y, stuck.pe, stuck.cfg, stuck.fb)
+    out = np.zeros(stuck.ny)
+    q, v1 = integrate.try_leap(y_prev, y, stuck.pe, stuck.cfg, stuck.fb, v0, _acc(1e9, 1e9), 10 ** 6,
+                               stuck.powers, stuck.bounds, out)
+    assert q >= (LEAP_LEVELS if stuck.fb < 0 else 3), q
+    want = states[1 + 2 ** q]
+    np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+    assert v1 == pytest.approx(integrate.applied_voltage(want, stuck.pe, stuck.cfg, stuck.fb), rel=1e-12)
+    # the room a run has left caps the leap
+    q_room, _ = integrate.try_leap(y_prev, y, stuck.pe, stuck.cfg, stuck.fb, v0, _acc(1e9, 1e9), 5,
+                                   stuck.powers, stuck.bounds, out)
+    assert 1 <= q_room <= 2
+
+
+def test_no_leap_passes_a_grid_point_that_switches_or_sets_a_peak(stuck):
+    """Holding limits placed just above the grid states' largest torque at each leap
+    length: a leap longer than the first grid point past the limit is never taken. A peak
+    voltage below the states' voltages refuses the leap."""
+    states = stuck.grid(stuck.y0, 2 ** LEAP_LEVELS + 1)
+    t, _, v = stuck.functionals(states)
+    y_prev, y = states[0], states[1]
+    v0 = v[1]
+    out = np.zeros(stuck.ny)
+    taken = set()
+    for first in range(2, 2 ** LEAP_LEVELS + 2):
+        # the limit between the largest |torque| before grid point `first` and the one at it
+        lo = np.abs(t[1:first]).max()
+        hi = abs(t[first])
+        if hi <= lo:
+            continue
+        pe = stuck.pe.copy()
+        pe[_layout.T_S] = pe[_layout.T_C] = 0.5 * (lo + hi)
+        q, _ = integrate.try_leap(y_prev, y, pe, stuck.cfg, stuck.fb, v0, _acc(1e9, 1e9), 10 ** 6,
+                                  stuck.powers, stuck.bounds, out)
+        assert 1 + 2 ** q < first if q else True, (first, q)
+        taken.add(q)
+    assert max(taken) >= 1, "some limit must leave room for a leap"
+    q, _ = integrate.try_leap(y_prev, y, stuck.pe, stuck.cfg, stuck.fb, v0, _acc(0.5 * abs(v0), 1e9), 10 ** 6,
+                              stuck.powers, stuck.bounds, out)
+    assert q == 0
+
+
+def _samples(n, seed, level=0.25):
+    base = load_preset()
+    rng = np.random.default_rng(seed)
+    return pd.DataFrame({k: getattr(base, k) * rng.uniform(1 - level, 1 + level, n) for k in FRICTION_NAMES})
+
+
+@pytest.mark.parametrize("gain", [0.0, None], ids=["K_s=0", "preset K_s"])
+def test_runs_with_leaps_are_the_runs_stepped_one_by_one(gain):
+    """The same statuses, stick and event counts, and metrics to round-off (the leap's
+    states and sums are formed in another order than the steps')."""
+    s = _samples(40, seed=11)
+    leap = engine.simulate(s, gain=gain)
+    step = engine.simulate(s, gain=gain, stuck_leaps=False)
+    assert leap.time_stuck_s.mean() > 50.0, "the runs must spend long stuck for leaps to be exercised"
+    assert (leap.status == step.status).all()
+    for c in ("stick_count", "event_count", "peak_voltage_V", "peak_current_A"):
+        np.testing.assert_array_equal(leap[c].to_numpy(), step[c].to_numpy(), err_msg=c)
+    for c in metrics.METRIC_NAMES:
+        a, b = leap[c].to_numpy(), step[c].to_numpy()
+        scale = np.nanmax(np.abs(b)) if np.isfinite(b).any() else 1.0
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * scale, equal_nan=True, err_msg=c)
+
+
+def test_stuck_leaps_must_be_a_boolean():
+    with pytest.raises(engine.ParameterError, match="stuck_leaps"):
+        SimOptions(stuck_leaps=1)
