@@ -360,6 +360,13 @@ START_TOLERANCE_FACTOR = 10.0
 ERR_SAFETY = 0.9
 ERR_SHRINK_MIN = 0.2
 ERR_GROW_MAX = 5.0
+#: Below these errors the clamped factor is known without err^(-1/3), a pow that cost more
+#: than the rest of the control (most steps have errors far below both): under the first
+#: the factor is ERR_GROW_MAX, under the second it is >= 1, so a step of dt_s stays
+#: uncapped. Each is 0.99 of the exact threshold, so round-off in the pow near it cannot
+#: change a result: the bits are those of the formula.
+ERR_GROW_BELOW = 0.99 * (ERR_SAFETY / ERR_GROW_MAX) ** 3
+ERR_KEEP_BELOW = 0.99 * ERR_SAFETY ** 3
 
 
 #: error-controlled steps are dt_s/2^level, level <= ERR_MAX_LEVEL: piecewise constant in the
@@ -373,7 +380,9 @@ ERR_CACHED_LEVELS = 12
 def next_step_cap(h, err, dt):
     """The step-size cap after a step of h with scaled error err (a third-order method),
     rounded down to dt/2^level: (cap, level)."""
-    if err == 0.0:
+    if err < ERR_KEEP_BELOW and h >= dt:
+        return math.inf, 0
+    if err < ERR_GROW_BELOW:  # err == 0.0 too
         f = ERR_GROW_MAX
     elif err > 0.0:
         f = min(ERR_GROW_MAX, max(ERR_SHRINK_MIN, ERR_SAFETY * err ** (-1.0 / 3.0)))
