@@ -304,3 +304,33 @@ def test_the_start_at_ten_times_the_tolerances_still_follows_the_reference(gain)
     for col, bar in (("beta_rad", 1e-5), ("beta_dot_rad_s", 2e-5), ("T_D_inlbf", 2e-4)):
         a, b = fast[col].to_numpy(), ref[col].to_numpy()
         assert np.abs(a - b).max() <= bar * np.abs(b).max(), (col, np.abs(a - b).max() / np.abs(b).max())
+
+
+def test_the_step_size_control_shortcuts_give_the_formula_bit_for_bit():
+    """next_step_cap skips err^(-1/3) below two thresholds where the clamped factor is
+    known; its caps must be those of the formula it stands for, at errors on either side of
+    each threshold (a few ulps off, and the thresholds' exact values), at whole and at
+    partial steps."""
+    import math
+
+    from gimbal_mc.engine import integrate as it
+
+    def formula(h, err, dt):
+        f = it.ERR_GROW_MAX if err == 0.0 else min(it.ERR_GROW_MAX,
+                                                   max(it.ERR_SHRINK_MIN, it.ERR_SAFETY * err ** (-1.0 / 3.0)))
+        want = h * f
+        if want >= dt:
+            return math.inf, 0
+        level = min(it.ERR_MAX_LEVEL, int(math.ceil(math.log2(dt / want))))
+        return math.ldexp(dt, -level), level
+
+    dt = 0.05
+    exact = [(it.ERR_SAFETY / it.ERR_GROW_MAX) ** 3, it.ERR_SAFETY ** 3]
+    errs = [0.0, 1e-300, 1e-9, 0.3, 0.9, 1.0, 4.0, 1e3]
+    for t in exact + [it.ERR_GROW_BELOW, it.ERR_KEEP_BELOW]:
+        errs += [t * (1 + k * 1e-15) for k in range(-4, 5)] + [t * 0.98, t * 1.02]
+    for h in (dt, dt / 2, dt / 3, dt / 1024, 0.9 * dt):
+        for err in errs:
+            assert it.next_step_cap(h, err, dt) == formula(h, err, dt), (h, err)
+    # a non-finite error still gives the smallest step
+    assert it.next_step_cap(dt, math.nan, dt) == (math.ldexp(dt, -it.ERR_MAX_LEVEL), it.ERR_MAX_LEVEL)
