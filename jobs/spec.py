@@ -408,6 +408,8 @@ def _option_problem(name: str, value: Any) -> str | None:
     if kind == "int" and not (isinstance(value, int) and not isinstance(value, bool)):
         limit = f"1 <= {name} <= {MAX_EVENTS}" if name == "max_events" else "an integer"
         return f"must be an integer, got {type(value).__name__} {value!r} (allowed: {limit})"
+    if kind == "bool" and not isinstance(value, bool):
+        return f"must be true or false, got {type(value).__name__} {value!r} (allowed: a JSON boolean)"
     if kind == "str" and not isinstance(value, str):
         return f"must be a string, got {type(value).__name__}"
     if kind.startswith("tuple") and not (isinstance(value, list) and len(value) <= len(PARAMETER_NAMES)

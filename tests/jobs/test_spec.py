@@ -290,6 +290,8 @@ def test_options_are_validated_by_the_engine():
     assert loc == "options.t_end_s"
     loc, _ = single_error(base(t_end_s=1.0, options={"dt_s": 2.0}))
     assert loc == "options.dt_s"
+    loc, msg = single_error(base(options={"stuck_leaps": 1}))
+    assert loc == "options.stuck_leaps" and "true or false" in msg
 
 
 @pytest.mark.parametrize("overrides, loc", [

@@ -69,6 +69,7 @@ def test_set_out_of_range_subprocess():
 @pytest.mark.parametrize("setting, field", [
     ("J_A=-1", "J_A"), ("nope=1", "nope"), ("K_V=abc", "K_V"), ("v_limit_V=-5", "v_limit_V"),
     ("derivative=sideways", "derivative"), ("max_events=x", "max_events"), ("J_A", "--set"),
+    ("stuck_leaps=maybe", "stuck_leaps"),
 ])
 def test_bad_set_exits_2(capsys, setting, field):
     assert main(["simulate", "--set", setting]) == 2
