@@ -911,15 +911,30 @@ def _inside(a, b, spread, limit):
 #: the most leap lengths tried with a product (the first is the longest the end values'
 #: extrapolation allows)
 LEAP_TRIES = 2
-#: after a stuck grid step that could not leap, the next try waits this many grid steps
+#: after a stuck grid step that could not leap, the next try waits this many grid steps,
+#: twice as many after each further refusal in the same stuck interval (leaps between
+#: refusals do not reset it), up to LEAP_WAIT_MAX. A run held stuck, its voltage setting
+#: new peaks on a ringing filter's swings, paid a refused try every few steps otherwise.
 LEAP_COOLDOWN = 8
+LEAP_WAIT_MAX = 256
+#: a sequence whose chord bound is below this fraction of its end values is affine but
+#: for round-off (K_s = 0: the ramp of a held gimbal's winding-up integrator): its largest
+#: value is at an end within this fraction, so a leap may set a new peak there
+PEAK_SLACK = 1e-9
+
+
+@inline
+def _peak_ok(a, b, spread, peak):
+    """Whether a leap's values from a to b (chord bound spread) keep the peak so far, or
+    set a new one only at an end (affine to round-off)."""
+    return _inside(a, b, spread, peak) or spread <= PEAK_SLACK * max(abs(a), abs(b))
 
 
 @borrow
 def try_leap(y_prev, y, p, cfg, fb, v0, acc, room, powers, bounds, out):
     """The level q of the longest leap (2^q stuck grid steps, engine.stuck_leaps) from the
-    grid state y that no switch or new peak can interrupt, with its end state in out and
-    the end voltage; (0, 0.0): none. y_prev: the state a stuck grid step before y; v0:
+    grid state y that no switch can interrupt and that sets no new peak but at its end,
+    with its end state in out and the end voltage; (0, 0.0): none. y_prev: the state a stuck grid step before y; v0:
     V_M at y; room: the most grid steps the leap may cover."""
     limit = holding_limit(p) * (1.0 - LEAP_SLACK)
     pv, pi = metrics_peaks(acc)
@@ -937,8 +952,8 @@ def try_leap(y_prev, y, p, cfg, fb, v0, acc, room, powers, bounds, out):
     while q >= 1:
         n_steps = 2.0 ** q
         if (_inside(t0, t0 + n_steps * d_t, chord_bound(bounds, q, F_TORQUE, y_prev), limit)
-                and _inside(i0, i0 + n_steps * d_i, chord_bound(bounds, q, F_CURRENT, y_prev), pi)
-                and _inside(v0, v0 + n_steps * d_v, chord_bound(bounds, q, F_VOLTAGE, y_prev), pv)):
+                and _peak_ok(i0, i0 + n_steps * d_i, chord_bound(bounds, q, F_CURRENT, y_prev), pi)
+                and _peak_ok(v0, v0 + n_steps * d_v, chord_bound(bounds, q, F_VOLTAGE, y_prev), pv)):
             break
         q -= 1
     tries = 0
@@ -946,8 +961,8 @@ def try_leap(y_prev, y, p, cfg, fb, v0, acc, room, powers, bounds, out):
         leap_state(powers, q, y, out)
         v1 = applied_voltage(out, p, cfg, fb)
         if (_inside(t0, holding_torque(out, p), chord_bound(bounds, q, F_TORQUE, y_prev), limit)
-                and _inside(i0, out[I_M], chord_bound(bounds, q, F_CURRENT, y_prev), pi)
-                and _inside(v0, v1, chord_bound(bounds, q, F_VOLTAGE, y_prev), pv)):
+                and _peak_ok(i0, out[I_M], chord_bound(bounds, q, F_CURRENT, y_prev), pi)
+                and _peak_ok(v0, v1, chord_bound(bounds, q, F_VOLTAGE, y_prev), pv)):
             return q, v1
         q -= 1
         tries += 1
@@ -1061,6 +1076,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     leaps_on = cfg[CFG_LEAPS] != 0.0 and not recording
     leap_built = 0
     leap_next = 0
+    leap_wait = LEAP_COOLDOWN
     n_aug = ny + 1 if leaps_on else 1
     lrows = np.zeros((N_FUNCTIONALS, n_aug))
     powers = np.empty((LEAP_LEVELS + 1, n_aug, n_aug))
@@ -1094,13 +1110,14 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                         lq, v_end = try_leap(y, y_new, p, cfg, fb, v_new, acc, n_steps - 2 - k, powers, bounds, yt)
                     if lq > 0:
                         leapt = 2 ** lq
-                        metrics_leap(acc, leapt, dt, y_new[BETA], v_new, v_end, leap_energy_sum(quad, lq, y_new),
-                                     r, q, rw)
+                        metrics_leap(acc, leapt, dt, y_new[BETA], v_new, v_end, yt[I_M],
+                                     leap_energy_sum(quad, lq, y_new), r, q, rw)
                         t += leapt * dt
                         v_prev = v_end
                         copy_state(yt, y_new)
                     else:
-                        leap_next = k + LEAP_COOLDOWN
+                        leap_next = k + leap_wait
+                        leap_wait = min(2 * leap_wait, LEAP_WAIT_MAX)
                 copy_state(y_new, y)
                 h_left, grade_h, grade_i = after_accept(dt, True, h_left, grade_h, grade_i)
         while h_left > 0.0:
@@ -1208,6 +1225,8 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 s_new = mode_after_switch(s, holding_torque(y, p), holding_limit(p))
                 if s != 0.0 and s_new == 0.0:
                     metrics_stick(acc)
+                    leap_wait = LEAP_COOLDOWN  # a new stuck interval: leaps are tried again soon
+                    leap_next = 0
                 s = s_new
                 v_prev = applied_voltage(y, p, cfg, fb)
                 if events >= max_events:

@@ -115,11 +115,11 @@ def metrics_update(acc, t0, h, b0, b1, w0, w1, v0, v1, i1, r, q, rw, stuck):
 
 
 @inline
-def metrics_leap(acc, steps, h, b, v0, v1, sum_v2, r, q, rw):
+def metrics_leap(acc, steps, h, b, v0, v1, i1, sum_v2, r, q, rw):
     """Fold ``steps`` stuck steps of h at the frozen angle b in, as :func:`metrics_update`
-    would one by one: V_M is v0 at the start and v1 at the end, and sum_v2 is the sum of
-    V_M^2 at the steps' ends (engine.stuck_leaps). The peaks are not touched: a leap is
-    only taken below them."""
+    would one by one: V_M is v0 at the start and v1 at the end (I_M i1), and sum_v2 is the
+    sum of V_M^2 at the steps' ends (engine.stuck_leaps). The peaks take the end values
+    only: a leap is taken where no grid point inside could set one."""
     e = r - b
     dise = 0.5 * (e * e + e * e) * h * steps
     # trapezoids: 0.5*V_0^2 + V_1^2 + ... + V_{L-1}^2 + 0.5*V_L^2
@@ -128,6 +128,10 @@ def metrics_leap(acc, steps, h, b, v0, v1, sum_v2, r, q, rw):
     acc[A_ISE] += dise
     acc[A_EN] += den
     acc[A_COST] += q * dise + rw * den
+    if abs(v1) > acc[A_PV]:
+        acc[A_PV] = abs(v1)
+    if abs(i1) > acc[A_PI]:
+        acc[A_PI] = abs(i1)
     if acc[A_MOVED] > 0.0:
         acc[A_STUCK] += h * steps
 

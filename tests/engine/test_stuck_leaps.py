@@ -185,7 +185,11 @@ def test_no_leap_passes_a_grid_point_that_switches_or_sets_a_peak(stuck):
     assert max(taken) >= 1, "some limit must leave room for a leap"
     q, _ = integrate.try_leap(y_prev, y, stuck.pe, stuck.cfg, stuck.fb, v0, _acc(0.5 * abs(v0), 1e9), 10 ** 6,
                               stuck.powers, stuck.bounds, out)
-    assert q == 0
+    if stuck.fb < 0:
+        # the voltage is a ramp (affine to round-off): its new peak is the leap's end
+        assert q >= 1 and abs(v[1 + 2 ** q]) == pytest.approx(np.abs(v[1:2 + 2 ** q]).max(), rel=1e-12)
+    else:
+        assert q == 0  # the ringing filter bends it: a peak could fall inside
 
 
 def _samples(n, seed, level=0.25):
@@ -194,17 +198,29 @@ def _samples(n, seed, level=0.25):
     return pd.DataFrame({k: getattr(base, k) * rng.uniform(1 - level, 1 + level, n) for k in FRICTION_NAMES})
 
 
+@pytest.mark.parametrize("held", [False, True], ids=["as sampled", "held stuck"])
 @pytest.mark.parametrize("gain", [0.0, None], ids=["K_s=0", "preset K_s"])
-def test_runs_with_leaps_are_the_runs_stepped_one_by_one(gain):
+def test_runs_with_leaps_are_the_runs_stepped_one_by_one(gain, held):
     """The same statuses, stick and event counts, and metrics to round-off (the leap's
-    states and sums are formed in another order than the steps')."""
+    states and sums are formed in another order than the steps'). Held stuck (T_S and T_C
+    x 1e4, as in benchmarks/stuck_cost.py), the integrator winds up for the whole run and
+    the voltage and current peaks are set while stuck, at K_s = 0 at the ends of leaps."""
     s = _samples(40, seed=11)
+    if held:
+        s = s.iloc[:8].copy()
+        s["T_S"] *= 1e4
+        s["T_C"] *= 1e4
     leap = engine.simulate(s, gain=gain)
     step = engine.simulate(s, gain=gain, stuck_leaps=False)
     assert leap.time_stuck_s.mean() > 50.0, "the runs must spend long stuck for leaps to be exercised"
     assert (leap.status == step.status).all()
-    for c in ("stick_count", "event_count", "peak_voltage_V", "peak_current_A"):
+    for c in ("stick_count", "event_count"):
         np.testing.assert_array_equal(leap[c].to_numpy(), step[c].to_numpy(), err_msg=c)
+    if held:
+        assert (step.peak_voltage_V > 2 * engine.load_preset().Kp * abs(engine.make_options().step_rad)).all(), \
+            "the held runs' voltage peaks must be set while stuck, above the start's Kp*step"
+    for c in ("peak_voltage_V", "peak_current_A"):
+        np.testing.assert_allclose(leap[c].to_numpy(), step[c].to_numpy(), rtol=1e-9, err_msg=c)
     for c in metrics.METRIC_NAMES:
         a, b = leap[c].to_numpy(), step[c].to_numpy()
         scale = np.nanmax(np.abs(b)) if np.isfinite(b).any() else 1.0
