@@ -930,12 +930,21 @@ def _peak_ok(a, b, spread, peak):
     return _inside(a, b, spread, peak) or spread <= PEAK_SLACK * max(abs(a), abs(b))
 
 
+@inline
+def _leap_passes(bounds, q, y_prev, t0, t1, limit, i0, i1, peak_i, v0, v1, peak_v):
+    """Whether a leap of 2^q steps whose holding torque, I_M and V_M run from t0, i0, v0 to
+    t1, i1, v1 stays stuck at every grid point and sets no peak but at its end."""
+    return (_inside(t0, t1, chord_bound(bounds, q, F_TORQUE, y_prev), limit)
+            and _peak_ok(i0, i1, chord_bound(bounds, q, F_CURRENT, y_prev), peak_i)
+            and _peak_ok(v0, v1, chord_bound(bounds, q, F_VOLTAGE, y_prev), peak_v))
+
+
 @borrow
 def try_leap(y_prev, y, p, cfg, fb, v0, acc, room, powers, bounds, out):
     """The level q of the longest leap (2^q stuck grid steps, engine.stuck_leaps) from the
     grid state y that no switch can interrupt and that sets no new peak but at its end,
-    with its end state in out and the end voltage; (0, 0.0): none. y_prev: the state a stuck grid step before y; v0:
-    V_M at y; room: the most grid steps the leap may cover."""
+    with its end state in out and the end voltage; (0, 0.0): none. y_prev: the state a
+    stuck grid step before y; v0: V_M at y; room: the most grid steps the leap may cover."""
     limit = holding_limit(p) * (1.0 - LEAP_SLACK)
     pv, pi = metrics_peaks(acc)
     pv *= 1.0 - LEAP_SLACK
@@ -951,18 +960,15 @@ def try_leap(y_prev, y, p, cfg, fb, v0, acc, room, powers, bounds, out):
     # the longest leap whose end values, extrapolated from the last step, would pass
     while q >= 1:
         n_steps = 2.0 ** q
-        if (_inside(t0, t0 + n_steps * d_t, chord_bound(bounds, q, F_TORQUE, y_prev), limit)
-                and _peak_ok(i0, i0 + n_steps * d_i, chord_bound(bounds, q, F_CURRENT, y_prev), pi)
-                and _peak_ok(v0, v0 + n_steps * d_v, chord_bound(bounds, q, F_VOLTAGE, y_prev), pv)):
+        if _leap_passes(bounds, q, y_prev, t0, t0 + n_steps * d_t, limit, i0, i0 + n_steps * d_i, pi,
+                        v0, v0 + n_steps * d_v, pv):
             break
         q -= 1
     tries = 0
     while q >= 1 and tries < LEAP_TRIES:
         leap_state(powers, q, y, out)
         v1 = applied_voltage(out, p, cfg, fb)
-        if (_inside(t0, holding_torque(out, p), chord_bound(bounds, q, F_TORQUE, y_prev), limit)
-                and _peak_ok(i0, out[I_M], chord_bound(bounds, q, F_CURRENT, y_prev), pi)
-                and _peak_ok(v0, v1, chord_bound(bounds, q, F_VOLTAGE, y_prev), pv)):
+        if _leap_passes(bounds, q, y_prev, t0, holding_torque(out, p), limit, i0, out[I_M], pi, v0, v1, pv):
             return q, v1
         q -= 1
         tries += 1

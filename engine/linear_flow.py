@@ -71,19 +71,20 @@ def build_ladder(gen, dt, ladder, work):
         top[i, i] += 1.0
     prod = work[0]
     for jj in range(TAYLOR_TERMS - 1, 0, -1):
-        _matmul(gen, top, prod)
+        matmul(gen, top, prod)
         c = delta / jj
         for i in range(n):
             for j in range(n):
                 top[i, j] = prod[i, j] * c
             top[i, i] += 1.0
     for k in range(s - 1, -1, -1):
-        _matmul(ladder[k + 1], ladder[k + 1], ladder[k])
+        matmul(ladder[k + 1], ladder[k + 1], ladder[k])
     return s
 
 
 @borrow
-def _matmul(a, b, out):
+def matmul(a, b, out):
+    """out = a @ b ((n, n); out may not alias a or b)."""
     n = a.shape[0]
     for i in range(n):
         for j in range(n):

@@ -71,6 +71,15 @@ def _abs_integral(e0, e1, h):
 
 
 @inline
+def _fold_peaks(acc, v1, i1):
+    """The peaks of |V_M| and |I_M| with a step's end values folded in."""
+    if abs(v1) > acc[A_PV]:
+        acc[A_PV] = abs(v1)
+    if abs(i1) > acc[A_PI]:
+        acc[A_PI] = abs(i1)
+
+
+@inline
 def metrics_update(acc, t0, h, b0, b1, w0, w1, v0, v1, i1, r, q, rw, stuck):
     """Fold the step [t0, t0+h] (beta, beta_dot, V_M at both ends; I_M at the end) in."""
     t1 = t0 + h
@@ -82,10 +91,7 @@ def metrics_update(acc, t0, h, b0, b1, w0, w1, v0, v1, i1, r, q, rw, stuck):
     acc[A_ISE] += dise
     acc[A_EN] += den
     acc[A_COST] += q * dise + rw * den
-    if abs(v1) > acc[A_PV]:
-        acc[A_PV] = abs(v1)
-    if abs(i1) > acc[A_PI]:
-        acc[A_PI] = abs(i1)
+    _fold_peaks(acc, v1, i1)
     if stuck:
         if acc[A_MOVED] > 0.0:
             acc[A_STUCK] += h
@@ -128,10 +134,7 @@ def metrics_leap(acc, steps, h, b, v0, v1, i1, sum_v2, r, q, rw):
     acc[A_ISE] += dise
     acc[A_EN] += den
     acc[A_COST] += q * dise + rw * den
-    if abs(v1) > acc[A_PV]:
-        acc[A_PV] = abs(v1)
-    if abs(i1) > acc[A_PI]:
-        acc[A_PI] = abs(i1)
+    _fold_peaks(acc, v1, i1)
     if acc[A_MOVED] > 0.0:
         acc[A_STUCK] += h * steps
 

@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 
 from gimbal_mc.engine._jit import borrow, inline
+from gimbal_mc.engine.linear_flow import matmul
 
 #: leaps of 2, 4, ..., 2^LEAP_LEVELS grid steps (32: 1.6 s at the default dt_s). A longer
 #: leap costs more table (3 row-matrix products per step of the longest leap, once per
@@ -47,17 +48,6 @@ N_FUNCTIONALS = 3
 #: the chord test keeps this fraction of the holding limit (and of the peaks) in hand for
 #: the round-off of the tables and of the end values
 LEAP_SLACK = 1e-9
-
-
-@borrow
-def _matmul(a, b, out):
-    n = a.shape[0]
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for q in range(n):
-                acc += a[i, q] * b[q, j]
-            out[i, j] = acc
 
 
 @borrow
@@ -85,7 +75,7 @@ def build_leap_tables(e, rows, powers, quad, bounds, work, vec):
         for j in range(m):
             powers[0, i, j] = e[i, j]
     for q in range(1, LEAP_LEVELS + 1):
-        _matmul(powers[q - 1], powers[q - 1], powers[q])
+        matmul(powers[q - 1], powers[q - 1], powers[q])
     # Q_0 = (c^T E)^T (c^T E)
     u = vec[0]
     _row_times(rows[F_VOLTAGE], e, u)
@@ -94,7 +84,7 @@ def build_leap_tables(e, rows, powers, quad, bounds, work, vec):
             quad[0, i, j] = u[i] * u[j]
     for q in range(1, LEAP_LEVELS + 1):
         p = powers[q - 1]
-        _matmul(quad[q - 1], p, work[0])
+        matmul(quad[q - 1], p, work[0])
         # work[1] = p^T work[0]
         for i in range(m):
             for j in range(m):
