@@ -25,7 +25,10 @@
   fact (seen 2026-12-24: ``SUBSTEPS`` changed in integrate.py, and seven float-against-jet
   tests failed until ``__pycache__`` was removed). The same happens to an installation
   upgraded in place, whose old cache files pip leaves behind. With the digest in the folder
-  name, any change to any engine source starts a new cache.
+  name, any change to any engine source starts a new cache. Starting one removes the
+  other digests' folders beside it but the KEEP_OTHER_CACHES most recently used
+  (:func:`prune_caches`): each holds 30-45 MB of machine code, and a checkout under
+  development made a new one with every edit (283 MB in 16 folders, seen 2026-12-25).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import shutil
 
 import numba
 import numba.core.config
@@ -84,6 +88,40 @@ def user_base(environ=os.environ) -> str | None:
     return current
 
 
+#: how many other digests' cache folders a base keeps beside the current one, the most
+#: recently used: a process of another checkout or version sharing the base (a user's
+#: NUMBA_CACHE_DIR) keeps its kernels unless more than this many others came since
+KEEP_OTHER_CACHES = 2
+
+
+def prune_caches(current: str, keep: int = KEEP_OTHER_CACHES) -> list[str]:
+    """Remove the folders cache_dir derived beside ``current`` (same parent, named
+    ``gimbal_mc-<digest>``) but the ``keep`` most recently modified; returns the paths
+    removed. Other files and folders of the parent are left alone, and a folder that cannot
+    be removed is skipped: a cache is never worth an error."""
+    base = os.path.dirname(os.path.normpath(current))
+    try:
+        names = os.listdir(base)
+    except OSError:
+        return []
+    others = []
+    for name in names:
+        path = os.path.join(base, name)
+        if _DERIVED.fullmatch(name) and path != os.path.normpath(current):
+            try:
+                if os.path.isdir(path) and not os.path.islink(path):
+                    others.append((os.stat(path).st_mtime, path))
+            except OSError:
+                continue
+    others.sort(reverse=True)
+    removed = []
+    for _, path in others[keep:]:
+        shutil.rmtree(path, ignore_errors=True)
+        if not os.path.exists(path):
+            removed.append(path)
+    return removed
+
+
 def _use_cache_dir() -> str:
     # set before any kernel below is decorated (each module of the engine imports this one
     # first), and in the environment too: the compiler reloads Numba's configuration from
@@ -91,6 +129,13 @@ def _use_cache_dir() -> str:
     path = cache_dir(user_base(), source_digest())
     os.environ[CACHE_ENV] = path
     numba.core.config.reload_config()
+    if os.path.isdir(path):
+        try:
+            os.utime(path)  # used now: the most recent to keep when another digest prunes
+        except OSError:
+            pass
+    else:
+        prune_caches(path)
     return path
 
 

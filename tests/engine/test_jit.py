@@ -70,3 +70,45 @@ def test_a_child_of_other_sources_caches_beside_its_parents_folder_not_inside_it
     assert _child_cache_path(env) == str(base / f"gimbal_mc-{_jit.source_digest()}")
     env[_jit.CACHE_ENV] = _jit.CACHE_PATH
     assert _child_cache_path(env) == _jit.CACHE_PATH
+
+
+def _fake_cache(base, digest, mtime):
+    path = base / f"gimbal_mc-{digest}"
+    path.mkdir(parents=True)
+    (path / "kernel.nbi").write_bytes(b"x")
+    os.utime(path, (mtime, mtime))
+    return path
+
+
+def test_a_new_digest_prunes_all_but_the_most_recent_other_caches(tmp_path):
+    """Checked to fail with the pruning removed (all five stay) and with the sort reversed
+    (the two oldest stay)."""
+    base = tmp_path / "cache"
+    old = [_fake_cache(base, f"{i:016x}", 1_000_000 + 1000 * i) for i in range(5)]
+    keep_me = base / "notes"  # not a derived folder: never touched
+    keep_me.mkdir()
+    (base / "gimbal_mc-readme.txt").write_text("not derived either")
+    current = base / "gimbal_mc-ffffffffffffffff"
+    removed = _jit.prune_caches(str(current), keep=2)
+    assert sorted(removed) == sorted(str(p) for p in old[:3])
+    assert [p.exists() for p in old] == [False, False, False, True, True]
+    assert keep_me.is_dir() and (base / "gimbal_mc-readme.txt").is_file()
+    assert _jit.prune_caches(str(current), keep=2) == []  # nothing more to remove
+    assert _jit.prune_caches(str(tmp_path / "absent" / "gimbal_mc-ffffffffffffffff")) == []
+
+
+def test_a_process_of_new_sources_prunes_its_base_and_keeps_its_own_folder(tmp_path):
+    """The import does it: a child with NUMBA_CACHE_DIR at a base holding stale digests
+    removes all but KEEP_OTHER_CACHES of them; one that reuses its folder removes none."""
+    base = tmp_path / "user-cache"
+    stale = [_fake_cache(base, f"{i:016x}", 1_000_000 + 1000 * i) for i in range(4)]
+    env = dict(os.environ)
+    env[_jit.CACHE_ENV] = str(base)
+    own = _child_cache_path(env)
+    assert own == str(base / f"gimbal_mc-{_jit.source_digest()}")
+    assert sum(p.exists() for p in stale) == _jit.KEEP_OTHER_CACHES
+    assert stale[-1].exists() and not stale[0].exists()
+    os.makedirs(own, exist_ok=True)
+    extra = _fake_cache(base, "00000000000000aa", 1_000)
+    assert _child_cache_path(env) == own
+    assert extra.exists()  # the folder existed: no pruning on a reused digest
