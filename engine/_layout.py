@@ -26,11 +26,12 @@ ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL = range(3)
 # filter's N, 1/s (inf: the ideal derivative); CFG_DERR: 1.0 for the derivative on the
 # error, 0.0 on the measured angle (the filtered derivative's input)
 (CFG_STEP, CFG_VLIM, CFG_AW, CFG_Q, CFG_R, CFG_DIV, CFG_BAND, CFG_DN, CFG_DERR, CFG_ILIM, CFG_RTOL,
- CFG_ATOL, CFG_LEAPS) = range(13)
-N_CFG = 13
+ CFG_ATOL, CFG_LEAPS, CFG_DOUBLE) = range(14)
+N_CFG = 14
 # CFG_ILIM: the drive's current limit, A (inf: none); see control.voltage_bounds
 # CFG_RTOL, CFG_ATOL: the slipping steps' local error tolerances (integrate.step_error; rtol inf: off)
 # CFG_LEAPS: 1.0 to leap over stuck grid steps (engine.stuck_leaps), 0.0 to take them one by one
+# CFG_DOUBLE: 1.0 to take two slipping grid steps as one where the error allows (integrate.DOUBLE_ERR_MAX)
 # With a finite derivative filter N the filter state x_D is the LAST slot of the augmented
 # state (after the plant-form filters), so runs without it keep their layout and cost.
 

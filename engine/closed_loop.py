@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 
 from gimbal_mc.engine._jit import njit
-from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_RTOL, CFG_BAND, CFG_DERR, CFG_DN, CFG_STEP, CFG_VLIM, CFG_ILIM, FILTER_STRIDE,
+from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_DOUBLE, CFG_RTOL, CFG_BAND, CFG_DERR, CFG_DN, CFG_STEP, CFG_VLIM, CFG_ILIM, FILTER_STRIDE,
                             I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
                             T_DL, T_S, Z)
 from gimbal_mc.engine.control import LIMIT_CURRENT, initial_current, voltage_bounds
@@ -43,7 +43,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
                               build_stuck_flow, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR,
-                              dense_state, GRADED_SUBSTEPS)
+                              dense_state, GRADED_SUBSTEPS, DOUBLE_BELOW, DOUBLE_ERR_MAX, double_mode_ok, double_step_due)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.jets import dahl_derivs, jconst, jdiv, jfun, jlin, jmul
@@ -496,8 +496,61 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     grade_i = 0
     grade_next = True  # the start is a switch too: the current rises with L_M/R_M
     grade_n = GRADED_SUBSTEPS
-    for k in range(n_steps):
+    # engine.integrate.simulate_sample's double grid steps, decided on the values
+    double_on = controlled and cfg[CFG_DOUBLE] != 0.0
+    double_ok = False
+    minv_double = np.zeros((N_MODES, ny, ny))
+    double_built = np.zeros(N_MODES, dtype=np.bool_)
+    k = 0
+    while k < n_steps:
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
+        for j in range(ny):
+            vals[j] = y[j, 0]
+        if double_step_due(double_ok, double_on, s, h_left, grade_h, k, n_steps, vals, p_ext, dt):
+            double_ok = False
+            mode, side0 = step_mode(vals, p, s, cfg, fb)
+            band_now = armed_band(vals, s, cfg[CFG_BAND])
+            if double_mode_ok(mode):
+                if not double_built[mode]:
+                    invert_stage_matrix(jacs[mode], 2.0 * dt, mwork, minv_double[mode])
+                    double_built[mode] = True
+                jet_step(y, 2.0 * dt, minv_double[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
+                         tmp, work, y_new)
+                for j in range(ny):
+                    vals_new[j] = y_new[j, 0]
+                err = step_error(work[:4, :, 0], minv_double[mode], 2.0 * dt, vals, vals_new, cfg, fb, comb, False)
+                if (err <= DOUBLE_ERR_MAX and not switched(vals_new, p_ext, s, band_now)
+                        and not (limits_on and event_switched(vals_new, p_ext, s, band_now, cfg, fb, side0))):
+                    double_ok = err < DOUBLE_ERR_MAX
+                    err_cap = math.inf
+                    if not math.isfinite(y_new[BETA, 0]):
+                        return -1
+                    jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f0)
+                    jet_rhs(y_new, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f1)
+                    j_hi = j_out
+                    if dense:
+                        while j_hi < rec.shape[0] and j_hi * dt_out <= t + 2.0 * dt + 1e-9 * dt:
+                            j_hi += 1
+                    elif (k + 1) % out_every == 0:
+                        j_hi = j_out + 1  # the grid point inside the step
+                    for jo in range(j_out, j_hi):
+                        tau = min(max(jo * dt_out - t, 0.0), 2.0 * dt) if dense else dt
+                        for q in range(kk):
+                            dense_state(y[:, q], y_new[:, q], f0[:, q], f1[:, q], tau, 2.0 * dt, yd[:, q])
+                        jet_rhs(yd, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # V_M into tmp[10]
+                        if dense:
+                            _record_jets(rec, jo, jo * dt_out, yd, tmp[10], kk)
+                        else:
+                            _record_jets(rec, (k + 1) // out_every, (k + 1) * dt, yd, tmp[10], kk)
+                    if dense:
+                        j_out = j_hi
+                    t += 2.0 * dt
+                    y[:, :] = y_new
+                    if not dense and (k + 2) % out_every == 0:
+                        jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # leaves V_M in tmp[10]
+                        _record_jets(rec, (k + 2) // out_every, min((k + 2) * dt, t_end), y, tmp[10], kk)
+                    k += 2
+                    continue
         while h_left > 0.0:
             for j in range(ny):
                 vals[j] = y[j, 0]
@@ -535,6 +588,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                     # engine.integrate.simulate_sample's error control, on the values
                     err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb, comb, k == 0)
                     err_cap, err_level = next_step_cap(h_try, err, dt)
+                    double_ok = h_try == dt and err < DOUBLE_BELOW
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
                         rejected += 1
                         if rejected >= max_events:
@@ -616,6 +670,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
         if not dense and (k + 1) % out_every == 0:
             jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # leaves V_M in tmp[10]
             _record_jets(rec, (k + 1) // out_every, min((k + 1) * dt, t_end), y, tmp[10], kk)
+        k += 1
     return events
 
 

@@ -25,7 +25,7 @@ import math
 import numpy as np
 
 from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
-from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_DN, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM, CFG_ILIM, CFG_LEAPS,
+from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAND, CFG_DIV, CFG_DN, CFG_Q, CFG_R, CFG_STEP, CFG_VLIM, CFG_ILIM, CFG_LEAPS, CFG_DOUBLE,
                             CFG_ATOL, CFG_RTOL,
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
@@ -449,8 +449,44 @@ GRADED_SUBSTEPS = 8
 GRADED_SUBSTEPS_MOTION = 4
 
 #: slots of the stage-matrix stack: the grid step per mode, PARTIAL, the error-controlled
-#: levels per mode (level_slot), the graded sub-steps per mode (graded_slot)
-N_STAGE_SLOTS = N_MODES + 1 + N_MODES * (ERR_CACHED_LEVELS + GRADED_SUBSTEPS)
+#: levels per mode (level_slot), the graded sub-steps per mode (graded_slot), the double
+#: grid steps per mode (double_slot)
+N_STAGE_SLOTS = N_MODES + 1 + N_MODES * (ERR_CACHED_LEVELS + GRADED_SUBSTEPS + 1)
+
+#: Double grid steps. Most slipping grid steps meet the tolerance many times over (median
+#: scaled error 0.02 over the bench samples), so two grid steps are taken as one step of
+#: 2 dt_s where that step's own estimate is at most DOUBLE_ERR_MAX, and tried where the
+#: last whole grid step's was below DOUBLE_BELOW (the same step doubled: a third-order
+#: method's error times 8). Not at the full tolerance: with double steps accepted up to an
+#: error of 1, the overshoot's error against the reference grew from 8.8e-5 to 4.5e-4 pp
+#: (benchmarks/accuracy.py; bar 2e-4): the metrics' accuracy at rtol 1e-4 comes from
+#: the grid's steps being well inside the tolerance, so a double step is kept as far inside
+#: it as a typical grid step (BENCHMARKS.md, 2026-12-25). An event in the double step (a
+#: switch at its end) or a larger error drops it: the grid step is then taken as before.
+DOUBLE_ERR_MAX = 1.0 / 32.0
+DOUBLE_BELOW = DOUBLE_ERR_MAX / 8.0
+
+
+@inline
+def double_slot(mode):
+    """The stage-matrix stack's slot of a double grid step (after the graded sub-steps)."""
+    return PARTIAL + 1 + N_MODES * (ERR_CACHED_LEVELS + GRADED_SUBSTEPS) + mode
+
+
+@inline
+def double_step_due(double_ok, double_on, s, h_left, grade_h, k, n_steps, y, p, dt):
+    """Whether grid steps k and k+1 are tried as one step of 2 dt: slipping, both whole grid
+    steps (not the horizon's last, shorter one), no graded segment, and the Dahl cap clear
+    of 2 dt (dahl_step_cap)."""
+    return (double_ok and double_on and s != 0.0 and h_left == dt and grade_h == 0.0 and k + 2 < n_steps
+            and dahl_step_cap(y, p, s, 2.0 * dt) == math.inf)
+
+
+@inline
+def double_mode_ok(mode):
+    """A double grid step is taken in the modes whose step is a plain ROS34PW2 step: not at
+    the current limit, where I_M is set to its exact solution after the step."""
+    return mode < MODE_SLIP_ILIM
 
 
 @inline
@@ -1088,10 +1124,63 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     powers = np.empty((LEAP_LEVELS + 1, n_aug, n_aug))
     quad = np.empty((LEAP_LEVELS + 1, n_aug, n_aug))
     bounds = np.empty((LEAP_LEVELS + 1, N_FUNCTIONALS, n_aug))
+    # double grid steps (DOUBLE_ERR_MAX): tried after a whole grid step below DOUBLE_BELOW
+    double_on = controlled and cfg[CFG_DOUBLE] != 0.0
+    double_ok = False
+    double_built = np.zeros(N_MODES, dtype=np.bool_)
     k = 0
     while k < n_steps:
         leapt = 0
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
+        if double_step_due(double_ok, double_on, s, h_left, grade_h, k, n_steps, y, p, dt):
+            double_ok = False
+            mode, side0 = step_mode(y, p, s, cfg, fb)
+            band_now = armed_band(y, s, band)
+            if double_mode_ok(mode):
+                mi = double_slot(mode)
+                if not double_built[mode]:
+                    invert_stage_matrix_inline(jacs[mode], 2.0 * dt, mwork, minvs[mi])
+                    double_built[mode] = True
+                ros_step(y, 2.0 * dt, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
+                err = step_error(work, minvs[mi], 2.0 * dt, y, y_new, cfg, fb, ys, False)
+                if (err <= DOUBLE_ERR_MAX and not switched(y_new, p, s, band_now)
+                        and not (limits_on and event_switched(y_new, p, s, band_now, cfg, fb, side0))):
+                    v_new = applied_voltage(y_new, p, cfg, fb)
+                    metrics_update(acc, t, 2.0 * dt, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
+                                   y_new[I_M], r, q, rw, False)
+                    double_ok = err < DOUBLE_ERR_MAX
+                    err_cap = math.inf
+                    finite = True
+                    for j in range(ny):
+                        if not math.isfinite(y_new[j]):
+                            finite = False
+                    if not finite:
+                        status = ST_NONFINITE
+                        break
+                    if abs(y_new[BETA]) > cfg[CFG_DIV]:
+                        status = ST_DIVERGED
+                        break
+                    if recording:
+                        # the output points inside the step, on its cubic Hermite interpolant
+                        # (dense_state), as the general path's dense output does
+                        closed_loop_rhs(y, p, s, cfg, fb, filters, nf, f0)
+                        closed_loop_rhs(y_new, p, s, cfg, fb, filters, nf, f1)
+                        if dense:
+                            while j_out < rec.shape[0] and j_out * dt_out <= t + 2.0 * dt + 1e-9 * dt:
+                                tau = min(max(j_out * dt_out - t, 0.0), 2.0 * dt)
+                                dense_state(y, y_new, f0, f1, tau, 2.0 * dt, yt)
+                                _record(rec, j_out, j_out * dt_out, yt, applied_voltage(yt, p, cfg, fb), nf)
+                                j_out += 1
+                        elif (k + 1) % out_every == 0:
+                            dense_state(y, y_new, f0, f1, dt, 2.0 * dt, yt)
+                            _record(rec, (k + 1) // out_every, (k + 1) * dt, yt, applied_voltage(yt, p, cfg, fb), nf)
+                    t += 2.0 * dt
+                    v_prev = v_new
+                    copy_state(y_new, y)
+                    if recording and not dense and (k + 2) % out_every == 0:
+                        _record(rec, (k + 2) // out_every, min((k + 2) * dt, t_end), y, v_prev, nf)
+                    k += 2
+                    continue
         if s == 0.0 and not limits_on and not dense and h_left == dt and levels[quiet] >= 0:
             # A stuck grid step (most steps of a run) without an event: the operations of
             # the general path below, in its order (so bitwise the same), less its
@@ -1169,6 +1258,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 if controlled:
                     err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb, ys, k == 0)
                     err_cap, err_level = next_step_cap(h_try, err, dt)
+                    double_ok = h_try == dt and err < DOUBLE_BELOW
                     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
                         rejected += 1
                         if rejected >= max_events:

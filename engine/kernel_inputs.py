@@ -19,7 +19,7 @@ def pack_options(opts: SimOptions) -> np.ndarray:
     return np.array([opts.step_rad, opts.v_limit_V, opts.anti_windup_time_s, opts.q_weight, opts.r_weight,
                      opts.divergence_rad, opts.stick_band_rad_s, opts.derivative_filter_N,
                      1.0 if opts.derivative == "error" else 0.0, opts.i_limit_A, opts.rtol, opts.atol,
-                     1.0 if opts.stuck_leaps else 0.0],
+                     1.0 if opts.stuck_leaps else 0.0, 1.0 if opts.double_steps else 0.0],
                     dtype=np.float64)
 
 

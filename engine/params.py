@@ -334,6 +334,10 @@ class SimOptions:
     # leap over stuck grid steps, 2^q at a time, where no grid point inside can switch
     # (engine/stuck_leaps.py); False takes them one by one (the same results to round-off)
     stuck_leaps: bool = True
+    # take two slipping grid steps as one step of 2 dt_s where its error estimate is at most
+    # 1/32 of the tolerance (engine.integrate.DOUBLE_ERR_MAX); False takes every slipping
+    # grid step (results differ at the tolerance's level: docs/MODEL.md, "Double grid steps")
+    double_steps: bool = True
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -376,8 +380,9 @@ class SimOptions:
                                  ">= 1e-12, or inf for fixed steps")
         if not (isinstance(self.atol, (int, float)) and math.isfinite(self.atol) and self.atol > 0):
             raise ParameterError("atol", f"must be a finite number > 0, got {self.atol!r}", "> 0")
-        if not isinstance(self.stuck_leaps, bool):
-            raise ParameterError("stuck_leaps", f"must be true or false, got {self.stuck_leaps!r}", "true or false")
+        for name in ("stuck_leaps", "double_steps"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(name, f"must be true or false, got {getattr(self, name)!r}", "true or false")
         if not (isinstance(self.max_events, int) and self.max_events >= 1):
             raise ParameterError("max_events", f"got {self.max_events!r}", "integer >= 1")
 

@@ -240,14 +240,15 @@ def test_the_lean_stuck_step_is_the_general_one_bit_for_bit(gain):
 
 
 def test_the_stage_matrix_stack_slots_do_not_overlap():
-    """The grid matrices per mode, PARTIAL, the error-controlled levels per mode and the
-    graded sub-steps per mode each own their slots of simulate_sample's one stack: a
-    shared slot would silently step with another size's matrix."""
+    """The grid matrices per mode, PARTIAL, the error-controlled levels, the graded sub-steps
+    and the double grid steps per mode each own their slots of simulate_sample's one stack:
+    a shared slot would silently step with another size's matrix."""
     from gimbal_mc.engine import integrate as it
 
     slots = [m for m in range(it.N_MODES)] + [it.PARTIAL]
     slots += [it.level_slot.py_func(m, lv) for m in range(it.N_MODES) for lv in range(1, it.ERR_CACHED_LEVELS + 1)]
     slots += [it.graded_slot.py_func(m, i) for m in range(it.N_MODES) for i in range(it.GRADED_SUBSTEPS)]
+    slots += [it.double_slot.py_func(m) for m in range(it.N_MODES)]
     assert sorted(slots) == list(range(it.N_STAGE_SLOTS))
 
 
