@@ -1132,55 +1132,12 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     while k < n_steps:
         leapt = 0
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
+        doubled = False  # grid steps k and k+1 taken as one step of 2 dt (DOUBLE_ERR_MAX)
         if double_step_due(double_ok, double_on, s, h_left, grade_h, k, n_steps, y, p, dt):
             double_ok = False
-            mode, side0 = step_mode(y, p, s, cfg, fb)
-            band_now = armed_band(y, s, band)
-            if double_mode_ok(mode):
-                mi = double_slot(mode)
-                if not double_built[mode]:
-                    invert_stage_matrix_inline(jacs[mode], 2.0 * dt, mwork, minvs[mi])
-                    double_built[mode] = True
-                ros_step(y, 2.0 * dt, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
-                err = step_error(work, minvs[mi], 2.0 * dt, y, y_new, cfg, fb, ys, False)
-                if (err <= DOUBLE_ERR_MAX and not switched(y_new, p, s, band_now)
-                        and not (limits_on and event_switched(y_new, p, s, band_now, cfg, fb, side0))):
-                    v_new = applied_voltage(y_new, p, cfg, fb)
-                    metrics_update(acc, t, 2.0 * dt, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
-                                   y_new[I_M], r, q, rw, False)
-                    double_ok = err < DOUBLE_ERR_MAX
-                    err_cap = math.inf
-                    finite = True
-                    for j in range(ny):
-                        if not math.isfinite(y_new[j]):
-                            finite = False
-                    if not finite:
-                        status = ST_NONFINITE
-                        break
-                    if abs(y_new[BETA]) > cfg[CFG_DIV]:
-                        status = ST_DIVERGED
-                        break
-                    if recording:
-                        # the output points inside the step, on its cubic Hermite interpolant
-                        # (dense_state), as the general path's dense output does
-                        closed_loop_rhs(y, p, s, cfg, fb, filters, nf, f0)
-                        closed_loop_rhs(y_new, p, s, cfg, fb, filters, nf, f1)
-                        if dense:
-                            while j_out < rec.shape[0] and j_out * dt_out <= t + 2.0 * dt + 1e-9 * dt:
-                                tau = min(max(j_out * dt_out - t, 0.0), 2.0 * dt)
-                                dense_state(y, y_new, f0, f1, tau, 2.0 * dt, yt)
-                                _record(rec, j_out, j_out * dt_out, yt, applied_voltage(yt, p, cfg, fb), nf)
-                                j_out += 1
-                        elif (k + 1) % out_every == 0:
-                            dense_state(y, y_new, f0, f1, dt, 2.0 * dt, yt)
-                            _record(rec, (k + 1) // out_every, (k + 1) * dt, yt, applied_voltage(yt, p, cfg, fb), nf)
-                    t += 2.0 * dt
-                    v_prev = v_new
-                    copy_state(y_new, y)
-                    if recording and not dense and (k + 2) % out_every == 0:
-                        _record(rec, (k + 2) // out_every, min((k + 2) * dt, t_end), y, v_prev, nf)
-                    k += 2
-                    continue
+            if double_mode_ok(step_mode(y, p, s, cfg, fb)[0]):
+                doubled = True
+                h_left = 2.0 * dt
         if s == 0.0 and not limits_on and not dense and h_left == dt and levels[quiet] >= 0:
             # A stuck grid step (most steps of a run) without an event: the operations of
             # the general path below, in its order (so bitwise the same), less its
@@ -1233,6 +1190,16 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                     stuck_grid_step(lads, slot, y, y_new)
                 else:
                     stuck_flow(lads[slot], levels[slot], gens[slot], dt, y, h_try, fw, y_new)
+            elif doubled:
+                # the same inlined step and error estimate as a grid step's: a path of its
+                # own, with its own inlined copies, took the warm-up's compilation from 2:45
+                # to 3:52 (min:s) for the same bits
+                h_try = 2.0 * dt
+                whole = True
+                mi = double_slot(mode)
+                if not double_built[mode]:
+                    invert_stage_matrix_inline(jacs[mode], h_try, mwork, minvs[mi])
+                    double_built[mode] = True
             else:
                 h_try, on_grid, whole = step_plan(min(dahl_step_cap(y, p, s, dt), err_cap), grade_h, grade_i, grade_n,
                                                   h_left, dt)
@@ -1254,17 +1221,28 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                         graded_h[gi] = h_try
                     if build:
                         invert_stage_matrix_inline(jacs[mode], h_try, mwork, minvs[mi])
+            if s != 0.0:
                 ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
                 if controlled:
                     err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb, ys, k == 0)
-                    err_cap, err_level = next_step_cap(h_try, err, dt)
-                    double_ok = h_try == dt and err < DOUBLE_BELOW
-                    if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
-                        rejected += 1
-                        if rejected >= max_events:
-                            status = ST_EVENT_LIMIT
-                            break
-                        continue  # retaken smaller
+                    if doubled:
+                        # kept without a switch at its end and within DOUBLE_ERR_MAX; else
+                        # grid step k is taken as it would have been
+                        if (err > DOUBLE_ERR_MAX or switched(y_new, p, s, band_now)
+                                or (limits_on and event_switched(y_new, p, s, band_now, cfg, fb, side0))):
+                            doubled = False
+                            h_left = dt
+                            continue
+                        double_ok = err < DOUBLE_ERR_MAX
+                    else:
+                        err_cap, err_level = next_step_cap(h_try, err, dt)
+                        double_ok = h_try == dt and err < DOUBLE_BELOW
+                        if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
+                            rejected += 1
+                            if rejected >= max_events:
+                                status = ST_EVENT_LIMIT
+                                break
+                            continue  # retaken smaller
             event = switched(y_new, p, s, band_now)
             lside = MOTION
             if limits_on and not event:
@@ -1292,6 +1270,12 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             v_new = applied_voltage(y_new, p, cfg, fb)
             metrics_update(acc, t, h, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
                            y_new[I_M], r, q, rw, s == 0.0)
+            if recording and doubled and not dense and (k + 1) % out_every == 0:
+                # the grid point inside a double step, on its cubic Hermite interpolant
+                closed_loop_rhs(y, p, s, cfg, fb, filters, nf, f0)
+                closed_loop_rhs(y_new, p, s, cfg, fb, filters, nf, f1)
+                dense_state(y, y_new, f0, f1, dt, h, yt)
+                _record(rec, (k + 1) // out_every, (k + 1) * dt, yt, applied_voltage(yt, p, cfg, fb), nf)
             if dense:
                 rates = False  # the step's end rates, evaluated once for all its output points
                 while j_out < rec.shape[0] and j_out * dt_out <= t + h + 1e-9 * dt:
@@ -1340,9 +1324,11 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
         if abs(y[BETA]) > cfg[CFG_DIV]:
             status = ST_DIVERGED
             break
-        if recording and not dense and (k + 1) % out_every == 0:
+        if doubled:
+            leapt = 1
+        if recording and not dense and (k + 1 + leapt) % out_every == 0:
             # the grid time itself, not the running sum of (sub-)steps, which drifts by ulps
-            _record(rec, (k + 1) // out_every, min((k + 1) * dt, t_end), y, v_prev, nf)
+            _record(rec, (k + 1 + leapt) // out_every, min((k + 1 + leapt) * dt, t_end), y, v_prev, nf)
         k += 1 + leapt
     if status >= 0:
         for j in range(N_METRICS):
