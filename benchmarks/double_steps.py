@@ -5,8 +5,8 @@
 The first ``--samples`` samples of the `gimbal-mc bench` set at K_s = 0 and at the preset's
 K_s, run through simulate_sample's Python form (``py_func``; a few seconds in all) with the
 compiled helpers it calls wrapped to count. Per run it prints the slipping
-(sub-)steps, those of one grid step (dt_s) and of two (2 dt_s), the double steps tried, and
-the ROS34PW2 steps in all. ``--below`` reruns the count with other triggers (DOUBLE_BELOW,
+(sub-)steps, those of one grid step (dt_s) and of two (2 dt_s), the double steps tried, the
+ROS34PW2 steps in all, and the median scaled error estimate (step_error) of the steps of dt_s. ``--below`` reruns the count with other triggers (DOUBLE_BELOW,
 the whole grid step's error under which a double step is tried; the Python form reads the
 module's value, so no compilation is needed), to show whether a looser one would take more.
 """
@@ -40,7 +40,8 @@ def main(argv=None) -> int:
     k_s = PARAMETER_NAMES.index("K_s")
     dt = opts.dt_s
     counts = {}
-    update, slot, ros = integrate.metrics_update, integrate.double_slot, integrate.ros_step
+    update, slot, ros, error = integrate.metrics_update, integrate.double_slot, integrate.ros_step, integrate.step_error
+    grid_errors = []
 
     def counted_update(acc, t0, h, *rest):
         if not rest[-1]:  # a slipping (sub-)step
@@ -57,16 +58,24 @@ def main(argv=None) -> int:
         counts["ros"] += 1
         return ros(*args)
 
+    def counted_error(work, minv_t, h, *rest):
+        err = error(work, minv_t, h, *rest)
+        if h == dt:
+            grid_errors.append(err)
+        return err
+
     triggers = [integrate.DOUBLE_BELOW] + list(a.below)
     print(f"the first {n} bench samples, simulate_sample's Python form, per run "
           f"(DOUBLE_ERR_MAX {integrate.DOUBLE_ERR_MAX:g})")
     saved = integrate.DOUBLE_BELOW
     integrate.metrics_update, integrate.double_slot, integrate.ros_step = counted_update, counted_slot, counted_ros
+    integrate.step_error = counted_error
     try:
         for below in triggers:
             integrate.DOUBLE_BELOW = below
             for gain in (0.0, base.K_s):
                 counts.update(slipping=0, grid=0, double=0, tried=0, ros=0)
+                grid_errors.clear()
                 nf = len(codes) if gain != 0.0 else 0
                 fb = fb_rel if nf else -1
                 for row in table[:n]:
@@ -78,9 +87,11 @@ def main(argv=None) -> int:
                 per = {k: v / n for k, v in counts.items()}
                 print(f"  trigger {below:.3g}, K_s = {gain:.6g}: {per['slipping']:.1f} slipping steps, "
                       f"{per['grid']:.1f} of dt_s, {per['double']:.1f} of 2 dt_s ({per['tried']:.1f} tried); "
-                      f"{per['ros']:.1f} ROS34PW2 steps")
+                      f"{per['ros']:.1f} ROS34PW2 steps; median error of a step of dt_s "
+                      f"{np.median(grid_errors):.3g}")
     finally:
         integrate.metrics_update, integrate.double_slot, integrate.ros_step = update, slot, ros
+        integrate.step_error = error
         integrate.DOUBLE_BELOW = saved
     return 0
 

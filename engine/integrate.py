@@ -454,7 +454,7 @@ GRADED_SUBSTEPS_MOTION = 4
 N_STAGE_SLOTS = N_MODES + 1 + N_MODES * (ERR_CACHED_LEVELS + GRADED_SUBSTEPS + 1)
 
 #: Double grid steps. Most slipping grid steps meet the tolerance many times over (median
-#: scaled error 0.02 over the bench samples), so two grid steps are taken as one step of
+#: scaled error 0.026 over 6 bench samples, benchmarks/double_steps.py), so two grid steps are taken as one step of
 #: 2 dt_s where that step's own estimate is at most DOUBLE_ERR_MAX, and tried where the
 #: last whole grid step's was below DOUBLE_BELOW (the same step doubled: a third-order
 #: method's error times 8). Not at the full tolerance: with double steps accepted up to an
