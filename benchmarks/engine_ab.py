@@ -1,6 +1,7 @@
 """Two versions of the fast engine in one process: CPU per run of each, interleaved.
 
     python benchmarks/engine_ab.py BASE [NEW] [--samples 300] [--reps 20] [--seed 0]
+    python benchmarks/engine_ab.py BASE [NEW] --jets [--reps 20]
 
 BASE and NEW are git revisions of this repository (NEW defaults to the working tree, as
 installed). Each revision's package is extracted with ``git archive`` into a temporary
@@ -11,6 +12,10 @@ K_s on one thread, in alternating order, ``--reps`` times; the figures are the m
 the best of the per-run CPU time (``time.process_time``) and the median of the per-repetition
 ratio NEW/BASE. On a shared machine the load moves between repetitions; interleaving in one
 process lets it reach both versions alike, which comparing two processes does not.
+
+With ``--jets`` it times the sensitivity engine instead: one closed_loop_trajectory of the
+default preset over its 150 s (dt_out_s 0.05), for K_V to first order and for K_V, T_C, T_DL
+to second order, wall time per call (pandas included), interleaved the same way.
 """
 
 from __future__ import annotations
@@ -56,6 +61,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=300)
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--jets", action="store_true", help="time closed_loop_trajectory instead of simulate")
     ap.add_argument("--held", action="store_true",
                     help="T_S and T_C x 1e4: every run stuck for the whole horizon (benchmarks/stuck_cost.py)")
     a = ap.parse_args(argv)
@@ -81,6 +87,8 @@ def main(argv=None) -> int:
     engines = [importlib.import_module(f"{n}.engine") for n in names]
     for n in names:
         importlib.import_module(f"{n}.engine._jit").set_threads(1)
+    if a.jets:
+        return _jets(names, a)
     gain = engines[0].load_preset().K_s
     df = bench_samples(a.samples, a.seed)
     if a.held:
@@ -109,6 +117,31 @@ def main(argv=None) -> int:
     pn = np.array(cpu[(1, 0.0)]) + np.array(cpu[(1, gain)])
     print(f"  paired run: {labels[0]} median {np.median(pb):.1f}, {labels[1]} median {np.median(pn):.1f}; "
           f"ratio median {np.median(pn / pb):.3f}")
+    return 0
+
+
+def _jets(names, a) -> int:
+    mods = [importlib.import_module(f"{n}.engine.closed_loop") for n in names]
+    engines = [importlib.import_module(f"{n}.engine") for n in names]
+    cases = [(("K_V",), 1), (("K_V", "T_C", "T_DL"), 2)]
+    args = [(e.load_preset(), e.make_options()) for e in engines]
+    for mod, (p, o) in zip(mods, args):
+        for params, order in cases:
+            mod.closed_loop_trajectory(p, o, dt_out_s=0.05, params=params, order=order)  # compile or load
+    wall = {(i, c): [] for i in range(2) for c in range(len(cases))}
+    for rep in range(a.reps):
+        for i in ((0, 1) if rep % 2 == 0 else (1, 0)):
+            p, o = args[i]
+            for c, (params, order) in enumerate(cases):
+                t0 = time.perf_counter()
+                mods[i].closed_loop_trajectory(p, o, dt_out_s=0.05, params=params, order=order)
+                wall[(i, c)].append((time.perf_counter() - t0) * 1e3)
+    labels = [a.base, a.new or "working tree"]
+    print(f"closed_loop_trajectory, default preset, 150 s, {a.reps} interleaved repetitions; wall per call, ms")
+    for c, (params, order) in enumerate(cases):
+        base, new = np.array(wall[(0, c)]), np.array(wall[(1, c)])
+        print(f"  {'+'.join(params)}, order {order}: {labels[0]} median {np.median(base):.2f} (best {base.min():.2f}); "
+              f"{labels[1]} median {np.median(new):.2f} (best {new.min():.2f}); ratio median {np.median(new / base):.3f}")
     return 0
 
 

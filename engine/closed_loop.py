@@ -3,9 +3,10 @@
 The closed loop (plant, PID integrator, voltage limit, and the plant-form filter that
 is fed back) is integrated with the fast engine's scheme (ROS34PW2, the same step and
 the same in-step event location, and the same exact flow while stuck, carried to the jets
-by _jet_stuck_flow), but in truncated Taylor arithmetic ("jets"): every
-state carries its value, its gradient with respect to the chosen subset of
-alpha = (K_V, T_C, T_DL) and, for order 2, its Hessian. Differentiating the
+by _jet_stuck_flow), but in truncated Taylor arithmetic ("jets", engine.jets): every
+state carries its value, its gradient with respect to alpha = (K_V, T_C, T_DL) and its
+Hessian. The right-hand side is engine.model's, the one the fast engine calls, run on jets
+(jet_rhs), so the values are the fast engine's bit for bit. Differentiating the
 discrete scheme this way gives the derivative of what the engine computes, except
 that the W matrix stays at its nominal value (a W-method keeps its order with any
 matrix, so this is the derivative of an equally accurate discretisation; the
@@ -31,10 +32,10 @@ import numpy as np
 import pandas as pd
 
 from gimbal_mc.engine._jit import njit
-from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_AW, CFG_DOUBLE, CFG_RTOL, CFG_BAND, CFG_DERR, CFG_DN, CFG_STEP, CFG_VLIM, CFG_ILIM, FILTER_STRIDE,
-                            I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_D, R_M, SIGMA, T_C, T_D,
-                            T_DL, T_S, Z)
-from gimbal_mc.engine.control import LIMIT_CURRENT, initial_current, voltage_bounds
+from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_BAND, CFG_DN, CFG_DOUBLE,
+                                      CFG_ILIM, CFG_RTOL, CFG_VLIM, FILTER_STRIDE, I_M, INV_T_DL, K_S, K_T, K_V, L_M,
+                                      N_BASE, R_M, T_C, T_D, T_DL, T_S)
+from gimbal_mc.engine.control import initial_current
 from gimbal_mc.engine.kernel_inputs import filter_codes, output_grid, pack_options
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
@@ -46,106 +47,40 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               dense_state, GRADED_SUBSTEPS, DOUBLE_BELOW, DOUBLE_ERR_MAX, double_mode_ok, double_step_due)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
-from gimbal_mc.engine.jets import dahl_derivs, jconst, jdiv, jfun, jlin, jmul
-from gimbal_mc.engine.plant import dahl_shape
-
-N_TMP = 11  # slot 10: the applied voltage
-
+from gimbal_mc.engine.jets import M, N_COMPONENTS, PAIRS, jet_array, pair_index, value
+from gimbal_mc.engine.model import closed_loop_rhs
+from gimbal_mc.engine.plant import holding_limit, holding_torque
 
 # ------------------------------------------------------------------ jet right-hand side
 
 @njit
-def jet_rhs(y, p, pj_alpha, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f):
-    """d/dt of the jet state y into f.
+def jet_rhs(y, pjet, s, cfg, fb, filters, nf, f, vm):
+    """engine.model.closed_loop_rhs on jets: d/dt of the jet state y into f, and the applied
+    voltage's jet into vm[0]; returns its value.
 
-    pj_alpha: (3, K) jets of K_V, T_C, T_DL; inv_tdl: jet of 1/T_DL.
-    Returns the value of the applied voltage.
+    y, f: (ny, N_COMPONENTS); pjet: (N_EXTENDED, N_COMPONENTS), the extended parameters as
+    jets (_parameter_jets); vm: (1, N_COMPONENTS).
     """
-    e, vc, kvw, a, da, dpa, tau2, kvp, t1, t2 = (tmp[0], tmp[1], tmp[2], tmp[3], tmp[4], tmp[5], tmp[6],
-                                                 tmp[7], tmp[8], tmp[9])
-    kv, tc = pj_alpha[ALPHA_K_V], pj_alpha[ALPHA_T_C]
-    jlin(e, -1.0, y[BETA], 0.0, y[BETA], cfg[CFG_STEP])
-    jlin(vc, p[KP], e, p[KI], y[Z], 0.0)
-    n_d = cfg[CFG_DN]
-    if n_d < math.inf:
-        # the filtered derivative Kd*N*(d - x_D), x_D the last state (engine.control.command_voltage)
-        xd = y.shape[0] - 1
-        if cfg[CFG_DERR] != 0.0:
-            jlin(t1, 1.0, e, -1.0, y[xd], 0.0)
-        else:
-            jlin(t1, -1.0, y[BETA], -1.0, y[xd], 0.0)
-        jlin(vc, 1.0, vc, p[KD] * n_d, t1, 0.0)
-        jlin(f[xd], n_d, t1, 0.0, t1, 0.0)
-    else:
-        jlin(vc, 1.0, vc, -p[KD], y[BETA_DOT], 0.0)
-    if fb >= 0:
-        jlin(vc, 1.0, vc, -p[K_S], y[fb], 0.0)
-    # the clamp of engine.control.voltage_bounds, decided on the values: at the bus V_M is a
-    # constant, at the current limit K_BEMF*beta_dot +- R_M*i_limit_A (its jets follow beta_dot's)
-    vm = tmp[10]
-    lo, hi, lo_kind, hi_kind = voltage_bounds(y[BETA_DOT, 0], p, cfg)
-    saturated = vc[0] > hi or vc[0] < lo
-    if saturated:
-        bound, kind, side = (hi, hi_kind, 1.0) if vc[0] > hi else (lo, lo_kind, -1.0)
-        if kind == LIMIT_CURRENT:
-            jlin(vm, p[K_BEMF], y[BETA_DOT], 0.0, y[BETA_DOT], side * p[R_M] * cfg[CFG_ILIM])
-        else:
-            jconst(vm, bound)
-    else:
-        vm[:] = vc
-    jlin(f[I_M], 1.0 / p[L_M], vm, -p[K_BEMF] / p[L_M], y[BETA_DOT], 0.0)
-    jlin(f[I_M], 1.0, f[I_M], -p[R_M] / p[L_M], y[I_M], 0.0)
-    if saturated and p[KI] > 0.0:
-        jlin(t2, 1.0, vm, -1.0, vc, 0.0)
-        jlin(f[Z], 1.0, e, 1.0 / (p[KI] * cfg[CFG_AW]), t2, 0.0)
-    else:
-        f[Z][:] = e
-    if s != 0.0:
-        f[BETA][:] = y[BETA_DOT]
-        jmul(kvw, kv, y[BETA_DOT], m, pi, pj)
-        jlin(t2, p[K_T], y[I_M], -1.0, kvw, 0.0)
-        jlin(t2, 1.0, t2, -s, tc, 0.0)
-        jlin(f[BETA_DOT], 1.0 / p[J_A], t2, -1.0 / p[J_A], y[T_D], 0.0)
-        jmul(a, y[T_D], inv_tdl, m, pi, pj)
-        jlin(a, -s, a, 0.0, a, 1.0)
-        d0, d1, d2, d3 = dahl_derivs(a[0], p[N_D])
-        jfun(da, a, d0, d1, d2, m, pi, pj)
-        jmul(t2, da, y[BETA_DOT], m, pi, pj)
-        jlin(f[T_D], p[SIGMA], t2, 0.0, t2, 0.0)
-        if nf > 0:
-            # tau2 = -sigma*s*D'(a)*beta_dot/T_DL
-            jfun(dpa, a, d1, d2, d3, m, pi, pj)
-            jmul(tau2, dpa, y[BETA_DOT], m, pi, pj)
-            jmul(tau2, tau2, inv_tdl, m, pi, pj)
-            jlin(tau2, -p[SIGMA] * s, tau2, 0.0, tau2, 0.0)
-            jlin(da, p[SIGMA], da, 0.0, da, 0.0)  # da now holds tau1
-    else:
-        jconst(f[BETA], 0.0)
-        jconst(f[BETA_DOT], 0.0)
-        jconst(f[T_D], 0.0)
-        jconst(da, p[SIGMA] * dahl_shape(1.0, p[N_D]))  # tau1 at a = 1
-        jconst(tau2, 0.0)
-    for k in range(nf):
-        b = N_BASE + FILTER_STRIDE * k
-        jlin(f[b], -p[K_BEMF] / p[L_M], y[b + 2], -p[R_M] / p[L_M], y[b], 0.0)
-        f[b + 1][:] = y[b + 2]
-        jmul(kvp, kv, y[b + 2], m, pi, pj)
-        jlin(t2, p[K_T], y[b], -1.0, kvp, 0.0)
-        jlin(t2, 1.0, t2, -1.0, y[b + 3], 0.0)
-        jlin(f[b + 2], 1.0 / p[J_A], t2, 0.0, t2, 0.0)
-        jmul(t1, da, y[b + 2], m, pi, pj)
-        jmul(t2, tau2, y[b + 3], m, pi, pj)
-        jlin(f[b + 3], 1.0, t1, 1.0, t2, 0.0)
-        code = filters[k]
-        if code == ALPHA_K_V:
-            jlin(f[b + 2], 1.0, f[b + 2], -1.0 / p[J_A], y[BETA_DOT], 0.0)
-        elif code == ALPHA_T_C:
-            f[b + 2][0] -= s / p[J_A]
-        else:
-            jmul(t1, tau2, y[T_D], m, pi, pj)
-            jmul(t1, t1, inv_tdl, m, pi, pj)
-            jlin(f[b + 3], 1.0, f[b + 3], -1.0, t1, 0.0)
-    return vm[0]
+    v = closed_loop_rhs(jet_array(y), jet_array(pjet), s, cfg, fb, filters, nf, jet_array(f))
+    out = jet_array(vm)
+    out[0] = v
+    return value(v)
+
+
+@njit
+def _parameter_jets(p_ext):
+    """The extended parameters as jets: K_V, T_C and T_DL are the jets' three directions
+    (engine.jets.M, in SENSITIVITY_PARAMS order), 1/T_DL follows T_DL's, the rest are
+    constants."""
+    pjet = np.zeros((p_ext.shape[0], N_COMPONENTS))
+    for j in range(p_ext.shape[0]):
+        pjet[j, 0] = p_ext[j]
+    pjet[K_V, 1 + ALPHA_K_V] = 1.0
+    pjet[T_C, 1 + ALPHA_T_C] = 1.0
+    pjet[T_DL, 1 + ALPHA_T_DL] = 1.0
+    pj = jet_array(pjet)
+    pj[INV_T_DL] = 1.0 / pj[T_DL]  # the value is extend_parameters' 1.0 / T_DL
+    return pjet
 
 
 @njit
@@ -165,23 +100,23 @@ def _jet_stage(minv, h, work, k, c1, c2, c3):
 
 
 @njit
-def jet_step(u, h, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out):
+def jet_step(u, h, minv, pjet, s, cfg, fb, filters, nf, work, vm, out):
     """engine.integrate.ros_step on jets; the W matrix is the nominal linear part."""
     ys, f = work[4], work[6]
-    jet_rhs(u, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+    jet_rhs(u, pjet, s, cfg, fb, filters, nf, f, vm)
     work[0:3] = 0.0
     _jet_stage(minv, h, work, 0, 0.0, 0.0, 0.0)
     for j in range(u.shape[0]):
         ys[j] = u[j] + ROS_A21 * work[0, j]
-    jet_rhs(ys, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+    jet_rhs(ys, pjet, s, cfg, fb, filters, nf, f, vm)
     _jet_stage(minv, h, work, 1, ROS_C21, 0.0, 0.0)
     for j in range(u.shape[0]):
         ys[j] = u[j] + ROS_A31 * work[0, j] + ROS_A32 * work[1, j]
-    jet_rhs(ys, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+    jet_rhs(ys, pjet, s, cfg, fb, filters, nf, f, vm)
     _jet_stage(minv, h, work, 2, ROS_C31, ROS_C32, 0.0)
     for j in range(u.shape[0]):
         ys[j] = u[j] + ROS_A41 * work[0, j] + ROS_A42 * work[1, j] + ROS_A43 * work[2, j]
-    jet_rhs(ys, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
+    jet_rhs(ys, pjet, s, cfg, fb, filters, nf, f, vm)
     _jet_stage(minv, h, work, 3, ROS_C41, ROS_C42, ROS_C43)
     for j in range(u.shape[0]):
         out[j] = ys[j] + work[3, j]
@@ -190,106 +125,79 @@ def jet_step(u, h, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, p
 # ------------------------------------------------------------------ switching
 
 @njit
-def _event_function(y, p, pja, s, s_n, out):
-    """Jet of the switching function g: s*beta_dot (slipping) or T_S_eff - s_n*N (stuck)."""
-    if s != 0.0:
-        jlin(out, s, y[BETA_DOT], 0.0, y[BETA_DOT], 0.0)
-        return
-    jlin(out, -s_n * p[K_T], y[I_M], s_n, y[T_D], 0.0)
-    if p[T_C] > p[T_S]:
-        jlin(out, 1.0, out, 1.0, pja[ALPHA_T_C], 0.0)
-    else:
-        out[0] += p[T_S]
-
-
-@njit
-def _flow_rate_of_change(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f, scratch, fp, fm):
-    """Values of dF/dt = (dF/dy) F along mode s, by a central difference in time.
-
-    Only values are needed: they multiply delta^2, which is already second order.
-    """
+def _flow_rate_of_change(y, f, p_ext, s, cfg, fb, filters, nf):
+    """Values of dF/dt = (dF/dy) F along mode s at the values y, f (n,), by a central
+    difference in time. Only values are needed: they multiply delta^2, which is already
+    second order."""
     n = y.shape[0]
     fmax = 0.0
     for j in range(n):
-        fmax = max(fmax, abs(f[j, 0]) / (abs(y[j, 0]) + 1e-6))
+        fmax = max(fmax, abs(f[j]) / (abs(y[j]) + 1e-6))
     eps = 1e-6 / max(fmax, 1.0)
-    for j in range(n):
-        jconst(scratch[j], y[j, 0] + eps * f[j, 0])
-    jet_rhs(scratch, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, fp)
-    for j in range(n):
-        jconst(scratch[j], y[j, 0] - eps * f[j, 0])
-    jet_rhs(scratch, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, fm)
-    out = np.empty(n)
-    for j in range(n):
-        out[j] = (fp[j, 0] - fm[j, 0]) / (2.0 * eps)
-    return out
+    yp = y + eps * f
+    ym = y - eps * f
+    fp = np.empty(n)
+    fm = np.empty(n)
+    closed_loop_rhs(yp, p_ext, s, cfg, fb, filters, nf, fp)
+    closed_loop_rhs(ym, p_ext, s, cfg, fb, filters, nf, fm)
+    return (fp - fm) / (2.0 * eps)
 
 
 @njit
-def _shift(y, f, fdot, delta, sign_, m, pi, pj, tmp, out):
-    """out = y + sign_*f*delta + 1/2 fdot*delta^2 (delta a zero-valued jet)."""
-    d2 = tmp[0]
-    jmul(d2, delta, delta, m, pi, pj)
+def _shift(y, f, fdot, delta, sign_, out):
+    """out = y + sign_*f*delta + 1/2 fdot*delta^2 on vectors of jets (delta a zero-valued jet)."""
+    d2 = delta * delta
     for j in range(y.shape[0]):
-        jmul(tmp[1], f[j], delta, m, pi, pj)
-        jlin(out[j], 1.0, y[j], sign_, tmp[1], 0.0)
-        jlin(out[j], 1.0, out[j], 0.5 * fdot[j], d2, 0.0)
+        out[j] = y[j] + sign_ * (f[j] * delta) + (0.5 * fdot[j]) * d2
 
 
 @njit
-def _jump(y, p, pja, inv_tdl, s_old, s_new, s_n, cfg, fb, filters, nf, m, pi, pj, tmp, js):
+def _jump(y, pjet, p_ext, s_old, s_new, s_n, cfg, fb, filters, nf, js, vm):
     """Carry the jets of y across a switch at the located time (in place)."""
-    f, scratch, fp, fm, yt, g, gd, delta, t3 = js[0], js[1], js[2], js[3], js[4], js[5, 0], js[5, 1], js[5, 2], js[5, 3]
-    jet_rhs(y, p, pja, inv_tdl, s_old, cfg, fb, filters, nf, m, pi, pj, tmp, f)
-    fdot = _flow_rate_of_change(y, p, pja, inv_tdl, s_old, cfg, fb, filters, nf, m, pi, pj, tmp, f, scratch, fp, fm)
-    _event_function(y, p, pja, s_old, s_n, g)
-    g[0] = 0.0  # the event is located at this instant
-    # g is linear in y, so its rate is the same combination of f
-    _event_function(f, p, pja, s_old, s_n, gd)
-    if s_old == 0.0:
-        gd[0] -= (p[T_S] if p[T_C] <= p[T_S] else 0.0)
-        if p[T_C] > p[T_S]:
-            jlin(gd, 1.0, gd, -1.0, pja[ALPHA_T_C], 0.0)
-    gdd = 0.0
+    f, yt = js[0], js[1]
+    jy, jp, jf, jyt = jet_array(y), jet_array(pjet), jet_array(f), jet_array(yt)
+    jet_rhs(y, pjet, s_old, cfg, fb, filters, nf, f, vm)
+    fdot = _flow_rate_of_change(y[:, 0].copy(), f[:, 0].copy(), p_ext, s_old, cfg, fb, filters, nf)
+    # the switching function g (engine.integrate.switching_margin without the band) and its
+    # first two rates: g is linear in y, so its rate is the same combination of f
     if s_old != 0.0:
-        gdd = s_old * fdot[BETA_DOT]
+        g = s_old * jy[BETA_DOT]
+        g_rate = s_old * jf[BETA_DOT]
+        g_acc = s_old * fdot[BETA_DOT]
     else:
-        gdd = -s_n * (p[K_T] * fdot[I_M] - fdot[T_D])
-    jdiv(delta, g, gd, m, pi, pj, t3)
-    jlin(delta, -1.0, delta, 0.0, delta, 0.0)
-    # second iteration: delta = -(g + 1/2 gdd delta^2)/gd
-    jmul(t3, delta, delta, m, pi, pj)
-    jlin(t3, 1.0, g, 0.5 * gdd, t3, 0.0)
-    jdiv(delta, t3, gd, m, pi, pj, tmp[9])
-    jlin(delta, -1.0, delta, 0.0, delta, 0.0)
-    delta[0] = 0.0
-    _shift(y, f, fdot, delta, 1.0, m, pi, pj, tmp, yt)
+        g = holding_limit(jp) - s_n * holding_torque(jy, jp)
+        g_rate = -s_n * holding_torque(jf, jp)
+        g_acc = -s_n * (p_ext[K_T] * fdot[I_M] - fdot[T_D])
+    g = g - value(g)  # the event is located at this instant
+    # the event time's shift: delta = -g/g', then delta = -(g + 1/2 g'' delta^2)/g'
+    delta = -(g / g_rate)
+    delta = -((g + 0.5 * g_acc * (delta * delta)) / g_rate)
+    delta = delta - value(delta)
+    _shift(jy, jf, fdot, delta, 1.0, jyt)
     # reset map
     if s_new == 0.0:
-        jconst(yt[BETA_DOT], 0.0)
+        jyt[BETA_DOT] = 0.0
     else:
         yt[BETA_DOT, 0] = 0.0
-    jet_rhs(yt, p, pja, inv_tdl, s_new, cfg, fb, filters, nf, m, pi, pj, tmp, f)
-    fdot = _flow_rate_of_change(yt, p, pja, inv_tdl, s_new, cfg, fb, filters, nf, m, pi, pj, tmp, f, scratch, fp,
-                                fm)
-    _shift(yt, f, fdot, delta, -1.0, m, pi, pj, tmp, y)
+    jet_rhs(yt, pjet, s_new, cfg, fb, filters, nf, f, vm)
+    fdot = _flow_rate_of_change(yt[:, 0].copy(), f[:, 0].copy(), p_ext, s_new, cfg, fb, filters, nf)
+    _shift(jyt, jf, fdot, delta, -1.0, jy)
     if s_new == 0.0:
-        jconst(y[BETA_DOT], 0.0)
+        jy[BETA_DOT] = 0.0
     else:
         y[BETA_DOT, 0] = 0.0
 
 
 @njit
-def jet_partial_step(u, h, jac, minv, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work,
-                     out):
+def jet_partial_step(u, h, jac, minv, mwork, pjet, s, cfg, fb, filters, nf, work, vm, out):
     """engine.integrate.partial_step on jets."""
     hs = h / SUBSTEPS
     invert_stage_matrix(jac, hs, mwork, minv)
     buf = work[8]
-    jet_step(u, hs, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+    jet_step(u, hs, minv, pjet, s, cfg, fb, filters, nf, work, vm, out)
     for _ in range(SUBSTEPS - 1):
         buf[:, :] = out
-        jet_step(buf, hs, minv, jac, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, work, out)
+        jet_step(buf, hs, minv, pjet, s, cfg, fb, filters, nf, work, vm, out)
 
 
 # ------------------------------------------------------------------ exact stuck intervals
@@ -394,41 +302,21 @@ def _jet_stuck_flow(y, h, dt, lad, lev, gen, blad, blev, bgen, kdir, m, pi, pj, 
 
 
 @njit
-def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, max_events, out_every, dt_out,
-             order, rec):
-    """Integrate one sample in jets; record [t, value and jets of I_M, beta, beta_dot, T_D, V_M].
+def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, max_events, out_every, dt_out, rec):
+    """Integrate one sample in jets of K_V, T_C and T_DL to second order; record [t, the jets
+    of I_M, beta, beta_dot, T_D, V_M].
 
-    rec: (n_out, 1 + 5*K) float array, every out_every-th grid point or, with out_every = 0, at
-    t = j*dt_out (engine.integrate.dense_state on every jet component). alphas: codes of the
-    differentiated parameters.
+    rec: (n_out, 1 + 5*N_COMPONENTS) float array, every out_every-th grid point or, with
+    out_every = 0, at t = j*dt_out (engine.integrate.dense_state on every jet component).
     Returns the number of events (or -1 when it stopped at max_events or a non-finite state).
     """
-    m = alphas.shape[0]
-    npair = m * (m + 1) // 2 if order == 2 else 0
-    pi = np.empty(npair, dtype=np.int64)
-    pj = np.empty(npair, dtype=np.int64)
-    q = 0
-    for i in range(m):
-        for j in range(i, m):
-            if order == 2:
-                pi[q] = i
-                pj[q] = j
-                q += 1
-    kk = 1 + m + npair
+    m = M
+    pi = np.array([i for i, _ in PAIRS], dtype=np.int64)
+    pj = np.array([j for _, j in PAIRS], dtype=np.int64)
+    kk = N_COMPONENTS
     nf = filters.shape[0]
     fb = N_BASE + fb_rel if (fb_rel >= 0 and p[K_S] != 0.0) else -1
     ny = N_BASE + FILTER_STRIDE * nf + (1 if cfg[CFG_DN] < math.inf else 0)  # + the derivative filter
-    pja = np.zeros((3, kk))
-    pja[ALPHA_K_V, 0] = p[K_V]
-    pja[ALPHA_T_C, 0] = p[T_C]
-    pja[ALPHA_T_DL, 0] = p[T_DL]
-    for i in range(m):
-        pja[alphas[i], 1 + i] = 1.0
-    tmp = np.zeros((N_TMP, kk))
-    inv_tdl = np.zeros(kk)
-    one = np.zeros(kk)
-    one[0] = 1.0
-    jdiv(inv_tdl, one, pja[ALPHA_T_DL], m, pi, pj, tmp[0])
     y = np.zeros((ny, kk))
     y_new = np.zeros((ny, kk))
     work = np.zeros((9, ny, kk))
@@ -447,11 +335,10 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
         invert_stage_matrix(jacs[mode], dt, mwork, minvs[mode])
     vals = np.zeros(ny)
     p_ext = extend_parameters(p, cfg)  # for the Dahl step cap, computed exactly as the float engine does
+    pjet = _parameter_jets(p_ext)
+    vm = np.zeros((1, kk))  # the applied voltage's jet, from the last jet_rhs
     # exact stuck intervals (engine.integrate.simulate_sample), with the K_V jets' block flow
-    kdir = -1
-    for i in range(m):
-        if alphas[i] == ALPHA_K_V:
-            kdir = i
+    kdir = ALPHA_K_V  # the jets' direction of K_V
     n1 = ny + 1
     gens = np.zeros((N_STUCK_SLOTS, n1, n1))
     lads = np.empty((N_STUCK_SLOTS, MAX_LEVELS, n1, n1))
@@ -483,8 +370,8 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
     if abs(n0) > max(p[T_S], p[T_C]):
         s = sign(n0)
     f = js[0]
-    jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)
-    _record_jets(rec, 0, 0.0, y, tmp[10], kk)
+    jet_rhs(y, pjet, s, cfg, fb, filters, nf, f, vm)
+    _record_jets(rec, 0, 0.0, y, vm[0], kk)
     dense = out_every == 0
     j_out = 1
     yd = np.zeros((ny, kk))
@@ -506,51 +393,12 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
         for j in range(ny):
             vals[j] = y[j, 0]
+        doubled = False  # engine.integrate.simulate_sample's double grid step, decided on the values
         if double_step_due(double_ok, double_on, s, h_left, grade_h, k, n_steps, vals, p_ext, dt):
             double_ok = False
-            mode, side0 = step_mode(vals, p, s, cfg, fb)
-            band_now = armed_band(vals, s, cfg[CFG_BAND])
-            if double_mode_ok(mode):
-                if not double_built[mode]:
-                    invert_stage_matrix(jacs[mode], 2.0 * dt, mwork, minv_double[mode])
-                    double_built[mode] = True
-                jet_step(y, 2.0 * dt, minv_double[mode], jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
-                         tmp, work, y_new)
-                for j in range(ny):
-                    vals_new[j] = y_new[j, 0]
-                err = step_error(work[:4, :, 0], minv_double[mode], 2.0 * dt, vals, vals_new, cfg, fb, comb, False)
-                if (err <= DOUBLE_ERR_MAX and not switched(vals_new, p_ext, s, band_now)
-                        and not (limits_on and event_switched(vals_new, p_ext, s, band_now, cfg, fb, side0))):
-                    double_ok = err < DOUBLE_ERR_MAX
-                    err_cap = math.inf
-                    if not math.isfinite(y_new[BETA, 0]):
-                        return -1
-                    jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f0)
-                    jet_rhs(y_new, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f1)
-                    j_hi = j_out
-                    if dense:
-                        while j_hi < rec.shape[0] and j_hi * dt_out <= t + 2.0 * dt + 1e-9 * dt:
-                            j_hi += 1
-                    elif (k + 1) % out_every == 0:
-                        j_hi = j_out + 1  # the grid point inside the step
-                    for jo in range(j_out, j_hi):
-                        tau = min(max(jo * dt_out - t, 0.0), 2.0 * dt) if dense else dt
-                        for q in range(kk):
-                            dense_state(y[:, q], y_new[:, q], f0[:, q], f1[:, q], tau, 2.0 * dt, yd[:, q])
-                        jet_rhs(yd, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # V_M into tmp[10]
-                        if dense:
-                            _record_jets(rec, jo, jo * dt_out, yd, tmp[10], kk)
-                        else:
-                            _record_jets(rec, (k + 1) // out_every, (k + 1) * dt, yd, tmp[10], kk)
-                    if dense:
-                        j_out = j_hi
-                    t += 2.0 * dt
-                    y[:, :] = y_new
-                    if not dense and (k + 2) % out_every == 0:
-                        jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # leaves V_M in tmp[10]
-                        _record_jets(rec, (k + 2) // out_every, min((k + 2) * dt, t_end), y, tmp[10], kk)
-                    k += 2
-                    continue
+            if double_mode_ok(step_mode(vals, p, s, cfg, fb)[0]):
+                doubled = True
+                h_left = 2.0 * dt
         while h_left > 0.0:
             for j in range(ny):
                 vals[j] = y[j, 0]
@@ -573,27 +421,42 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 for j in range(ny):
                     vals_new[j] = y_new[j, 0]
             else:
-                h_try, on_grid, whole = step_plan(min(dahl_step_cap(vals, p_ext, s, dt), err_cap), grade_h, grade_i,
-                                                  grade_n, h_left, dt)
-                if on_grid:
-                    minv_used = minvs[mode]
+                if doubled:
+                    h_try = 2.0 * dt
+                    whole = True
+                    if not double_built[mode]:
+                        invert_stage_matrix(jacs[mode], h_try, mwork, minv_double[mode])
+                        double_built[mode] = True
+                    minv_used = minv_double[mode]
                 else:
-                    invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
-                    minv_used = minv_part
-                jet_step(y, h_try, minv_used, jacs[mode], p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp,
-                         work, y_new)
+                    h_try, on_grid, whole = step_plan(min(dahl_step_cap(vals, p_ext, s, dt), err_cap), grade_h,
+                                                      grade_i, grade_n, h_left, dt)
+                    if on_grid:
+                        minv_used = minvs[mode]
+                    else:
+                        invert_stage_matrix(jacs[mode], h_try, mwork, minv_part)
+                        minv_used = minv_part
+                jet_step(y, h_try, minv_used, pjet, s, cfg, fb, filters, nf, work, vm, y_new)
                 for j in range(ny):
                     vals_new[j] = y_new[j, 0]
                 if controlled:
                     # engine.integrate.simulate_sample's error control, on the values
                     err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb, comb, k == 0)
-                    err_cap, err_level = next_step_cap(h_try, err, dt)
-                    double_ok = h_try == dt and err < DOUBLE_BELOW
-                    if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
-                        rejected += 1
-                        if rejected >= max_events:
-                            return -1
-                        continue
+                    if doubled:
+                        if (err > DOUBLE_ERR_MAX or switched(vals_new, p_ext, s, band_now)
+                                or (limits_on and event_switched(vals_new, p_ext, s, band_now, cfg, fb, side0))):
+                            doubled = False
+                            h_left = dt
+                            continue
+                        double_ok = err < DOUBLE_ERR_MAX
+                    else:
+                        err_cap, err_level = next_step_cap(h_try, err, dt)
+                        double_ok = h_try == dt and err < DOUBLE_BELOW
+                        if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
+                            rejected += 1
+                            if rejected >= max_events:
+                                return -1
+                            continue
             # engine.integrate.simulate_sample's event tests and searches, on the values
             event = switched(vals_new, p_ext, s, band_now)
             lside = MOTION
@@ -621,8 +484,7 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 h = locate_switch(vals, h_try, event_margin(vals_new, p_ext, s, band_now, cfg, fb, lside), p_ext, s,
                                   band_now, cfg, fb, filters, nf, jacs[mode], fminvs, mwork, fwork, fys, fscr, fbuf,
                                   vals_new, lside, f0v, f1v, yt, probe)
-                jet_partial_step(y, h, jacs[mode], minv_part, mwork, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj,
-                                 tmp, work, y_new)
+                jet_partial_step(y, h, jacs[mode], minv_part, mwork, pjet, s, cfg, fb, filters, nf, work, vm, y_new)
                 h_left, grade_h, grade_i, grade_next, grade_n = after_switch(h, h_left, lside)
                 if lside != MOTION:
                     lim_events += 1
@@ -636,6 +498,14 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 for q in range(kk):
                     y_new[I_M, q] = y[I_M, q] * decay
                 y_new[I_M, 0] = i_new
+            if doubled and not dense and (k + 1) % out_every == 0:
+                # the grid point inside a double step, on its cubic Hermite interpolant
+                jet_rhs(y, pjet, s, cfg, fb, filters, nf, f0, vm)
+                jet_rhs(y_new, pjet, s, cfg, fb, filters, nf, f1, vm)
+                for q in range(kk):
+                    dense_state(y[:, q], y_new[:, q], f0[:, q], f1[:, q], dt, h, yd[:, q])
+                jet_rhs(yd, pjet, s, cfg, fb, filters, nf, f, vm)  # V_M into vm
+                _record_jets(rec, (k + 1) // out_every, (k + 1) * dt, yd, vm[0], kk)
             if dense:
                 rates = False  # engine.integrate.simulate_sample's: once per step
                 while j_out < rec.shape[0] and j_out * dt_out <= t + h + 1e-9 * dt:
@@ -645,13 +515,13 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                                         bgens[slot], kdir, m, pi, pj, fw, bw, yd)
                     else:
                         if not rates:
-                            jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f0)
-                            jet_rhs(y_new, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f1)
+                            jet_rhs(y, pjet, s, cfg, fb, filters, nf, f0, vm)
+                            jet_rhs(y_new, pjet, s, cfg, fb, filters, nf, f1, vm)
                             rates = True
                         for q in range(kk):
                             dense_state(y[:, q], y_new[:, q], f0[:, q], f1[:, q], tau, h, yd[:, q])
-                    jet_rhs(yd, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # V_M into tmp[10]
-                    _record_jets(rec, j_out, j_out * dt_out, yd, tmp[10], kk)
+                    jet_rhs(yd, pjet, s, cfg, fb, filters, nf, f, vm)  # V_M into vm
+                    _record_jets(rec, j_out, j_out * dt_out, yd, vm[0], kk)
                     j_out += 1
             t += h
             y[:, :] = y_new
@@ -661,16 +531,17 @@ def run_jets(p, alphas, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, 
                 events += 1
                 n_t = p[K_T] * y[I_M, 0] - y[T_D, 0]
                 s_new = mode_after_switch(s, n_t, max(p[T_S], p[T_C]))
-                _jump(y, p, pja, inv_tdl, s, s_new, sign(n_t), cfg, fb, filters, nf, m, pi, pj, tmp, js)
+                _jump(y, pjet, p_ext, s, s_new, sign(n_t), cfg, fb, filters, nf, js, vm)
                 s = s_new
                 if events >= max_events:
                     return -1
         if not math.isfinite(y[BETA, 0]):
             return -1
-        if not dense and (k + 1) % out_every == 0:
-            jet_rhs(y, p, pja, inv_tdl, s, cfg, fb, filters, nf, m, pi, pj, tmp, f)  # leaves V_M in tmp[10]
-            _record_jets(rec, (k + 1) // out_every, min((k + 1) * dt, t_end), y, tmp[10], kk)
-        k += 1
+        leapt = 1 if doubled else 0
+        if not dense and (k + 1 + leapt) % out_every == 0:
+            jet_rhs(y, pjet, s, cfg, fb, filters, nf, f, vm)  # leaves V_M in vm
+            _record_jets(rec, (k + 1 + leapt) // out_every, min((k + 1 + leapt) * dt, t_end), y, vm[0], kk)
+        k += 1 + leapt
     return events
 
 
@@ -697,25 +568,23 @@ def closed_loop_trajectory(p: Parameters, opts: SimOptions, *, dt_out_s: float, 
     if p.K_s == 0.0:
         codes = codes[:0]
         fb_rel = -1
-    alphas = np.array([SENSITIVITY_PARAMS.index(a) for a in params], dtype=np.int64)
+    codes_of = [SENSITIVITY_PARAMS.index(a) for a in params]
     out_every, n_out = output_grid(opts, dt_out_s)
     m = len(params)
     pairs = [(i, j) for i in range(m) for j in range(i, m)] if order == 2 else []
-    kk = 1 + m + len(pairs)
-    rec = np.full((n_out, 1 + 5 * kk), np.nan)
+    rec = np.full((n_out, 1 + 5 * N_COMPONENTS), np.nan)
     table = np.array([getattr(p, n) for n in PARAMETER_NAMES], dtype=np.float64)
-    run_jets(table, alphas, pack_options(opts), opts.derivative == "error", fb_rel, codes, opts.n_steps, opts.dt_s,
-             opts.t_end_s, opts.max_events, out_every, float(dt_out_s), order, rec)
+    run_jets(table, pack_options(opts), opts.derivative == "error", fb_rel, codes, opts.n_steps, opts.dt_s,
+             opts.t_end_s, opts.max_events, out_every, float(dt_out_s), rec)
     value_cols = ["I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]
     states = list(STATE_NAMES) + ["V_M"]
     data = {"t_s": rec[:, 0]}
     for st_i, st in enumerate(states):
-        base = 1 + st_i * kk
-        data[value_cols[st_i]] = rec[:, base]
+        data[value_cols[st_i]] = rec[:, 1 + st_i * N_COMPONENTS]
     for st_i, st in enumerate(states):
-        base = 1 + st_i * kk
+        base = 1 + st_i * N_COMPONENTS
         for i, a in enumerate(params):
-            data[f"d{st}_d{a}"] = rec[:, base + 1 + i]
-        for q, (i, j) in enumerate(pairs):
-            data[f"d2{st}_d{params[i]}_d{params[j]}"] = rec[:, base + 1 + m + q]
+            data[f"d{st}_d{a}"] = rec[:, base + 1 + codes_of[i]]
+        for i, j in pairs:
+            data[f"d2{st}_d{params[i]}_d{params[j]}"] = rec[:, base + pair_index(codes_of[i], codes_of[j])]
     return pd.DataFrame(data)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 from gimbal_mc.engine._jit import borrow, inline
+from gimbal_mc.engine.jets import like
 from gimbal_mc.engine._layout import (AW_GAIN, BETA, BETA_DOT, CFG_DERR, CFG_DN, CFG_ILIM, CFG_STEP, CFG_VLIM, K_BEMF,
                                       K_S, KD, KI, KP, L_M, R_M, Z)
 
@@ -60,10 +61,12 @@ def voltage_bounds(w, p, cfg):
     dI_M/dt <= R_M*(i_limit_A - I_M)/L_M, so |I_M| <= i_limit_A is invariant, and the
     current approaches its limit with the electrical time constant L_M/R_M. The clamp is
     a continuous function of the state (no jump, so no jump in the sensitivities either).
-    The bus wins where the two conflict (a back-EMF beyond the bus)."""
+    The bus wins where the two conflict (a back-EMF beyond the bus). On jets (engine.jets)
+    the branches are decided on the values: a bound at the bus is a constant, one at the
+    current limit follows beta_dot's jet."""
     lim = cfg[CFG_VLIM]
-    hi = lim
-    lo = -lim
+    hi = like(lim, w)
+    lo = like(-lim, w)
     hi_kind = LIMIT_BUS
     lo_kind = LIMIT_BUS
     ilim = cfg[CFG_ILIM]

@@ -30,14 +30,14 @@ from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAN
                             FILTER_STRIDE, I_M, J_A, K_BEMF, K_S, K_T, K_V, KD, KI, KP, L_M, N_BASE, N_METRICS,
                             R_M, ST_DIVERGED, ST_EVENT_LIMIT, ST_NONFINITE, T_D, Z, AW_GAIN, INV_J_A, INV_L_M,
                             INV_T_DL, N_D, N_EXTENDED, N_PARAMS, SIGMA, T_DL)
-from gimbal_mc.engine.control import (LIMIT_BUS, LIMIT_CURRENT, command_voltage, derivative_filter_rate, initial_current,
-                                      integrator_rate, limit_margin, limit_state, limit_voltage)
+from gimbal_mc.engine.control import (LIMIT_BUS, LIMIT_CURRENT, command_voltage, initial_current, limit_margin,
+                                      limit_state)
 from gimbal_mc.engine.metrics import (ACC_SIZE, metrics_finish, metrics_leap, metrics_peaks, metrics_start, metrics_stick,
                                       metrics_update)
-from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, holding_torque, plant_rhs
+from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, holding_torque
 from gimbal_mc.engine.kernel_inputs import extend_parameters
+from gimbal_mc.engine.model import applied_voltage, closed_loop_rhs, filters_rhs  # noqa: F401 (re-exported)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow, rate
-from gimbal_mc.engine.sensitivity import filter_rhs
 from gimbal_mc.engine.stuck_leaps import (F_CURRENT, F_TORQUE, F_VOLTAGE, LEAP_LEVELS, LEAP_SLACK, N_FUNCTIONALS,
                                           build_leap_tables, chord_bound, leap_energy_sum, leap_state)
 
@@ -96,32 +96,6 @@ N_MODES = 6
 #: slot of the stage-matrix stack after the N_MODES grid-step matrices: the matrix of a
 #: step of another length (graded, partial or last step), rebuilt when needed
 PARTIAL = N_MODES
-
-
-@inline
-def filters_rhs(y, p, s, filters, nf, out):
-    """The plant-form filters' rates (none when nf == 0)."""
-    for k in range(nf):
-        filter_rhs(y, p, s, filters[k], N_BASE + FILTER_STRIDE * k, out)
-
-
-@inline
-def closed_loop_rhs(y, p, s, cfg, fb, filters, nf, out):
-    """d/dt y into out; returns the applied voltage V_M."""
-    v_cmd = command_voltage(y, p, cfg, fb)
-    v = limit_voltage(v_cmd, y, p, cfg)
-    plant_rhs(y, p, s, v, out)
-    out[Z] = integrator_rate(y, p, cfg, v, v_cmd)
-    if filters is not None:
-        filters_rhs(y, p, s, filters, nf, out)
-    if cfg[CFG_DN] < math.inf:
-        out[out.shape[0] - 1] = derivative_filter_rate(y, cfg)
-    return v
-
-
-@inline
-def applied_voltage(y, p, cfg, fb):
-    return limit_voltage(command_voltage(y, p, cfg, fb), y, p, cfg)
 
 
 @borrow

@@ -1,7 +1,9 @@
 """The beta gimbal plant, paper eq. 1, with exact stick-slip (docs/MODEL.md).
 
-Scalar Numba functions; the batch integrator composes them. ``s`` is the direction of
-motion (+1.0 or -1.0 while slipping, 0.0 while stuck).
+Numba functions of one sample, composed by engine.model; written on numbers that may be
+floats (the fast engine) or jets (engine.jets: the sensitivity engine), so a branch returns
+the same kind of number on every path. ``s`` is the direction of motion (+1.0 or -1.0
+while slipping, 0.0 while stuck).
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import math
 
 from gimbal_mc.engine._jit import inline
+from gimbal_mc.engine.jets import like, value
 from gimbal_mc.engine._layout import (BETA, BETA_DOT, I_M, INV_J_A, INV_L_M, INV_T_DL, K_BEMF, K_T, K_V, N_D, R_M, SIGMA, T_C,
                             T_D, T_S)
 
@@ -19,7 +22,7 @@ def dahl_shape(a, n):
     if n == 2.0:
         return a * abs(a)
     if a == 0.0:
-        return 0.0
+        return like(0.0, a)
     return math.copysign(abs(a) ** n, a)
 
 
@@ -59,4 +62,4 @@ def plant_rhs(y, p, s, v, out):
     out[BETA] = w
     out[BETA_DOT] = (p[K_T] * y[I_M] - p[K_V] * w - p[T_C] * s - y[T_D]) * p[INV_J_A]
     a = 1.0 - y[T_D] * s * p[INV_T_DL]
-    out[T_D] = p[SIGMA] * dahl_shape(a, p[N_D]) * w
+    out[T_D] = p[SIGMA] * dahl_shape(a, value(p[N_D])) * w

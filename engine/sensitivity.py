@@ -14,6 +14,7 @@ from gimbal_mc.engine._jit import inline
 from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, BETA_DOT, INV_J_A, INV_L_M, INV_T_DL, K_BEMF, K_T, K_V, N_D,
                             R_M, SIGMA, T_D)
 from gimbal_mc.engine._layout import N_CFG
+from gimbal_mc.engine.jets import value
 from gimbal_mc.engine.kernel_inputs import extend_parameters
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
 
@@ -22,8 +23,9 @@ from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope
 def dahl_taus(y, p, s):
     """(tau1, tau2) of eq. 3 at state y with sgn(x3) = s."""
     a = 1.0 - y[T_D] * s * p[INV_T_DL]
-    tau1 = p[SIGMA] * dahl_shape(a, p[N_D])
-    tau2 = -p[SIGMA] * dahl_shape_slope(a, p[N_D]) * s * y[BETA_DOT] * p[INV_T_DL]
+    n = value(p[N_D])
+    tau1 = p[SIGMA] * dahl_shape(a, n)
+    tau2 = -p[SIGMA] * dahl_shape_slope(a, n) * s * y[BETA_DOT] * p[INV_T_DL]
     return tau1, tau2
 
 

@@ -187,10 +187,9 @@ def test_dense_output_of_the_jets_equals_the_float_engine_and_its_differences():
     opts = make_options(t_end_s=40.0)
     fast = engine.trajectory(p, dt_out_s=0.03, t_end_s=40.0)
     jet = closed_loop_trajectory(p, opts, dt_out_s=0.03, params=("K_V", "T_C"), order=1)
-    after = fast.t_s.to_numpy() >= 1.0
-    for c in ["I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf"]:
-        a, b = fast[c].to_numpy()[after], jet[c].to_numpy()[after]
-        assert np.abs(a - b).max() <= 1e-8 * (np.abs(a).max() + 1.0), c
+    # one coding of the model (engine.model) and the same interpolant: the same bits
+    for c in ["t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]:
+        np.testing.assert_array_equal(fast[c].to_numpy(), jet[c].to_numpy(), err_msg=c)
     h = 1e-4 * p.T_C
     fd = (engine.trajectory(p.replace(T_C=p.T_C + h), dt_out_s=0.03, t_end_s=40.0).beta_rad.to_numpy()
           - engine.trajectory(p.replace(T_C=p.T_C - h), dt_out_s=0.03, t_end_s=40.0).beta_rad.to_numpy()) / (2 * h)

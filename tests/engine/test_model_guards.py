@@ -16,10 +16,11 @@ thing must agree and nothing else would notice if they drifted apart.
    for another mode's right-hand side.
 3. The float engine (engine.trajectory, sensitivity=None) against the jet engine's
    values (engine.closed_loop.closed_loop_trajectory) over a whole default-preset run
-   that sticks: the jet engine re-implements the step, the event location and the jump
-   across stick/breakaway events, and its derivatives are only right if its values are
-   the float engine's. Catches any divergence of the two codings (a term of the
-   right-hand side, the sub-step plan, the velocity-band test, the event handling).
+   that sticks, bit for bit: both evaluate engine.model's one coding of the right-hand
+   side, but the jet engine restates the stepping loop (the step, the event location and
+   the jump across stick/breakaway events), and its derivatives are only right if its
+   values are the float engine's. Catches any divergence of the two loops (the sub-step
+   plan, the velocity-band test, the event handling, the double steps).
 
 How each was checked to fail is noted on the test.
 """
@@ -252,23 +253,11 @@ def test_linear_part_matches_the_probed_jacobian(derivative, n_d, filter_set, mo
 
 VALUE_COLUMNS = ["I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]
 DT_OUT = 0.05  # every grid point
-#: Measured (this machine): |float - jet| <= 1.1e-14 * (|value| + the column's size after
-#: the first second), over the 3001 points of both runs (K_s = 0: 5 sticks, 11 events;
-#: the preset's K_s: 4 sticks, 9 events). Not 0: the two engines run one scheme on the same
-#: grid with the same event search, but in different operation orders (jet_rhs computes
-#: V/L_M - (K_BEMF/L_M)*w - (R_M/L_M)*I, plant_rhs (V - K_BEMF*w - R_M*I)*(1/L_M); the jets
-#: go through jlin/jmul), so each stage differs by ulps, and the event searches stop on
-#: those ulps. 1e-11 leaves ~1000x for another compiler or CPU, and is still below what a real
-#: difference of the two codings gives: one engine's partial steps in 5 sub-steps instead
-#: of 4 moves I_M by 4e-10, a 1e-9 change of one coefficient by 1.7e-9 (see the test), so a
-#: 1e-9 tolerance would pass both.
-VALUE_RTOL = 1e-11
-#: ... except at the first output point after a stick, where the current is still in the
-#: L_M/R_M = 1 ms transient of the voltage jump (Kd*band) at a stick in the velocity band and
-#: moves at up to ~180 A/s: there the ulps at which the two engines' event searches stop
-#: (about 2e-11 s) show as 3e-9 A (measured 4.7e-11 of the column's size with the slipping
-#: steps error-controlled, at t = 139.4 s; the next point agrees to 1e-14 again).
-AFTER_STICK_RTOL = 1e-9
+#: The two engines run the model's one coding (engine.model) on floats and on jets, whose
+#: value components are computed by the float operations themselves (engine.jets), with the
+#: same step, stage arithmetic, event search and flow: so the values agree bit for bit.
+#: (Before the model was written once, jet_rhs's own operation order left them 1e-14 apart,
+#: and 3e-9 A after a stick, where the event searches stopped on those ulps.)
 
 
 @pytest.fixture(scope="module", params=["K_s=0", "K_s=preset"])
@@ -284,26 +273,15 @@ def float_and_jet(request):
 
 
 def test_float_and_jet_values_agree_on_a_run_that_sticks(float_and_jet):
-    """The float and the jet engine's values, over the whole run. Checked to fail, each in a
-    scratch copy of the engine: the velocity-band test dropped from run_jets (the stuck
-    samples differ), R_M/L_M scaled by 1 + 1e-9 in jet_rhs (I_M off by 1.7e-9 at t = 0.05 s),
-    and the float engine's partial steps in 5 sub-steps instead of SUBSTEPS = 4
-    (integrate.partial_step only; I_M off by 4e-10 at t = 78.3 s)."""
+    """The float and the jet engine's values, over the whole run, bit for bit. Checked to
+    fail, each in a scratch copy of the engine: the velocity-band test dropped from run_jets,
+    and the jets' W matrix built for a step 1 + 1e-12 times dt_s."""
     m, fast, jet = float_and_jet
     assert m.status == "ok" and m.stick_count >= 2, "the case must stick for the events to be exercised"
     assert len(fast) == len(jet) == round(make_options().t_end_s / DT_OUT) + 1
     np.testing.assert_array_equal(fast.t_s.to_numpy(), jet.t_s.to_numpy())
-    # stuck on the same samples: both set beta_dot to exactly 0 at a stick and keep it there
-    np.testing.assert_array_equal(fast.beta_dot_rad_s.to_numpy() == 0.0, jet.beta_dot_rad_s.to_numpy() == 0.0)
-    after_impulse = fast.t_s.to_numpy() >= 1.0  # I_M starts at Kd*step/L_M (~1.8e5 A): not its size
-    stuck = fast.beta_dot_rad_s.to_numpy() == 0.0
-    first_after_stick = np.zeros(len(stuck), dtype=bool)
-    first_after_stick[1:] = stuck[1:] & ~stuck[:-1]
-    tol = np.where(first_after_stick, AFTER_STICK_RTOL, VALUE_RTOL)
     for col in VALUE_COLUMNS:
         f, j = fast[col].to_numpy(), jet[col].to_numpy()
-        size = np.abs(f[after_impulse]).max()
-        err = np.abs(f - j) / (np.abs(f) + size)
-        k = int(np.argmax(err / tol))
-        assert err[k] <= tol[k], (f"{col}: float {f[k]!r} vs jet {j[k]!r} at t = {fast.t_s[k]} s "
-                                      f"({err[k]:.2e} of the value plus the column's size {size:.3g})")
+        differ = np.flatnonzero(f != j)
+        assert not len(differ), (f"{col}: {len(differ)} points differ, the first at t = {fast.t_s[differ[0]]} s: "
+                                 f"float {f[differ[0]]!r}, jet {j[differ[0]]!r}")

@@ -107,10 +107,10 @@ def test_zero_delta_is_the_nominal_run_exactly(case):
         pred = predict_trajectories({"K_V": [0.0, 0.0]}, basis=basis, order=order)
         assert np.array_equal(pred[0], basis.beta[:, 0])
         assert np.array_equal(pred[1], basis.beta[:, 0])
-    # the jets' value part is the fast engine's trajectory
+    # the jets' value part is the fast engine's trajectory, bit for bit (one coding of the model)
     _, traj = engine.simulate_with_trajectories({k: [v] for k, v in p.as_dict().items()}, record=[0], gain=gain,
                                                 t_end_s=80.0, dt_out_s=0.25, **EXACT)
-    assert np.abs(traj["beta_rad"].to_numpy() - basis.beta[:, 0]).max() < 1e-12
+    np.testing.assert_array_equal(traj["beta_rad"].to_numpy(), basis.beta[:, 0])
 
 
 def test_zero_delta_metrics_match_the_simulated_nominal(case):
