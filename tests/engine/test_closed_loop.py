@@ -115,13 +115,13 @@ def test_subset_selection_pays_only_for_what_it_uses():
 
 
 def test_values_equal_the_fast_engine_with_a_short_last_step():
-    """A horizon that is not a multiple of the step: both kernels take the same last step."""
+    """A horizon that is not a multiple of the step: both kernels take the same last step,
+    and get the same bits (one coding of the model, engine.model)."""
     p = params("nominal")
     kw = dict(gain=50.0, t_end_s=12.33, dt_out_s=0.05)
     cl = trajectory(p, sensitivity="closed_loop", order=1, sensitivity_params=("K_V",), **kw)
     fast = trajectory(p, sensitivity=None, **kw)
-    np.testing.assert_allclose(cl[list(STATES.values())].to_numpy(), fast[list(STATES.values())].to_numpy(),
-                               rtol=1e-9, atol=1e-10)
+    np.testing.assert_array_equal(cl[list(STATES.values())].to_numpy(), fast[list(STATES.values())].to_numpy())
 
 
 def test_first_order_across_velocity_band_sticks_matches_differences():
