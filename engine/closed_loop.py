@@ -320,7 +320,7 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
     y = np.zeros((ny, kk))
     y_new = np.zeros((ny, kk))
     work = np.zeros((9, ny, kk))
-    js = np.zeros((6, ny, kk))
+    js = np.zeros((2, ny, kk))  # _jump's rates and shifted state
     limits_on = math.isfinite(cfg[CFG_VLIM]) or math.isfinite(cfg[CFG_ILIM])
     n_modes = N_MODES if limits_on else 2
     vals_new = np.zeros(ny)
@@ -409,7 +409,7 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                 slot = stuck_slot(mode, side0)
                 if build_stuck_flow(slot, jacs[mode], vals, p_ext, cfg, fb, filters, nf, dt, fscr, gens, lads, levels,
                                     lwork):
-                    if kdir >= 0 and _k_v_generator(p, cfg, mode, fb, filters, nf, gen_k):
+                    if _k_v_generator(p, cfg, mode, fb, filters, nf, gen_k):
                         _block_generator(gens[slot], gen_k, bgens[slot])
                         blevels[slot] = build_ladder(bgens[slot], dt, blads[slot], bwork)
                 if levels[slot] < 0:

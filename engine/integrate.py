@@ -36,7 +36,7 @@ from gimbal_mc.engine.metrics import (ACC_SIZE, metrics_finish, metrics_leap, me
                                       metrics_update)
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, holding_torque
 from gimbal_mc.engine.kernel_inputs import extend_parameters
-from gimbal_mc.engine.model import applied_voltage, closed_loop_rhs, filters_rhs  # noqa: F401 (re-exported)
+from gimbal_mc.engine.model import applied_voltage, closed_loop_rhs
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow, rate
 from gimbal_mc.engine.stuck_leaps import (F_CURRENT, F_TORQUE, F_VOLTAGE, LEAP_LEVELS, LEAP_SLACK, N_FUNCTIONALS,
                                           build_leap_tables, chord_bound, leap_energy_sum, leap_state)

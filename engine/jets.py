@@ -219,12 +219,12 @@ _ABS = _compile("def impl(a):\n    x = a.c\n    s = -1.0 if x[0] < 0.0 else 1.0\
 _COPYSIGN = _compile("def impl(a, b):\n    x = a.c\n    y = b.c\n"
                      "    s = math.copysign(1.0, x[0]) * math.copysign(1.0, y[0])\n"
                      f"    return _make({_tuple(['math.copysign(x[0], y[0])'] + [f's * x[{k}]' for k in _ALL[1:]])})\n")
-# a constant exponent; at a zero value the derivatives are taken as 0, as the Dahl law's
-# D(a) = |a|^n sgn a has them for n >= 2 (and the limit from either side for 1 < n < 2 is 0
-# in the first order)
+# a constant exponent; at a zero value a derivative whose power of x is negative (infinite
+# there: |a|^(n-1) for 1 <= n < 2, the Dahl slope's own slope) is taken as 0; 0.0 ** 0.0 is
+# 1.0, so x**1 keeps its slope 1 and x**2 its second derivative 2 at 0
 _POW = _compile("def impl(a, b):\n    x = a.c\n"
-                "    f1 = b * x[0] ** (b - 1.0) if x[0] != 0.0 else 0.0\n"
-                "    f2 = b * (b - 1.0) * x[0] ** (b - 2.0) if x[0] != 0.0 else 0.0\n"
+                "    f1 = b * x[0] ** (b - 1.0) if (x[0] != 0.0 or b >= 1.0) else 0.0\n"
+                "    f2 = b * (b - 1.0) * x[0] ** (b - 2.0) if (x[0] != 0.0 or b >= 2.0) else 0.0\n"
                 f"    return _make({_tuple(_chain('x[0] ** b', 'f1', 'f2'))})\n")
 _CONST = _compile(f"def impl(c, x):\n    return _make({_tuple(['float(c)'] + ['0.0'] * (N_COMPONENTS - 1))})\n")
 

@@ -22,7 +22,8 @@ def dahl_shape(a, n):
     if n == 2.0:
         return a * abs(a)
     if a == 0.0:
-        return like(0.0, a)
+        # 0.0 exactly on floats; on jets the slope D'(0) (1 at n = 1) carries a's derivatives
+        return like(0.0, a) + dahl_shape_slope(a, n) * (a - value(a))
     return math.copysign(abs(a) ** n, a)
 
 

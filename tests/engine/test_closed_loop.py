@@ -91,8 +91,8 @@ def test_second_order_matches_differences_of_first_order(case, alpha):
 def test_values_equal_the_fast_engine(case):
     _, p, cl = case
     fast = run(p, sensitivity=None)
-    np.testing.assert_allclose(cl[list(STATES.values())].to_numpy(), fast[list(STATES.values())].to_numpy(),
-                               rtol=1e-9, atol=1e-10)  # two codings of one scheme: round-off only
+    # one coding of the model (engine.model) on floats and on jets: the same bits
+    np.testing.assert_array_equal(cl[list(STATES.values())].to_numpy(), fast[list(STATES.values())].to_numpy())
 
 
 @pytest.mark.parametrize("alpha", ALPHAS)
@@ -106,7 +106,7 @@ def test_first_order_matches_reference_model_differences(alpha):
         assert_close_to_peak(fd[:, j], cl[f"d{st}_d{alpha}"].to_numpy(), 1e-3, f"reference d{st}/d{alpha}")
 
 
-def test_subset_selection_pays_only_for_what_it_uses():
+def test_subset_selection_reports_only_what_it_asks():
     p = params("nominal")
     one = run(p, sensitivity="closed_loop", order=1, sensitivity_params=("T_C",))
     assert [c for c in one.columns if c.startswith("d")] == [f"d{s}_dT_C" for s in (*STATES, "V_M")]

@@ -6,7 +6,7 @@ jets. Two things must hold for that to be right: each jet operation carries the 
 second derivatives of its float twin, and the value it carries is the float result, bit for
 bit (so the two engines take the same branches, steps and events). Both are checked here:
 operation by operation on an expression that uses every one the model may use, and on the
-closed loop's right-hand side in each of its modes.
+closed loop's right-hand side in each of its modes (engine.integrate.N_MODES).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from gimbal_mc.engine.control import command_voltage
 from gimbal_mc.engine.jets import M, N_COMPONENTS, PAIRS, jet_array, like, pair_index, value
 from gimbal_mc.engine.kernel_inputs import extend_parameters, filter_codes, pack_options
 from gimbal_mc.engine.params import PARAMETER_NAMES, SENSITIVITY_PARAMS, SimOptions, load_preset
+from gimbal_mc.engine.plant import dahl_shape
 
 PARAM_COLUMNS = [getattr(_layout, a.upper()) for a in SENSITIVITY_PARAMS]
 
@@ -130,6 +131,30 @@ def test_a_vector_of_jets_reads_and_writes_rows():
     np.testing.assert_array_equal(arr, want)
 
 
+@numba.njit
+def _at_zero(n):
+    seeds = np.zeros((1, N_COMPONENTS))
+    seeds[0, 1] = 1.0  # the value 0, d/dalpha_0 = 1
+    a = jet_array(seeds)[0]
+    r = np.zeros((3, N_COMPONENTS))
+    out = jet_array(r)
+    out[0] = a ** 1.0
+    out[1] = a ** 2.0
+    out[2] = dahl_shape(a, n)
+    return r
+
+
+@pytest.mark.parametrize("n", [1.0, 1.5, 3.0])
+def test_derivatives_at_a_zero_value(n):
+    """x**1 keeps its slope 1 and x**2 its second derivative 2 at x = 0, and the Dahl law's
+    D(a) = |a|^n sgn a its slope D'(0), 1 at n = 1 and 0 above (both once zeroed there)."""
+    r = _at_zero(n)
+    d1, d2 = 1, pair_index(0, 0)
+    assert (r[0, 0], r[0, d1], r[0, d2]) == (0.0, 1.0, 0.0)
+    assert (r[1, 0], r[1, d1], r[1, d2]) == (0.0, 0.0, 2.0)
+    assert (r[2, 0], r[2, d1]) == (0.0, 1.0 if n == 1.0 else 0.0)
+
+
 # ------------------------------------------------------------------ the model on jets
 
 KS = load_preset().K_s
@@ -147,6 +172,7 @@ CASES = [
     ("bus_saturated", {"v_limit_V": 100.0}, KS, 2.0, 1.0, 2e4),
     ("bus_saturated_stuck", {"v_limit_V": 100.0}, KS, 2.0, 0.0, -2e4),
     ("current_limited", {"i_limit_A": 5.0}, KS, 2.0, -1.0, -2e4),
+    ("current_limited_stuck", {"i_limit_A": 5.0}, KS, 2.0, 0.0, 2e4),
 ]
 
 
@@ -180,10 +206,11 @@ def test_the_model_on_jets_is_the_float_model_and_its_derivatives(name, opts_kw,
     """closed_loop_rhs on jets (jet_rhs) along the path y + sum_i t_i d_i, alpha + t (K_V, T_C,
     T_DL), with random state directions d_i: its value is the float closed_loop_rhs's bit for
     bit, and its gradient and Hessian in t match central differences of the float function
-    along the same path, for every state component and the applied voltage. Tolerances: 1e-6
-    (first) and 1e-4 (second) of each component's size; measured at most 3e-9 and 2e-6. Fails
-    (checked) with the Dahl term's jet written as sigma*D(a) without its w factor's jet, and
-    with 1/T_DL left a constant jet in _parameter_jets."""
+    along the same path, for every state component and the applied voltage. Tolerance: 1e-7
+    (first) and 1e-6 (second) of each component's size, plus three times the gap between the
+    differences at steps h and h/2 (measured: at most 0.44 of the tolerance). Fails (checked)
+    with 1/T_DL left a constant jet in _parameter_jets, and with the jet operation faults
+    of the test above."""
     rng = np.random.default_rng(11)
     opts, row, cfg, codes, nf, fb, ny = _inputs(opts_kw, ks, n_d)
     y0 = _state(row, cfg, fb, ny, s, v_cmd, opts, rng)
