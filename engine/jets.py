@@ -172,7 +172,8 @@ def _operands(a, b):
     return None
 
 
-def _register_binary(ops, symbol):
+def _register(ops, source):
+    """Overload each of ``ops`` for jet operands; ``source(ja, jb)`` is the impl's source."""
     impls = {}
 
     def typer(a, b):
@@ -180,36 +181,25 @@ def _register_binary(ops, symbol):
         if kinds is None:
             return None
         if kinds not in impls:
-            impls[kinds] = _compile(_binary_source(symbol, *kinds))
+            impls[kinds] = _compile(source(*kinds))
         return impls[kinds]
     for op in ops:
         overload(op)(typer)
 
 
-_register_binary((operator.add, operator.iadd), "+")
-_register_binary((operator.sub, operator.isub), "-")
-_register_binary((operator.mul, operator.imul), "*")
-_register_binary((operator.truediv, operator.itruediv), "/")
+for _ops, _symbol in (((operator.add, operator.iadd), "+"), ((operator.sub, operator.isub), "-"),
+                      ((operator.mul, operator.imul), "*"), ((operator.truediv, operator.itruediv), "/")):
+    _register(_ops, lambda ja, jb, symbol=_symbol: _binary_source(symbol, ja, jb))
 
 
-def _register_compare(op, symbol):
-    impls = {}
-
-    def typer(a, b):
-        kinds = _operands(a, b)
-        if kinds is None:
-            return None
-        if kinds not in impls:
-            xa = "a.c[0]" if kinds[0] else "a"
-            xb = "b.c[0]" if kinds[1] else "b"
-            impls[kinds] = _compile(f"def impl(a, b):\n    return {xa} {symbol} {xb}\n")
-        return impls[kinds]
-    overload(op)(typer)
+def _compare_source(symbol, ja, jb):
+    """impl(a, b) of a comparison: of the values."""
+    return f"def impl(a, b):\n    return {'a.c[0]' if ja else 'a'} {symbol} {'b.c[0]' if jb else 'b'}\n"
 
 
 for _op, _symbol in ((operator.lt, "<"), (operator.le, "<="), (operator.gt, ">"), (operator.ge, ">="),
                      (operator.eq, "=="), (operator.ne, "!=")):
-    _register_compare(_op, _symbol)
+    _register((_op,), lambda ja, jb, symbol=_symbol: _compare_source(symbol, ja, jb))
 
 
 _NEG = _compile(f"def impl(a):\n    x = a.c\n    return _make({_tuple(f'-x[{k}]' for k in _ALL)})\n")
