@@ -43,8 +43,9 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               PARTIAL,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
-                              build_stuck_flow, stuck_slot, step_error, next_step_cap, ERR_STEP_FLOOR,
-                              dense_state, GRADED_SUBSTEPS, DOUBLE_BELOW, DOUBLE_ERR_MAX, double_mode_ok, double_step_due)
+                              build_stuck_flow, stuck_slot, step_error,
+                              dense_state, GRADED_SUBSTEPS, double_mode_ok, double_step_due, judge_step, DOUBLE_REFUSED,
+                              STEP_REFUSED)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.jets import M, N_COMPONENTS, PAIRS, jet_array, pair_index, value
@@ -363,6 +364,7 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
     f1v = np.zeros(ny)
     controlled = cfg[CFG_RTOL] < math.inf
     err_cap = math.inf
+    err_level = 0
     rejected = 0
     y[I_M, 0] = initial_current(p, cfg, derivative_on_error)
     s = 0.0
@@ -442,21 +444,18 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                 if controlled:
                     # engine.integrate.simulate_sample's error control, on the values
                     err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb, comb, k == 0)
-                    if doubled:
-                        if (err > DOUBLE_ERR_MAX or switched(vals_new, p_ext, s, band_now)
-                                or (limits_on and event_switched(vals_new, p_ext, s, band_now, cfg, fb, side0))):
-                            doubled = False
-                            h_left = dt
-                            continue
-                        double_ok = err < DOUBLE_ERR_MAX
-                    else:
-                        err_cap, err_level = next_step_cap(h_try, err, dt)
-                        double_ok = h_try == dt and err < DOUBLE_BELOW
-                        if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
-                            rejected += 1
-                            if rejected >= max_events:
-                                return -1
-                            continue
+                    verdict, double_ok, err_cap, err_level = judge_step(err, doubled, vals_new, p_ext, s, band_now,
+                                                                        limits_on, cfg, fb, side0, h_try, dt, err_cap,
+                                                                        err_level)
+                    if verdict == DOUBLE_REFUSED:
+                        doubled = False
+                        h_left = dt
+                        continue
+                    if verdict == STEP_REFUSED:
+                        rejected += 1
+                        if rejected >= max_events:
+                            return -1
+                        continue
             # engine.integrate.simulate_sample's event tests and searches, on the values
             event = switched(vals_new, p_ext, s, band_now)
             lside = MOTION

@@ -463,6 +463,33 @@ def double_mode_ok(mode):
     return mode < MODE_SLIP_ILIM
 
 
+#: judge_step's verdicts on a controlled slipping step
+STEP_KEPT, DOUBLE_REFUSED, STEP_REFUSED = 0, 1, 2
+
+
+@inline
+def judge_step(err, doubled, y_new, p, s, band_now, limits_on, cfg, fb, side0, h_try, dt, err_cap, err_level):
+    """The error control's verdict on a slipping step with scaled error ``err``, shared by
+    simulate_sample and the jets (engine.closed_loop, on the values): (verdict, double_ok,
+    err_cap, err_level).
+
+    A double step is kept where err <= DOUBLE_ERR_MAX and it ends without a switch (with
+    limits, no saturation transition either); else DOUBLE_REFUSED: grid step k is taken as
+    it would have been. Any other step updates the next step's cap and is STEP_REFUSED
+    (retaken smaller) where err > 1, down to ERR_STEP_FLOOR.
+    """
+    if doubled:
+        if (err > DOUBLE_ERR_MAX or switched(y_new, p, s, band_now)
+                or (limits_on and event_switched(y_new, p, s, band_now, cfg, fb, side0))):
+            return DOUBLE_REFUSED, False, err_cap, err_level
+        return STEP_KEPT, err < DOUBLE_ERR_MAX, err_cap, err_level
+    err_cap, err_level = next_step_cap(h_try, err, dt)
+    double_ok = h_try == dt and err < DOUBLE_BELOW
+    if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
+        return STEP_REFUSED, double_ok, err_cap, err_level
+    return STEP_KEPT, double_ok, err_cap, err_level
+
+
 @inline
 def graded_size(grade_h, grade_i, grade_n, h_left):
     """Size of graded sub-step ``grade_i`` of ``grade_n`` of a segment of length grade_h (the last ends it)."""
@@ -1199,24 +1226,18 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
                 if controlled:
                     err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb, ys, k == 0)
-                    if doubled:
-                        # kept without a switch at its end and within DOUBLE_ERR_MAX; else
-                        # grid step k is taken as it would have been
-                        if (err > DOUBLE_ERR_MAX or switched(y_new, p, s, band_now)
-                                or (limits_on and event_switched(y_new, p, s, band_now, cfg, fb, side0))):
-                            doubled = False
-                            h_left = dt
-                            continue
-                        double_ok = err < DOUBLE_ERR_MAX
-                    else:
-                        err_cap, err_level = next_step_cap(h_try, err, dt)
-                        double_ok = h_try == dt and err < DOUBLE_BELOW
-                        if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
-                            rejected += 1
-                            if rejected >= max_events:
-                                status = ST_EVENT_LIMIT
-                                break
-                            continue  # retaken smaller
+                    verdict, double_ok, err_cap, err_level = judge_step(err, doubled, y_new, p, s, band_now, limits_on,
+                                                                        cfg, fb, side0, h_try, dt, err_cap, err_level)
+                    if verdict == DOUBLE_REFUSED:
+                        doubled = False
+                        h_left = dt
+                        continue
+                    if verdict == STEP_REFUSED:
+                        rejected += 1
+                        if rejected >= max_events:
+                            status = ST_EVENT_LIMIT
+                            break
+                        continue  # retaken smaller
             event = switched(y_new, p, s, band_now)
             lside = MOTION
             if limits_on and not event:
