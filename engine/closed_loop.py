@@ -34,18 +34,18 @@ import pandas as pd
 from gimbal_mc.engine._jit import njit
 from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_BAND, CFG_DN, CFG_DOUBLE,
                                       CFG_ILIM, CFG_RTOL, CFG_VLIM, FILTER_STRIDE, I_M, INV_T_DL, K_S, K_T, K_V, L_M,
-                                      N_BASE, R_M, T_C, T_D, T_DL, T_S)
+                                      N_BASE, R_M, T_C, T_D, T_DL)
 from gimbal_mc.engine.control import initial_current
 from gimbal_mc.engine.kernel_inputs import filter_codes, output_grid, pack_options
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
                               ROS_C32, ROS_C41, ROS_C42, ROS_C43, SUBSTEPS, after_accept, after_switch, grid_step_start,
-                              invert_stage_matrix, linear_part, locate_switch, event_margin, event_switched, switched,
+                              invert_stage_matrix, linear_part, locate_switch, event_margin,
                               PARTIAL,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
                               build_stuck_flow, stuck_slot, step_error,
                               dense_state, GRADED_SUBSTEPS, double_mode_ok, double_step_due, judge_step, DOUBLE_REFUSED,
-                              STEP_REFUSED)
+                              STEP_REFUSED, initial_direction, step_end_switch, held_in_band)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.jets import M, N_COMPONENTS, PAIRS, jet_array, pair_index, value
@@ -367,10 +367,9 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
     err_level = 0
     rejected = 0
     y[I_M, 0] = initial_current(p, cfg, derivative_on_error)
-    s = 0.0
-    n0 = p[K_T] * y[I_M, 0] - y[T_D, 0]
-    if abs(n0) > max(p[T_S], p[T_C]):
-        s = sign(n0)
+    for j in range(ny):
+        vals[j] = y[j, 0]
+    s = initial_direction(vals, p_ext)
     f = js[0]
     jet_rhs(y, pjet, s, cfg, fb, filters, nf, f, vm)
     _record_jets(rec, 0, 0.0, y, vm[0], kk)
@@ -457,12 +456,7 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                             return -1
                         continue
             # engine.integrate.simulate_sample's event tests and searches, on the values
-            event = switched(vals_new, p_ext, s, band_now)
-            lside = MOTION
-            if limits_on and not event:
-                lside = side0
-                if not event_switched(vals_new, p_ext, s, band_now, cfg, fb, lside):
-                    lside = MOTION
+            event, lside = step_end_switch(vals_new, p_ext, s, band_now, limits_on, cfg, fb, side0)
             if not event and lside == MOTION:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
@@ -524,12 +518,13 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                     j_out += 1
             t += h
             y[:, :] = y_new
-            if event and band_now > 0.0 and abs(p[K_T] * y[I_M, 0] - y[T_D, 0]) > max(p[T_S], p[T_C]):
-                event = False  # into the band but not held: no switch, the flow goes on
+            for j in range(ny):
+                vals[j] = y[j, 0]
+            event = held_in_band(event, band_now, vals, p_ext)
             if event:
                 events += 1
-                n_t = p[K_T] * y[I_M, 0] - y[T_D, 0]
-                s_new = mode_after_switch(s, n_t, max(p[T_S], p[T_C]))
+                n_t = holding_torque(vals, p_ext)
+                s_new = mode_after_switch(s, n_t, holding_limit(p_ext))
                 _jump(y, pjet, p_ext, s, s_new, sign(n_t), cfg, fb, filters, nf, js, vm)
                 s = s_new
                 if events >= max_events:

@@ -584,6 +584,37 @@ def mode_after_switch(s, net_torque, limit):
 
 
 @inline
+def initial_direction(y, p):
+    """The direction of motion at t = 0+ from the state y: slipping (+-1.0) where the start's
+    torque exceeds what static friction holds, else 0.0 (stuck)."""
+    n_torque = holding_torque(y, p)
+    return sign(n_torque) if abs(n_torque) > holding_limit(p) else 0.0
+
+
+@inline
+def step_end_switch(y_new, p, s, band_now, limits_on, cfg, fb, side0):
+    """Whether a step ending at y_new crossed a switching surface, and which: (event, lside).
+    event: the motion mode's surface (switched); lside: MOTION, or with limits and no motion
+    event the clamp's side at the step's start (side0) where the clamp changed within the
+    step (event_switched). Either asks for the crossing to be located."""
+    event = switched(y_new, p, s, band_now)
+    lside = MOTION
+    if limits_on and not event:
+        lside = side0
+        if not event_switched(y_new, p, s, band_now, cfg, fb, lside):
+            lside = MOTION
+    return event, lside
+
+
+@inline
+def held_in_band(event, band_now, y, p):
+    """Whether a located motion event at y switches the mode: a rate falling into the armed
+    velocity band (band_now > 0) is a stick only where static friction holds the torque;
+    else the gimbal slips on to beta_dot = 0."""
+    return event and not (band_now > 0.0 and abs(holding_torque(y, p)) > holding_limit(p))
+
+
+@inline
 def step_mode(y, p, s, cfg, fb):
     """(mode, side) from state y: which linear part applies (stuck or slipping, voltage free,
     at the bus or at the current limit) and the clamp's side (control.limit_state), which
@@ -1093,10 +1124,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     q = cfg[CFG_Q]
     rw = cfg[CFG_R]
     band = cfg[CFG_BAND]
-    s = 0.0
-    n_torque = holding_torque(y, p)
-    if abs(n_torque) > holding_limit(p):
-        s = sign(n_torque)
+    s = initial_direction(y, p)
     v_prev = applied_voltage(y, p, cfg, fb)
     metrics_start(acc, y[BETA], v_prev, y[I_M])
     recording = rec.shape[0] > 0
@@ -1238,12 +1266,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                             status = ST_EVENT_LIMIT
                             break
                         continue  # retaken smaller
-            event = switched(y_new, p, s, band_now)
-            lside = MOTION
-            if limits_on and not event:
-                lside = side0
-                if not event_switched(y_new, p, s, band_now, cfg, fb, lside):
-                    lside = MOTION
+            event, lside = step_end_switch(y_new, p, s, band_now, limits_on, cfg, fb, side0)
             if not event and lside == MOTION:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
@@ -1291,8 +1314,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 y[j] = y_new[j]
             if status >= 0:
                 break
-            if event and band_now > 0.0 and abs(holding_torque(y, p)) > holding_limit(p):
-                event = False  # into the band but not held: slip on to beta_dot = 0
+            event = held_in_band(event, band_now, y, p)
             if event:
                 events += 1
                 if s != 0.0:
