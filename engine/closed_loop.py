@@ -44,7 +44,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
                               build_stuck_flow, stuck_slot, step_error,
-                              dense_state, GRADED_SUBSTEPS, double_mode_ok, double_step_due, judge_step, DOUBLE_REFUSED,
+                              dense_state, GRADED_SUBSTEPS, start_double, judge_step, DOUBLE_REFUSED,
                               STEP_REFUSED, initial_direction, step_end_switch, held_in_band)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
@@ -394,12 +394,9 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
         for j in range(ny):
             vals[j] = y[j, 0]
-        doubled = False  # engine.integrate.simulate_sample's double grid step, decided on the values
-        if double_step_due(double_ok, double_on, s, h_left, grade_h, k, n_steps, vals, p_ext, dt):
-            double_ok = False
-            if double_mode_ok(step_mode(vals, p, s, cfg, fb)[0]):
-                doubled = True
-                h_left = 2.0 * dt
+        # engine.integrate.simulate_sample's double grid step, decided on the values
+        doubled, double_ok, h_left = start_double(double_ok, double_on, s, h_left, grade_h, k, n_steps, vals, p_ext,
+                                                  cfg, fb, dt)
         while h_left > 0.0:
             for j in range(ny):
                 vals[j] = y[j, 0]

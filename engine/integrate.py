@@ -457,6 +457,18 @@ def double_step_due(double_ok, double_on, s, h_left, grade_h, k, n_steps, y, p, 
 
 
 @inline
+def start_double(double_ok, double_on, s, h_left, grade_h, k, n_steps, y, p, cfg, fb, dt):
+    """At the start of grid step k: whether it and step k+1 are tried as one double step
+    (double_step_due, in a mode that allows one); returns (doubled, double_ok, h_left), the
+    trigger spent once tried."""
+    if double_step_due(double_ok, double_on, s, h_left, grade_h, k, n_steps, y, p, dt):
+        if double_mode_ok(step_mode(y, p, s, cfg, fb)[0]):
+            return True, False, 2.0 * dt
+        return False, False, h_left
+    return False, double_ok, h_left
+
+
+@inline
 def double_mode_ok(mode):
     """A double grid step is taken in the modes whose step is a plain ROS34PW2 step: not at
     the current limit, where I_M is set to its exact solution after the step."""
@@ -1161,12 +1173,9 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     while k < n_steps:
         leapt = 0
         h_left, grade_h, grade_i, grade_next = grid_step_start(k, n_steps, dt, t_end, grade_h, grade_i, grade_next)
-        doubled = False  # grid steps k and k+1 taken as one step of 2 dt (DOUBLE_ERR_MAX)
-        if double_step_due(double_ok, double_on, s, h_left, grade_h, k, n_steps, y, p, dt):
-            double_ok = False
-            if double_mode_ok(step_mode(y, p, s, cfg, fb)[0]):
-                doubled = True
-                h_left = 2.0 * dt
+        # grid steps k and k+1 taken as one step of 2 dt (DOUBLE_ERR_MAX)
+        doubled, double_ok, h_left = start_double(double_ok, double_on, s, h_left, grade_h, k, n_steps, y, p, cfg, fb,
+                                                  dt)
         if s == 0.0 and not limits_on and not dense and h_left == dt and levels[quiet] >= 0:
             # A stuck grid step (most steps of a run) without an event: the operations of
             # the general path below, in its order (so bitwise the same), less its
