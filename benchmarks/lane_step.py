@@ -13,8 +13,8 @@ samples together, in the vector units, would be faster. This times, on 1 thread,
   vectorises it), for L = 4 and 8.
 
 Both run a chain of dependent steps (y <- (y + y_new)/2, bounded), as a run does. The
-lane step is written out here for the one case it needs, K_s = 0 (state size 5), no limits,
-slipping forward: a second coding of engine.model's right-hand side, kept in this benchmark
+lane step is written out here for the two cases it needs, K_s = 0 (state size 5) and the
+preset's K_s with its fed-back d/dK_V filter (state size 9), no limits, slipping forward: a second coding of engine.model's right-hand side, kept in this benchmark
 only, and checked to give the engine's results bit for bit on every lane. The samples are
 the preset's, with K_V, T_C, T_DL, T_S and sigma drawn within +-25 %.
 """
@@ -60,12 +60,15 @@ def main(argv=None) -> int:
         return out
 
     @numba.njit(inline="always")
-    def lane_rhs(y, P, s, r, out, nl):
-        """engine.model.closed_loop_rhs at K_s = 0 without limits, slipping, per lane."""
+    def lane_rhs(y, P, s, r, out, nl, fb):
+        """engine.model.closed_loop_rhs without limits, slipping, per lane: K_s = 0 (fb < 0)
+        or with the fed-back d/dK_V filter in y[N_BASE:N_BASE + 4] (fb its beta_dot row)."""
         for q in range(nl):
             w = y[lay.BETA_DOT, q]
             v = P[lay.KP, q] * (r - y[lay.BETA, q]) + P[lay.KI, q] * y[lay.Z, q]
             v -= P[lay.KD, q] * w
+            if fb >= 0:
+                v -= P[lay.K_S, q] * y[fb, q]
             out[lay.I_M, q] = (v - P[lay.K_BEMF, q] * w - P[lay.R_M, q] * y[lay.I_M, q]) * P[lay.INV_L_M, q]
             out[lay.BETA, q] = w
             out[lay.BETA_DOT, q] = ((P[lay.K_T, q] * y[lay.I_M, q] - P[lay.K_V, q] * w - P[lay.T_C, q] * s[q]
@@ -73,6 +76,17 @@ def main(argv=None) -> int:
             d = 1.0 - y[lay.T_D, q] * s[q] * P[lay.INV_T_DL, q]
             out[lay.T_D, q] = P[lay.SIGMA, q] * (d * abs(d)) * w
             out[lay.Z, q] = r - y[lay.BETA, q]
+            if fb >= 0:  # engine.sensitivity.filter_rhs for K_V, the Dahl exponent 2
+                k = lay.N_BASE
+                tau1 = P[lay.SIGMA, q] * (d * abs(d))
+                tau2 = -P[lay.SIGMA, q] * (2.0 * abs(d)) * s[q] * w * P[lay.INV_T_DL, q]
+                pi, pw, pt = y[k, q], y[k + 2, q], y[k + 3, q]
+                out[k, q] = -(P[lay.K_BEMF, q] * pw + P[lay.R_M, q] * pi) * P[lay.INV_L_M, q]
+                out[k + 1, q] = pw
+                dw = (P[lay.K_T, q] * pi - P[lay.K_V, q] * pw - pt) * P[lay.INV_J_A, q]
+                dw -= w * P[lay.INV_J_A, q]
+                out[k + 2, q] = dw
+                out[k + 3, q] = tau1 * pw + tau2 * pt
 
     @numba.njit(inline="always")
     def lane_stage(M, inv_h, work, k, f, c1, c2, c3, n, nl):
@@ -87,7 +101,7 @@ def main(argv=None) -> int:
                 work[k, i, q] = acc
 
     @numba.njit
-    def in_lanes(P, s, r, dt, n, Y0, M, size, lane_count):
+    def in_lanes(P, s, r, dt, n, Y0, M, size, lane_count, fb):
         ny = len(size)
         nl = len(lane_count)  # a compile-time constant too: LLVM vectorises a loop of 4 only then
         y = Y0.copy()
@@ -97,23 +111,23 @@ def main(argv=None) -> int:
         inv_h = 1.0 / dt
         for _ in range(n):
             work[:3] = 0.0
-            lane_rhs(y, P, s, r, f, nl)
+            lane_rhs(y, P, s, r, f, nl, fb)
             lane_stage(M, inv_h, work, 0, f, 0.0, 0.0, 0.0, ny, nl)
             for j in range(ny):
                 for q in range(nl):
                     ys[j, q] = y[j, q] + kernel.ROS_A21 * work[0, j, q]
-            lane_rhs(ys, P, s, r, f, nl)
+            lane_rhs(ys, P, s, r, f, nl, fb)
             lane_stage(M, inv_h, work, 1, f, kernel.ROS_C21, 0.0, 0.0, ny, nl)
             for j in range(ny):
                 for q in range(nl):
                     ys[j, q] = y[j, q] + kernel.ROS_A31 * work[0, j, q] + kernel.ROS_A32 * work[1, j, q]
-            lane_rhs(ys, P, s, r, f, nl)
+            lane_rhs(ys, P, s, r, f, nl, fb)
             lane_stage(M, inv_h, work, 2, f, kernel.ROS_C31, kernel.ROS_C32, 0.0, ny, nl)
             for j in range(ny):
                 for q in range(nl):
                     ys[j, q] = (y[j, q] + kernel.ROS_A41 * work[0, j, q] + kernel.ROS_A42 * work[1, j, q]
                                 + kernel.ROS_A43 * work[2, j, q])
-            lane_rhs(ys, P, s, r, f, nl)
+            lane_rhs(ys, P, s, r, f, nl, fb)
             lane_stage(M, inv_h, work, 3, f, kernel.ROS_C41, kernel.ROS_C42, kernel.ROS_C43, ny, nl)
             for j in range(ny):
                 for q in range(nl):
@@ -122,9 +136,7 @@ def main(argv=None) -> int:
 
     opts = make_options()
     cfg = pack_options(opts)
-    codes, _ = filter_codes(opts)
-    size = kernel.SIZE_A
-    ny = len(size)
+    codes, fb_rel = filter_codes(opts)
     rng = np.random.default_rng(0)
     row = parameter_table({}, load_preset())[0]
 
@@ -138,35 +150,39 @@ def main(argv=None) -> int:
             best = min(best, (time.perf_counter() - t0) / (a.steps * lanes))
         return best
 
-    print(f"1 thread, {a.steps} dependent steps per sample, best of {a.reps}; K_s = 0 (state size {ny}), slipping, dt_s = {opts.dt_s}")
-    for lanes in (4, 8):
-        rows = np.repeat(row[None, :], lanes, axis=0)
-        for name in ("K_V", "T_C", "T_DL", "T_S", "sigma"):
-            rows[:, PARAMETER_NAMES.index(name)] *= rng.uniform(0.75, 1.25, lanes)
-        rows[:, PARAMETER_NAMES.index("K_s")] = 0.0
-        P = np.array([extend_parameters(r, cfg) for r in rows])
-        M = np.empty((lanes, ny, ny))
-        for q in range(lanes):
-            jac = np.zeros((ny, ny))
-            kernel.linear_part(P[q], cfg, kernel.MODE_SLIP, -1, codes, 0, jac)
-            kernel.invert_stage_matrix(jac, opts.dt_s, np.zeros((ny, ny)), M[q])
-        Y0 = np.zeros((lanes, ny))
-        Y0[:, lay.BETA_DOT] = rng.uniform(0.2, 0.4, lanes)
-        Y0[:, lay.I_M] = 1.0
-        P_soa, Y_soa = np.ascontiguousarray(P.T), np.ascontiguousarray(Y0.T)
-        M_soa, s = np.ascontiguousarray(np.moveaxis(M, 0, -1)), np.ones(lanes)
+    print(f"1 thread, {a.steps} dependent steps per sample, best of {a.reps}; slipping, dt_s = {opts.dt_s}")
+    for size, nf, fb in ((kernel.SIZE_A, 0, -1), (kernel.SIZE_B, 1, lay.N_BASE + fb_rel)):
+        ny = len(size)
+        for lanes in (4, 8):
+            rows = np.repeat(row[None, :], lanes, axis=0)
+            for name in ("K_V", "T_C", "T_DL", "T_S", "sigma"):
+                rows[:, PARAMETER_NAMES.index(name)] *= rng.uniform(0.75, 1.25, lanes)
+            if nf == 0:
+                rows[:, PARAMETER_NAMES.index("K_s")] = 0.0
+            P = np.array([extend_parameters(r, cfg) for r in rows])
+            M = np.empty((lanes, ny, ny))
+            for q in range(lanes):
+                jac = np.zeros((ny, ny))
+                kernel.linear_part(P[q], cfg, kernel.MODE_SLIP, fb, codes, nf, jac)
+                kernel.invert_stage_matrix(jac, opts.dt_s, np.zeros((ny, ny)), M[q])
+            Y0 = np.zeros((lanes, ny))
+            Y0[:, lay.BETA_DOT] = rng.uniform(0.2, 0.4, lanes)
+            Y0[:, lay.I_M] = 1.0
+            P_soa, Y_soa = np.ascontiguousarray(P.T), np.ascontiguousarray(Y0.T)
+            M_soa, s = np.ascontiguousarray(np.moveaxis(M, 0, -1)), np.ones(lanes)
 
-        def scalar(n):
-            return one_at_a_time(P, cfg, codes, 0, -1, opts.dt_s, n, size, Y0, M)
+            def scalar(n):
+                return one_at_a_time(P, cfg, codes, nf, fb, opts.dt_s, n, size, Y0, M)
 
-        def vector(n):
-            return in_lanes(P_soa, s, cfg[lay.CFG_STEP], opts.dt_s, n, Y_soa, M_soa, size, (0,) * lanes)
+            def vector(n):
+                return in_lanes(P_soa, s, cfg[lay.CFG_STEP], opts.dt_s, n, Y_soa, M_soa, size, (0,) * lanes, fb)
 
-        same = np.array_equal(scalar(1000), vector(1000))
-        t_one = best_of(scalar, lanes)
-        t_lanes = best_of(vector, lanes)
-        print(f"{lanes} samples: one at a time {t_one * 1e9:6.1f} ns, in {lanes} lanes {t_lanes * 1e9:6.1f} ns "
-              f"per sample-step ({t_one / t_lanes:.2f}x); results bit for bit equal: {same}")
+            same = np.array_equal(scalar(1000), vector(1000))
+            t_one = best_of(scalar, lanes)
+            t_lanes = best_of(vector, lanes)
+            print(f"state size {ny} ({'K_s = 0' if nf == 0 else 'the preset K_s'}), {lanes} samples: one at a time "
+                  f"{t_one * 1e9:6.1f} ns, in {lanes} lanes {t_lanes * 1e9:6.1f} ns per sample-step "
+                  f"({t_one / t_lanes:.2f}x); results bit for bit equal: {same}")
     return 0
 
 
