@@ -41,6 +41,7 @@ def main(argv=None) -> int:
     dt = opts.dt_s
     counts = {}
     update, slot, ros, error = integrate.metrics_update, integrate.double_slot, integrate.ros_step, integrate.step_error
+    judge = integrate.judge_step
     grid_errors = []
 
     def counted_update(acc, t0, h, *rest):
@@ -70,6 +71,8 @@ def main(argv=None) -> int:
     saved = integrate.DOUBLE_BELOW
     integrate.metrics_update, integrate.double_slot, integrate.ros_step = counted_update, counted_slot, counted_ros
     integrate.step_error = counted_error
+    # judge_step reads DOUBLE_BELOW; compiled, it would keep the value it was compiled with
+    integrate.judge_step = judge.py_func
     try:
         for below in triggers:
             integrate.DOUBLE_BELOW = below
@@ -92,6 +95,7 @@ def main(argv=None) -> int:
     finally:
         integrate.metrics_update, integrate.double_slot, integrate.ros_step = update, slot, ros
         integrate.step_error = error
+        integrate.judge_step = judge
         integrate.DOUBLE_BELOW = saved
     return 0
 
