@@ -9,8 +9,8 @@ samples together, in the vector units, would be faster. This times, on 1 thread,
 
 - the engine's ``ros_step`` on L samples, one after the other (as run_batch does);
 - the same ROS34PW2 step over L samples at once in structure-of-arrays form (state, stage
-  matrices and parameters laid out [component, lane], the lane loop innermost, so LLVM
-  vectorises it), for L = 4 and 8.
+  matrices and parameters laid out [component, lane], the lane loop innermost once the
+  short loops over the state are unrolled, so LLVM vectorises it), for L = 4 and 8.
 
 Both run a chain of dependent steps (y <- (y + y_new)/2, bounded), as a run does. The
 lane step is written out here for the two cases it needs, K_s = 0 (state size 5) and the
