@@ -290,6 +290,32 @@ def bench_samples(n: int, seed: int, preset: str = "paper", level: float = 0.25)
     return pd.DataFrame(cols)
 
 
+def _host_cpu_seconds() -> tuple[float, float] | None:
+    """(busy, stolen) CPU seconds of the whole machine since boot, all cores, from
+    /proc/stat (Linux); None elsewhere. Busy is user, nice, system, irq and softirq time
+    (guests count in user); stolen is time the hypervisor gave to other guests."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = fh.readline().split()
+        ticks = [int(x) for x in fields[1:9]]
+    except (OSError, ValueError, IndexError):
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = ticks
+    hz = os.sysconf("SC_CLK_TCK")
+    return (user + nice + system + irq + softirq) / hz, steal / hz
+
+
+def _contention(host0, host1, own_cpu_s: float, wall_s: float) -> dict[str, float] | None:
+    """The cores other processes kept busy, and the cores the hypervisor took away, on
+    average over a timed interval (its host times before and after, this process's CPU
+    seconds in it): what a shared machine's load did to the figures timed in it."""
+    if host0 is None or host1 is None or wall_s <= 0.0:
+        return None
+    busy = host1[0] - host0[0]
+    return {"other_processes_cores": max(busy - own_cpu_s, 0.0) / wall_s,
+            "stolen_cores": (host1[1] - host0[1]) / wall_s}
+
+
 def _reference_overshoot(job: tuple[dict[str, float], dict[str, Any], str]) -> tuple[float, float]:
     """(overshoot_pct, CPU seconds) of one baseline run; a process-pool task."""
     from gimbal_mc.engine.params import load_preset, make_options
@@ -337,12 +363,14 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
 
     fast = {}
     per_gain = {}
+    host0 = _host_cpu_seconds()
     c0 = time.process_time()
     for g in gains:
         t0 = time.perf_counter()
         fast[g] = engine.simulate(fast_df, preset=preset, gain=g, t_end_s=t_end_s, **model)
         per_gain[g] = time.perf_counter() - t0
     fast_cpu = time.process_time() - c0
+    host1 = _host_cpu_seconds()
     fast_s = sum(per_gain.values())
     events = np.concatenate([fast[g]["event_count"].to_numpy() for g in gains])
     statuses = {}
@@ -368,6 +396,8 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
         "fast_events_per_run_mean": float(events.mean()),
         "fast_events_per_run_max": int(events.max()),
         "fast_status_counts": statuses,
+        # None where /proc/stat is not there (not Linux)
+        "fast_contention": _contention(host0, host1, fast_cpu, sum(per_gain.values())),
     }
     if baseline_samples == 0:
         return out
@@ -422,6 +452,11 @@ def cmd_bench(args: SimpleNamespace) -> int:
         ("events per run (mean / max)", f"{res['fast_events_per_run_mean']:.1f} / {res['fast_events_per_run_max']}"),
         ("fast statuses", ", ".join(f"{k}: {v}" for k, v in res["fast_status_counts"].items())),
     ]
+    if res["fast_contention"] is not None:
+        c = res["fast_contention"]
+        rows.append(("machine load while timed", f"other processes kept {c['other_processes_cores']:.2f} cores busy, "
+                                                 f"the hypervisor took {c['stolen_cores']:.2f} (the fast figures "
+                                                 "move with both)"))
     if "baseline_samples" in res:
         rows += [
             ("baseline model", res["baseline"]),

@@ -112,3 +112,11 @@ def test_bench_json():
     assert doc["baseline_processes"] == doc["threads"]
     assert doc["cpu_speedup"] == pytest.approx(doc["baseline_cpu_ms_per_paired_run"] / doc["fast_cpu_ms_per_paired_run"])
     assert doc["max_abs_overshoot_diff_pct"] < 0.5
+    # the shared machine's load while the fast engine was timed (Linux: /proc/stat)
+    load = doc["fast_contention"]
+    if sys.platform.startswith("linux"):
+        assert set(load) == {"other_processes_cores", "stolen_cores"}
+        # (a 20-sample run lasts a few clock ticks of /proc/stat: only the signs are sure)
+        assert all(math.isfinite(v) and v >= 0.0 for v in load.values())
+    else:
+        assert load is None
