@@ -1,6 +1,6 @@
 """docker/Dockerfile and docker/compose.yaml, checked without a Docker engine: the compose
 file parses; every command it runs is one the image's own CLIs accept (``gimbal-mc``'s
-argparse parser, the ``dask`` subcommands' click parsers); the services point at each
+click parser, the ``dask`` subcommands' click parsers); the services point at each
 other (scheduler address, data volume); every ``GIMBAL_MC_*`` variable it sets is a
 setting the service reads and is valid; the Dockerfile builds from a slim base,
 installs what those commands need, warms the Numba cache and runs as a non-root user;
