@@ -44,7 +44,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
                               build_stuck_flow, stuck_slot, step_error,
-                              dense_state, GRADED_SUBSTEPS, start_double, judge_step, DOUBLE_REFUSED,
+                              dense_state, dense_point_in_step, GRADED_SUBSTEPS, start_double, judge_step, DOUBLE_REFUSED,
                               STEP_REFUSED, initial_direction, step_end_switch, held_in_band)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
@@ -498,8 +498,10 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                 _record_jets(rec, (k + 1) // out_every, (k + 1) * dt, yd, vm[0], kk)
             if dense:
                 rates = False  # engine.integrate.simulate_sample's: once per step
-                while j_out < rec.shape[0] and j_out * dt_out <= t + h + 1e-9 * dt:
-                    tau = min(max(j_out * dt_out - t, 0.0), h)
+                while True:
+                    tau = dense_point_in_step(j_out, rec.shape[0], dt_out, t, h, dt)
+                    if tau < 0.0:
+                        break
                     if slot >= 0:
                         _jet_stuck_flow(y, tau, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
                                         bgens[slot], kdir, m, pi, pj, fw, bw, yd)

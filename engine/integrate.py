@@ -1305,8 +1305,10 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 _record(rec, (k + 1) // out_every, (k + 1) * dt, yt, applied_voltage(yt, p, cfg, fb), nf)
             if dense:
                 rates = False  # the step's end rates, evaluated once for all its output points
-                while j_out < rec.shape[0] and j_out * dt_out <= t + h + 1e-9 * dt:
-                    tau = min(max(j_out * dt_out - t, 0.0), h)
+                while True:
+                    tau = dense_point_in_step(j_out, rec.shape[0], dt_out, t, h, dt)
+                    if tau < 0.0:
+                        break
                     if slot >= 0:
                         stuck_flow(lads[slot], levels[slot], gens[slot], dt, y, tau, fw, yt)
                     else:
@@ -1366,6 +1368,16 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                     rec[i, j] = math.nan
         return status, events
     return metrics_finish(acc, y[BETA], r, metrics_row), events
+
+
+@inline
+def dense_point_in_step(j_out, n_out, dt_out, t, h, dt):
+    """Where dense output point j_out (at j_out*dt_out, of n_out) falls in the step from t
+    of h: its offset tau in [0, h], or -1.0 when it lies beyond the step (or j_out is past
+    the last point). A point within 1e-9 dt_s past the step's end is taken at its end."""
+    if j_out < n_out and j_out * dt_out <= t + h + 1e-9 * dt:
+        return min(max(j_out * dt_out - t, 0.0), h)
+    return -1.0
 
 
 @inline
