@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     for n in names:
         importlib.import_module(f"{n}.engine._jit").set_threads(1)
     if a.jets:
-        return _jets(names, a)
+        return _jets(names, engines, a)
     gain = engines[0].load_preset().K_s
     df = bench_samples(a.samples, a.seed)
     if a.held:
@@ -120,9 +120,8 @@ def main(argv=None) -> int:
     return 0
 
 
-def _jets(names, a) -> int:
+def _jets(names, engines, a) -> int:
     mods = [importlib.import_module(f"{n}.engine.closed_loop") for n in names]
-    engines = [importlib.import_module(f"{n}.engine") for n in names]
     cases = [(("K_V",), 1), (("K_V", "T_C", "T_DL"), 2)]
     args = [(e.load_preset(), e.make_options()) for e in engines]
     for mod, (p, o) in zip(mods, args):

@@ -33,8 +33,8 @@ import pandas as pd
 
 from gimbal_mc.engine._jit import njit
 from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_BAND, CFG_DN, CFG_DOUBLE,
-                                      CFG_ILIM, CFG_RTOL, CFG_VLIM, FILTER_STRIDE, I_M, INV_T_DL, K_S, K_T, K_V, L_M,
-                                      N_BASE, R_M, T_C, T_D, T_DL)
+                                      CFG_ILIM, CFG_RTOL, CFG_VLIM, FILTER_STRIDE, I_M, INV_T_DL, K_S, K_V, L_M,
+                                      N_BASE, R_M, T_C, T_DL)
 from gimbal_mc.engine.control import initial_current
 from gimbal_mc.engine.kernel_inputs import filter_codes, output_grid, pack_options
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
@@ -168,7 +168,7 @@ def _jump(y, pjet, p_ext, s_old, s_new, s_n, cfg, fb, filters, nf, js, vm):
     else:
         g = holding_limit(jp) - s_n * holding_torque(jy, jp)
         g_rate = -s_n * holding_torque(jf, jp)
-        g_acc = -s_n * (p_ext[K_T] * fdot[I_M] - fdot[T_D])
+        g_acc = -s_n * holding_torque(fdot, p_ext)
     g = g - value(g)  # the event is located at this instant
     # the event time's shift: delta = -g/g', then delta = -(g + 1/2 g'' delta^2)/g'
     delta = -(g / g_rate)

@@ -397,7 +397,7 @@ def run_bench(samples: int, baseline_samples: int, threads: int | None, seed: in
         "fast_events_per_run_max": int(events.max()),
         "fast_status_counts": statuses,
         # None where /proc/stat is not there (not Linux)
-        "fast_contention": _contention(host0, host1, fast_cpu, sum(per_gain.values())),
+        "fast_contention": _contention(host0, host1, fast_cpu, fast_s),
     }
     if baseline_samples == 0:
         return out
