@@ -911,6 +911,16 @@ def margin_rate(y, g, h, p, band, cfg, fb, lside, fw, probe):
     return tangent_slope(y, g, fw[1], h, p, 0.0, band, cfg, fb, lside, probe)
 
 
+#: locate_stuck_event stops once its bracket is this fraction of the step wide (4e-13 of
+#: a 0.05 s step: 2e-14 s, an ulp of t at t ~ 100 s). The breakaway margin is the holding
+#: limit (12 in-lbf in the preset) less the holding torque, and it changes by only
+#: 0.01-0.03 in-lbf over the step it is located in (12 bench samples), so the round-off of
+#: its terms moves the root by 1e-13 to 1e-12 of the step and Newton's corrections land on
+#: either side of it. Bisecting that noise down to 1e-15 of the step (the earlier stop)
+#: took 11.7 flows an event on those samples, 10-24 in half the events; this stop takes 3.5.
+STUCK_BRACKET_TOL = 4.0 * ROOT_TIME_TOL
+
+
 @borrow
 def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt, fw, probe, yt, out):
     """Step size in (0, h] at which the exact stuck flow from y crosses the switching
@@ -919,10 +929,12 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
 
     Newton's method on the exact flow, kept inside the bracket (bisection when a Newton
     step leaves it): the margin is a smooth sum of exponentials in t, so a few flow
-    evaluations reach round-off. Where Newton converges from the unswitched side, the
-    last correction is doubled until the point crosses, so the event is never left at the
-    step's end. The root is a smooth function of the parameters (issue 11 item 5's
-    T_C = 7.2 against 7.199999999999999).
+    evaluations reach round-off. It stops as :func:`locate_switch` does, on a crossed point
+    within ROOT_TIME_TOL of a step of the root, each correction aimed just past the root;
+    where Newton converges from the unswitched side, the last correction is doubled until
+    the point crosses, so the event is never left at the step's end. The root is a smooth
+    function of the parameters (issue 11 item 5's T_C = 7.2 against 7.199999999999999).
+    It also stops once the bracket is STUCK_BRACKET_TOL of the step wide.
     """
     n = y.shape[0]
     lo = 0.0
@@ -942,17 +954,20 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
         else:
             lo = t
             g_lo = g
-        if (crossed and abs(g) <= 1e-14 * scale) or hi - lo <= 1e-15 * h + 1e-300:
+        if (crossed and abs(g) <= 1e-14 * scale) or hi - lo <= STUCK_BRACKET_TOL * h + 1e-300:
             break
         for j in range(n):
             fw[0, j] = yt[j]
         fw[0, n] = 1.0
         rate(gen, fw[0], fw[1])
         gd = margin_rate(yt, g, h, p, band, cfg, fb, lside, fw, probe)
-        step = -g / gd if gd != 0.0 else math.nan
-        if not crossed and abs(step) <= 1e-13 * h:
+        to_root = -g / gd if gd != 0.0 else math.nan
+        if crossed and abs(to_root) <= ROOT_TIME_TOL * h:
+            break  # on the switched side, within round-off of the root
+        step = to_root + 0.5 * ROOT_TIME_TOL * h
+        if not crossed and abs(to_root) <= ROOT_TIME_TOL * h:
             # converged from the unswitched side (t = lo): the root is ahead, step over it
-            push = max(2.0 * push, 2.0 * abs(step), 1e-15 * h)
+            push = max(2.0 * push, ROOT_TIME_TOL * h)
             step = push
         tn = t + step
         if not (lo < tn < hi):
