@@ -33,8 +33,8 @@ import pandas as pd
 
 from gimbal_mc.engine._jit import njit
 from gimbal_mc.engine._layout import (ALPHA_K_V, ALPHA_T_C, ALPHA_T_DL, BETA, BETA_DOT, CFG_BAND, CFG_DN, CFG_DOUBLE,
-                                      CFG_ILIM, CFG_RTOL, CFG_VLIM, FILTER_STRIDE, I_M, INV_T_DL, K_S, K_V, L_M,
-                                      N_BASE, R_M, T_C, T_DL)
+                                      CFG_ILIM, CFG_RTOL, CFG_VLIM, FILTER_STRIDE, I_M, INV_T_DL, K_S, K_V,
+                                      N_BASE, T_C, T_DL)
 from gimbal_mc.engine.control import initial_current
 from gimbal_mc.engine.kernel_inputs import filter_codes, output_grid, pack_options
 from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_A41, ROS_A42, ROS_A43, ROS_C21, ROS_C31,
@@ -457,37 +457,28 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
             if not event and lside == MOTION:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)
-            elif slot >= 0:
-                # located on the values with the float engine's search, then the jets carried there
-                h = locate_stuck_event(vals, h_try, event_margin(vals_new, p_ext, s, band_now, cfg, fb, lside), p_ext,
-                                       band_now, cfg, fb, lside, lads[slot], levels[slot], gens[slot], dt, fw, probe,
-                                       yt, vals_new)
-                _jet_stuck_flow(y, h, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
-                                bgens[slot], kdir, m, pi, pj, fw, bw, y_new)
-                h_left, grade_h, grade_i, grade_next, grade_n = after_switch(h, h_left, lside)
-                if lside != MOTION:
-                    lim_events += 1
-                    if lim_events >= max_events:
-                        return -1
             else:
                 # located on the values with the float engine's search, then the jets carried there
-                h = locate_switch(vals, h_try, event_margin(vals_new, p_ext, s, band_now, cfg, fb, lside), p_ext, s,
-                                  band_now, cfg, fb, filters, nf, jacs[mode], fminvs, mwork, fwork, fys, fscr, fbuf,
-                                  vals_new, lside, f0v, f1v, yt, probe)
-                jet_partial_step(y, h, jacs[mode], minv_part, mwork, pjet, s, cfg, fb, filters, nf, work, vm, y_new)
+                g_end = event_margin(vals_new, p_ext, s, band_now, cfg, fb, lside)
+                if slot >= 0:
+                    h = locate_stuck_event(vals, h_try, g_end, p_ext, band_now, cfg, fb, lside, lads[slot],
+                                           levels[slot], gens[slot], dt, fw, probe, yt, vals_new)
+                    _jet_stuck_flow(y, h, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
+                                    bgens[slot], kdir, m, pi, pj, fw, bw, y_new)
+                else:
+                    h = locate_switch(vals, h_try, g_end, p_ext, s, band_now, cfg, fb, filters, nf, jacs[mode], fminvs,
+                                      mwork, fwork, fys, fscr, fbuf, vals_new, lside, f0v, f1v, yt, probe)
+                    jet_partial_step(y, h, jacs[mode], minv_part, mwork, pjet, s, cfg, fb, filters, nf, work, vm,
+                                     y_new)
                 h_left, grade_h, grade_i, grade_next, grade_n = after_switch(h, h_left, lside)
                 if lside != MOTION:
                     lim_events += 1
                     if lim_events >= max_events:
                         return -1
             if mode >= MODE_SLIP_ILIM:
-                # engine.integrate.current_at_limit: I_M's exact solution at the limit; its
-                # jets decay with it (the limit itself depends on no alpha)
-                i_new = current_at_limit(vals[I_M], h, p_ext, cfg, side0)
-                decay = math.exp(-p[R_M] * h / p[L_M])
-                for q in range(kk):
-                    y_new[I_M, q] = y[I_M, q] * decay
-                y_new[I_M, 0] = i_new
+                # engine.integrate.current_at_limit on the jets: I_M's exact solution at the
+                # limit (which depends on no alpha), so its derivatives decay with it
+                jet_array(y_new)[I_M] = current_at_limit(jet_array(y)[I_M], h, p_ext, cfg, side0)
             if doubled and not dense and (k + 1) % out_every == 0:
                 # the grid point inside a double step, on its cubic Hermite interpolant
                 jet_rhs(y, pjet, s, cfg, fb, filters, nf, f0, vm)
