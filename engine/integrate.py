@@ -735,6 +735,16 @@ HERMITE_ITERATIONS = 40
 #: a located event is within this fraction of the step of the root of its margin (about
 #: one ulp of t at t ~ 10 s and a 0.05 s step): the margin's own round-off
 ROOT_TIME_TOL = 1e-13
+#: both event searches stop once their bracket is this fraction of the step wide (4e-13
+#: of a 0.05 s step: 2e-14 s, an ulp of t at t ~ 100 s). A margin near its root is the
+#: difference of much larger terms: the breakaway's, the holding limit (12 in-lbf in the
+#: preset) less a holding torque that changes by only 0.01-0.03 in-lbf over the step; a
+#: reversal's, beta_dot, whose value near 0 carries the round-off of the step's increments
+#: (1e-18 rad/s against a bracket's 1e-6). That round-off moves the root by 1e-13 to 1e-12
+#: of the step, and the corrections land on either side of it. Bisecting it down to 1e-15
+#: of the step (the earlier stop) took 11.7 flows a breakaway on the bench samples (10-24 in
+#: half of them; 3.6 with this stop) and 2.71 partial steps a slipping event (2.60 with it).
+ROOT_BRACKET_TOL = 4.0 * ROOT_TIME_TOL
 
 
 @borrow
@@ -752,7 +762,9 @@ def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwor
     took about eight. Kept inside the bracket (bisection when a trial leaves it); where
     the iteration converges from the unswitched side, the last correction is doubled until
     the point crosses, so the event never lands on the step's end instead of its instant
-    (issue 11 item 5's T_C = 7.2 against 7.199999999999999).
+    (issue 11 item 5's T_C = 7.2 against 7.199999999999999). It stops on a crossed point
+    within ROOT_TIME_TOL of a step of the root, or once the bracket is ROOT_BRACKET_TOL
+    of the step wide.
     """
     g_lo = event_margin(u, p, s, band, cfg, fb, lside)
     scale = max(abs(g_lo), abs(g_hi))
@@ -794,7 +806,7 @@ def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwor
             at_hi = True
         else:
             lo = t
-        if hi - lo <= 1e-15 * h + 1e-300:
+        if hi - lo <= ROOT_BRACKET_TOL * h + 1e-300:
             break
         if it == 0 or t == t_prev or g == g_prev:
             closed_loop_rhs(yt, p, s, cfg, fb, filters, nf, f0)
@@ -911,16 +923,6 @@ def margin_rate(y, g, h, p, band, cfg, fb, lside, fw, probe):
     return tangent_slope(y, g, fw[1], h, p, 0.0, band, cfg, fb, lside, probe)
 
 
-#: locate_stuck_event stops once its bracket is this fraction of the step wide (4e-13 of
-#: a 0.05 s step: 2e-14 s, an ulp of t at t ~ 100 s). The breakaway margin is the holding
-#: limit (12 in-lbf in the preset) less the holding torque, and it changes by only
-#: 0.01-0.03 in-lbf over the step it is located in (12 bench samples), so the round-off of
-#: its terms moves the root by 1e-13 to 1e-12 of the step and Newton's corrections land on
-#: either side of it. Bisecting that noise down to 1e-15 of the step (the earlier stop)
-#: took 11.7 flows an event on those samples, 10-24 in half the events; this stop takes 3.5.
-STUCK_BRACKET_TOL = 4.0 * ROOT_TIME_TOL
-
-
 @borrow
 def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt, fw, probe, yt, out):
     """Step size in (0, h] at which the exact stuck flow from y crosses the switching
@@ -934,7 +936,7 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
     where Newton converges from the unswitched side, the last correction is doubled until
     the point crosses, so the event is never left at the step's end. The root is a smooth
     function of the parameters (issue 11 item 5's T_C = 7.2 against 7.199999999999999).
-    It also stops once the bracket is STUCK_BRACKET_TOL of the step wide.
+    It also stops once the bracket is ROOT_BRACKET_TOL of the step wide.
     """
     n = y.shape[0]
     lo = 0.0
@@ -954,7 +956,7 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
         else:
             lo = t
             g_lo = g
-        if (crossed and abs(g) <= 1e-14 * scale) or hi - lo <= STUCK_BRACKET_TOL * h + 1e-300:
+        if (crossed and abs(g) <= 1e-14 * scale) or hi - lo <= ROOT_BRACKET_TOL * h + 1e-300:
             break
         for j in range(n):
             fw[0, j] = yt[j]
