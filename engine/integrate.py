@@ -945,17 +945,18 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
     scale = max(abs(g_lo), abs(g_hi))
     t = illinois_point(lo, hi, g_lo, g_hi)
     push = 0.0
+    side = 0
     for _ in range(60):
         stuck_flow(lad, levels, gen, dt, y, t, fw, yt)
         g = event_margin(yt, p, 0.0, band, cfg, fb, lside)
         crossed = event_switched(yt, p, 0.0, band, cfg, fb, lside)
+        # the bracket's stale end is halved for the fallback's secant (Illinois): a plain
+        # secant kept the start's end, and on a margin curved by the current's 1 ms
+        # transient it crept to the root by 7 % of the bracket a try, and stopped at 60
+        # tries 3.3 ms past it (tests/engine/test_linear_flow.py)
+        lo, hi, g_lo, g_hi, side = illinois_update(t, g, crossed, lo, hi, g_lo, g_hi, side)
         if crossed:
-            hi = t
-            g_hi = g
             copy_state(yt, out)
-        else:
-            lo = t
-            g_lo = g
         if (crossed and abs(g) <= 1e-14 * scale) or hi - lo <= ROOT_BRACKET_TOL * h + 1e-300:
             break
         for j in range(n):

@@ -116,3 +116,65 @@ def test_stuck_flow_equals_radau_on_the_closed_loop(limits, mode):
     lean = np.zeros(ny)
     integrate.stuck_grid_step(lad[None], 0, y0, lean)
     np.testing.assert_array_equal(lean, out)
+
+
+@pytest.mark.parametrize("with_feedback", [False, True])
+def test_breakaway_is_located_at_the_root_of_the_exact_flow(with_feedback):
+    """integrate.locate_stuck_event on the default preset's stuck loop (its fed-back filter
+    with the preset's K_s, or K_s = 0), from a held state whose current rises through the
+    holding limit on its 1 ms transient early in the grid step: the returned instant is on
+    the switched side, its state is the flow's there, and it is the root of the margin along
+    scipy.linalg.expm's flow (brentq, an independent exponential and root) to 1e-11 of the
+    step. The margin's own round-off moves the root by 1e-13 to 1e-12 of the step
+    (integrate.ROOT_BRACKET_TOL), so a search stopped on its bracket is well inside that.
+    Failed (checked) with the search's fallback a plain secant, which crept from the step's
+    end and stopped at its 60 tries 3.3 ms past the root, and with a search that stops at
+    its first crossed point."""
+    from scipy.optimize import brentq
+
+    opts = SimOptions()
+    p = load_preset() if with_feedback else load_preset().replace(K_s=0.0)
+    cfg = pack_options(opts)
+    codes, fb_rel = filter_codes(opts)
+    nf = len(codes) if with_feedback else 0
+    codes = codes[:nf] if nf else codes[:1]
+    fb = _layout.N_BASE + fb_rel if with_feedback else -1
+    ny = _layout.N_BASE + _layout.FILTER_STRIDE * nf
+    pe = extend_parameters(np.array([getattr(p, n) for n in PARAMETER_NAMES], dtype=np.float64), cfg)
+    y0 = np.zeros(ny)
+    y0[_layout.BETA] = 0.3 * opts.step_rad
+    # the command's steady current holds 0.05 in-lbf more than the limit, and the current
+    # starts at a tenth of it: it rises through the limit on L_M/R_M = 1 ms, early in the
+    # step and curved (a secant through the step's ends lands far from the root)
+    i_steady = (max(p.T_S, p.T_C) + 0.05) / p.K_T
+    y0[_layout.I_M] = 0.1 * i_steady
+    y0[_layout.Z] = (p.R_M * i_steady - p.Kp * (opts.step_rad - y0[_layout.BETA])) / p.Ki
+    mode, side = integrate.step_mode(y0, pe, 0.0, cfg, fb)
+    assert mode == integrate.MODE_STICK
+    jac = np.zeros((ny, ny))
+    integrate.linear_part(pe, cfg, mode, fb, codes, nf, jac)
+    gen = np.zeros((ny + 1, ny + 1))
+    integrate.stuck_generator(jac, y0, pe, cfg, fb, codes, nf, np.zeros(ny), gen)
+    dt = opts.dt_s
+    lad, levels = _ladder(gen, dt)
+    fw = np.zeros((4, ny + 1))
+
+    def state(t):
+        out = np.zeros(ny)
+        integrate.stuck_flow(lad, levels, gen, dt, y0, t, fw, out)
+        return out
+
+    def margin(y):
+        return integrate.event_margin(y, pe, 0.0, 0.0, cfg, fb, integrate.MOTION)
+
+    y_end = state(dt)
+    assert margin(y0) > 0.0 and integrate.event_switched(y_end, pe, 0.0, 0.0, cfg, fb, integrate.MOTION)
+    out = y_end.copy()
+    h = integrate.locate_stuck_event(y0, dt, margin(y_end), pe, 0.0, cfg, fb, integrate.MOTION, lad, levels, gen, dt,
+                                     fw, np.zeros(ny), np.zeros(ny), out)
+    assert 0.0 < h < 0.5 * dt
+    assert integrate.event_switched(out, pe, 0.0, 0.0, cfg, fb, integrate.MOTION)
+    np.testing.assert_array_equal(out, state(h))
+    x0 = np.append(y0, 1.0)
+    root = brentq(lambda t: margin((expm(gen * t) @ x0)[:ny]), 0.0, dt, xtol=1e-18, rtol=4 * np.finfo(float).eps)
+    assert abs(h - root) <= 1e-11 * dt, (h, root, (h - root) / dt)
