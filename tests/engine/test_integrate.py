@@ -334,3 +334,64 @@ def test_the_step_size_control_shortcuts_give_the_formula_bit_for_bit():
             assert it.next_step_cap(h, err, dt) == formula(h, err, dt), (h, err)
     # a non-finite error still gives the smallest step
     assert it.next_step_cap(dt, math.nan, dt) == (math.ldexp(dt, -it.ERR_MAX_LEVEL), it.ERR_MAX_LEVEL)
+
+
+@pytest.mark.parametrize("with_feedback", [False, True])
+def test_a_reversal_is_located_at_the_root_of_the_step_map(with_feedback):
+    """integrate.locate_switch on the default preset's slipping loop (with its fed-back
+    filter, or K_s = 0), from a state decelerating through beta_dot = 0 inside the grid
+    step: the returned size is on the switched side, its state is partial_step's there, and
+    it is the root of the margin along partial_step itself (brentq on the same map: this
+    checks the search, not the map) to 1e-11 of the step. The margin's round-off moves the
+    root by 1e-13 to 1e-12 of the step (integrate.ROOT_BRACKET_TOL)."""
+    from scipy.optimize import brentq
+
+    from gimbal_mc.engine import _layout, integrate
+    from gimbal_mc.engine.kernel_inputs import extend_parameters, filter_codes, pack_options
+    from gimbal_mc.engine.params import PARAMETER_NAMES, SimOptions
+
+    opts = SimOptions()
+    p = load_preset() if with_feedback else load_preset().replace(K_s=0.0)
+    cfg = pack_options(opts)
+    codes, fb_rel = filter_codes(opts)
+    nf = len(codes) if with_feedback else 0
+    codes = codes[:nf] if nf else codes[:1]
+    fb = _layout.N_BASE + fb_rel if with_feedback else -1
+    ny = _layout.N_BASE + _layout.FILTER_STRIDE * nf
+    pe = extend_parameters(np.array([getattr(p, n) for n in PARAMETER_NAMES], dtype=np.float64), cfg)
+    s = 1.0
+    u = np.zeros(ny)
+    u[_layout.BETA] = 1.1 * opts.step_rad
+    u[_layout.BETA_DOT] = 0.004  # rad/s, falling at about 0.18 rad/s^2: zero at ~0.022 s
+    u[_layout.T_D] = 0.5 * p.T_DL
+    u[_layout.I_M] = -200.0 / p.K_T
+    u[_layout.Z] = (p.R_M * u[_layout.I_M] + p.Kp * (u[_layout.BETA] - opts.step_rad)
+                    + p.Kd * u[_layout.BETA_DOT]) / p.Ki  # the command's steady current
+    dt = opts.dt_s
+    mode, _ = integrate.step_mode(u, pe, s, cfg, fb)
+    jac = np.zeros((ny, ny))
+    integrate.linear_part(pe, cfg, mode, fb, codes, nf, jac)
+    minvs = np.zeros((integrate.PARTIAL + 1, ny, ny))
+    mwork = np.zeros((ny, ny))
+    work = np.zeros((4, ny))
+    scratch = [np.zeros(ny) for _ in range(4)]
+
+    def state(t):
+        out = np.zeros(ny)
+        integrate.partial_step(u, t, jac, minvs, mwork, pe, s, cfg, fb, codes, nf, work, *scratch[:3], out)
+        return out
+
+    def margin(y):
+        return integrate.event_margin(y, pe, s, 0.0, cfg, fb, integrate.MOTION)
+
+    y_end = state(dt)
+    assert margin(u) > 0.0 and integrate.event_switched(y_end, pe, s, 0.0, cfg, fb, integrate.MOTION)
+    out = y_end.copy()
+    h = integrate.locate_switch(u, dt, margin(y_end), pe, s, 0.0, cfg, fb, codes, nf, jac, minvs, mwork, work,
+                                *scratch[:3], out, integrate.MOTION, np.zeros(ny), np.zeros(ny), np.zeros(ny),
+                                scratch[3])
+    assert 0.05 * dt < h < 0.95 * dt, "the case must reverse inside the step"
+    assert integrate.event_switched(out, pe, s, 0.0, cfg, fb, integrate.MOTION)
+    np.testing.assert_array_equal(out, state(h))
+    root = brentq(lambda t: margin(state(t)), 1e-9 * dt, dt, xtol=1e-18, rtol=4 * np.finfo(float).eps)
+    assert abs(h - root) <= 1e-11 * dt, (h, root, (h - root) / dt)
