@@ -732,19 +732,41 @@ def tangent_slope(y, g, rate, h, p, s, band, cfg, fb, lside, probe):
 
 #: Hermite-interpolant iterations before the first step is taken (locate_switch)
 HERMITE_ITERATIONS = 40
-#: a located event is within this fraction of the step of the root of its margin (about
-#: one ulp of t at t ~ 10 s and a 0.05 s step): the margin's own round-off
+#: a located event is within this fraction of the step of the root of its margin (5e-15 s
+#: at a 0.05 s step, a few ulps of t at t ~ 10 s): the margin's own round-off
 ROOT_TIME_TOL = 1e-13
 #: both event searches stop once their bracket is this fraction of the step wide (4e-13
-#: of a 0.05 s step: 2e-14 s, an ulp of t at t ~ 100 s). A margin near its root is the
+#: of a 0.05 s step: 2e-14 s, 1.4 ulps of t at t = 100 s). A margin near its root is the
 #: difference of much larger terms: the breakaway's, the holding limit (12 in-lbf in the
 #: preset) less a holding torque that changes by only 0.01-0.03 in-lbf over the step; a
 #: reversal's, beta_dot, whose value near 0 carries the round-off of the step's increments
-#: (1e-18 rad/s against a bracket's 1e-6). That round-off moves the root by 1e-13 to 1e-12
-#: of the step, and the corrections land on either side of it. Bisecting it down to 1e-15
-#: of the step (the earlier stop) took 11.7 flows a breakaway on the bench samples (10-24 in
-#: half of them; 3.6 with this stop) and 2.71 partial steps a slipping event (2.60 with it).
+#: (on the bench samples, 1e-18 rad/s at the last trials, where the bracket's ends were
+#: 1e-6 rad/s). That round-off moves the root by 1e-13 to 1e-12 of the step, and the
+#: corrections land on either side of it. Bisecting it down to 1e-15 of the step (the
+#: earlier stop) took 11.7 flows a breakaway on the bench samples (10-24 in half of them;
+#: 3.6 with this stop) and 2.71 partial steps a slipping event (2.60 with it).
 ROOT_BRACKET_TOL = 4.0 * ROOT_TIME_TOL
+
+
+@inline
+def newton_aim(t, g, gd, crossed, h, push):
+    """Both event searches' Newton correction from trial t (margin g, its rate gd, whether
+    it crossed) in a step of h: (whether t is the event, the next trial, push).
+
+    A crossed trial within ROOT_TIME_TOL of a step of the root is the event. Otherwise the
+    next trial is aimed ROOT_TIME_TOL/2 of a step past the root, so the iteration ends on a
+    crossed point instead of creeping up to the root from the unswitched side; where it has
+    converged from that side anyway (the root within ROOT_TIME_TOL), it steps over the root
+    by ``push``: ROOT_TIME_TOL of a step, doubled at each such trial. The next trial may
+    leave the bracket (a zero or NaN slope gives NaN): the caller falls back then.
+    """
+    to_root = -g / gd if gd != 0.0 else math.nan
+    if abs(to_root) <= ROOT_TIME_TOL * h:
+        if crossed:
+            return True, t, push  # on the switched side, within round-off of the root
+        push = max(2.0 * push, ROOT_TIME_TOL * h)
+        return False, t + push, push
+    return False, t + (to_root + 0.5 * ROOT_TIME_TOL * h), push
 
 
 @borrow
@@ -758,13 +780,12 @@ def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwor
     The first trial is the root of the margin along the step's cubic Hermite interpolant
     (rates at both ends, no step taken). From there Newton's method on the step map itself
     (partial_step), its slope the margin's rate at the trial point, then secants through
-    the last two trials: about three partial steps an event, where Illinois regula falsi
-    took about eight. Kept inside the bracket (bisection when a trial leaves it); where
-    the iteration converges from the unswitched side, the last correction is doubled until
-    the point crosses, so the event never lands on the step's end instead of its instant
-    (issue 11 item 5's T_C = 7.2 against 7.199999999999999). It stops on a crossed point
-    within ROOT_TIME_TOL of a step of the root, or once the bracket is ROOT_BRACKET_TOL
-    of the step wide.
+    the last two trials (:func:`newton_aim`): 2.6 partial steps an event on the bench
+    samples, where Illinois regula falsi took about eight. Kept inside the bracket
+    (bisection when a trial leaves it), so the event never lands on the step's end instead
+    of its instant (issue 11 item 5's T_C = 7.2 against 7.199999999999999). It stops on a
+    crossed point with |margin| <= 1e-14 of the bracket's or within ROOT_TIME_TOL of a step
+    of the root, or once the bracket is ROOT_BRACKET_TOL of the step wide.
     """
     g_lo = event_margin(u, p, s, band, cfg, fb, lside)
     scale = max(abs(g_lo), abs(g_hi))
@@ -815,17 +836,11 @@ def locate_switch(u, h, g_hi, p, s, band, cfg, fb, filters, nf, jac, minvs, mwor
             gd = (g - g_prev) / (t - t_prev)
         t_prev = t
         g_prev = g
-        to_root = -g / gd if gd != 0.0 else math.nan
-        if crossed and (abs(g) <= tol or abs(to_root) <= ROOT_TIME_TOL * h):
-            break  # on the switched side, within round-off of the root
-        # aimed just past the root, so the iteration ends on a crossed point instead of
-        # creeping up to the root from the unswitched side
-        step = to_root + 0.5 * ROOT_TIME_TOL * h
-        if not crossed and abs(to_root) <= ROOT_TIME_TOL * h:
-            # converged from the unswitched side (t = lo) in the margin's round-off: step over it
-            push = max(2.0 * push, ROOT_TIME_TOL * h)
-            step = push
-        tn = t + step
+        if crossed and abs(g) <= tol:
+            break
+        done, tn, push = newton_aim(t, g, gd, crossed, h, push)
+        if done:
+            break
         if not (lo < tn < hi):
             tn = 0.5 * (lo + hi)
         t = tn
@@ -929,14 +944,15 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
     surface (event_margin with ``lside``: the breakaway, or a saturation transition while
     stuck); the state there in out, on the switched side. ``out`` holds the state at h.
 
-    Newton's method on the exact flow, kept inside the bracket (bisection when a Newton
-    step leaves it): the margin is a smooth sum of exponentials in t, so a few flow
-    evaluations reach round-off. It stops as :func:`locate_switch` does, on a crossed point
-    within ROOT_TIME_TOL of a step of the root, each correction aimed just past the root;
-    where Newton converges from the unswitched side, the last correction is doubled until
-    the point crosses, so the event is never left at the step's end. The root is a smooth
-    function of the parameters (issue 11 item 5's T_C = 7.2 against 7.199999999999999).
-    It also stops once the bracket is ROOT_BRACKET_TOL of the step wide.
+    Newton's method on the exact flow (:func:`newton_aim`), kept inside the bracket: where a
+    Newton step leaves it, Illinois regula falsi while the bracket is wider than 1e-3 of
+    the step, bisection below that. The margin is a smooth sum of exponentials in t: 3.6
+    flows an event on the bench samples, more (6-17) where the current's 1 ms transient
+    curves it. It stops as :func:`locate_switch` does, on a crossed point with |margin| <=
+    1e-14 of the bracket's or within ROOT_TIME_TOL of a step of the root, or once the
+    bracket is ROOT_BRACKET_TOL of the step wide, so the event is never left at the step's
+    end. The root is a smooth function of the parameters (issue 11 item 5's T_C = 7.2
+    against 7.199999999999999).
     """
     n = y.shape[0]
     lo = 0.0
@@ -964,15 +980,9 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
         fw[0, n] = 1.0
         rate(gen, fw[0], fw[1])
         gd = margin_rate(yt, g, h, p, band, cfg, fb, lside, fw, probe)
-        to_root = -g / gd if gd != 0.0 else math.nan
-        if crossed and abs(to_root) <= ROOT_TIME_TOL * h:
-            break  # on the switched side, within round-off of the root
-        step = to_root + 0.5 * ROOT_TIME_TOL * h
-        if not crossed and abs(to_root) <= ROOT_TIME_TOL * h:
-            # converged from the unswitched side (t = lo): the root is ahead, step over it
-            push = max(2.0 * push, ROOT_TIME_TOL * h)
-            step = push
-        tn = t + step
+        done, tn, push = newton_aim(t, g, gd, crossed, h, push)
+        if done:
+            break
         if not (lo < tn < hi):
             tn = illinois_point(lo, hi, g_lo, g_hi) if hi - lo > 1e-3 * h else 0.5 * (lo + hi)
         t = tn

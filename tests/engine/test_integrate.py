@@ -336,8 +336,7 @@ def test_the_step_size_control_shortcuts_give_the_formula_bit_for_bit():
     assert it.next_step_cap(dt, math.nan, dt) == (math.ldexp(dt, -it.ERR_MAX_LEVEL), it.ERR_MAX_LEVEL)
 
 
-@pytest.mark.parametrize("with_feedback", [False, True])
-def test_a_reversal_is_located_at_the_root_of_the_step_map(with_feedback):
+def test_a_reversal_is_located_at_the_root_of_the_step_map(default_loop):
     """integrate.locate_switch on the default preset's slipping loop (with its fed-back
     filter, or K_s = 0), from a state decelerating through beta_dot = 0 inside the grid
     step: the returned size is on the switched side, its state is partial_step's there, and
@@ -347,18 +346,8 @@ def test_a_reversal_is_located_at_the_root_of_the_step_map(with_feedback):
     from scipy.optimize import brentq
 
     from gimbal_mc.engine import _layout, integrate
-    from gimbal_mc.engine.kernel_inputs import extend_parameters, filter_codes, pack_options
-    from gimbal_mc.engine.params import PARAMETER_NAMES, SimOptions
+    opts, p, cfg, codes, nf, fb, ny, pe = default_loop
 
-    opts = SimOptions()
-    p = load_preset() if with_feedback else load_preset().replace(K_s=0.0)
-    cfg = pack_options(opts)
-    codes, fb_rel = filter_codes(opts)
-    nf = len(codes) if with_feedback else 0
-    codes = codes[:nf] if nf else codes[:1]
-    fb = _layout.N_BASE + fb_rel if with_feedback else -1
-    ny = _layout.N_BASE + _layout.FILTER_STRIDE * nf
-    pe = extend_parameters(np.array([getattr(p, n) for n in PARAMETER_NAMES], dtype=np.float64), cfg)
     s = 1.0
     u = np.zeros(ny)
     u[_layout.BETA] = 1.1 * opts.step_rad

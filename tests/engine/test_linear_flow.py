@@ -118,8 +118,7 @@ def test_stuck_flow_equals_radau_on_the_closed_loop(limits, mode):
     np.testing.assert_array_equal(lean, out)
 
 
-@pytest.mark.parametrize("with_feedback", [False, True])
-def test_breakaway_is_located_at_the_root_of_the_exact_flow(with_feedback):
+def test_breakaway_is_located_at_the_root_of_the_exact_flow(default_loop):
     """integrate.locate_stuck_event on the default preset's stuck loop (its fed-back filter
     with the preset's K_s, or K_s = 0), from a held state whose current rises through the
     holding limit on its 1 ms transient early in the grid step: the returned instant is on
@@ -132,15 +131,7 @@ def test_breakaway_is_located_at_the_root_of_the_exact_flow(with_feedback):
     its first crossed point."""
     from scipy.optimize import brentq
 
-    opts = SimOptions()
-    p = load_preset() if with_feedback else load_preset().replace(K_s=0.0)
-    cfg = pack_options(opts)
-    codes, fb_rel = filter_codes(opts)
-    nf = len(codes) if with_feedback else 0
-    codes = codes[:nf] if nf else codes[:1]
-    fb = _layout.N_BASE + fb_rel if with_feedback else -1
-    ny = _layout.N_BASE + _layout.FILTER_STRIDE * nf
-    pe = extend_parameters(np.array([getattr(p, n) for n in PARAMETER_NAMES], dtype=np.float64), cfg)
+    opts, p, cfg, codes, nf, fb, ny, pe = default_loop
     y0 = np.zeros(ny)
     y0[_layout.BETA] = 0.3 * opts.step_rad
     # the command's steady current holds 0.05 in-lbf more than the limit, and the current
