@@ -54,6 +54,29 @@ def extract(rev: str, into: str) -> str:
     return name
 
 
+def load(*revs: str | None) -> list[str]:
+    """The import names of the packages of ``revs`` (None: the installed working tree,
+    ``gimbal_mc``), extracted once into the temporary folder's gimbal_mc_engine_ab/<sha12>
+    and put on sys.path."""
+    tmp = os.path.join(tempfile.gettempdir(), "gimbal_mc_engine_ab")
+    os.makedirs(tmp, exist_ok=True)
+    names = []
+    for rev in revs:
+        if rev is None:
+            names.append("gimbal_mc")
+            continue
+        sha = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short=12", rev], check=True, capture_output=True,
+                             text=True).stdout.strip()
+        folder = os.path.join(tmp, sha)
+        name = "gimbal_mc_" + sha
+        if not os.path.isdir(os.path.join(folder, name)):
+            os.makedirs(folder, exist_ok=True)
+            extract(sha, folder)
+        sys.path.insert(0, folder)
+        names.append(name)
+    return names
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("base")
@@ -68,22 +91,7 @@ def main(argv=None) -> int:
 
     from gimbal_mc.service.cli import bench_samples
 
-    tmp = os.path.join(tempfile.gettempdir(), "gimbal_mc_engine_ab")
-    os.makedirs(tmp, exist_ok=True)
-    names = []
-    for rev in (a.base, a.new):
-        if rev is None:
-            names.append("gimbal_mc")
-            continue
-        sha = subprocess.run(["git", "-C", ROOT, "rev-parse", "--short=12", rev], check=True, capture_output=True,
-                             text=True).stdout.strip()
-        folder = os.path.join(tmp, sha)
-        name = "gimbal_mc_" + sha
-        if not os.path.isdir(os.path.join(folder, name)):
-            os.makedirs(folder, exist_ok=True)
-            extract(sha, folder)
-        sys.path.insert(0, folder)
-        names.append(name)
+    names = load(a.base, a.new)
     engines = [importlib.import_module(f"{n}.engine") for n in names]
     for n in names:
         importlib.import_module(f"{n}.engine._jit").set_threads(1)
