@@ -1,0 +1,83 @@
+"""The accuracy's tail: every bench run at default settings against the engine at tight
+settings, and the runs furthest apart against the reference model.
+
+    python benchmarks/accuracy_screen.py [--samples 10000] [--seed 0] [--check 20] [--workers 2]
+
+benchmarks/accuracy.py measures 200 runs against the reference (Radau, rtol 1e-10), which
+takes minutes; an error in one run of a thousand passes it unseen. This screens all the
+``gimbal-mc bench`` samples (±25 % on the five friction parameters) at K_s = 0 and at the
+preset's K_s: each run at the defaults against the same run at rtol 1e-8, atol 1e-10,
+dt_s 0.01 (the fast engine converged; about 25 s for 10,000 paired runs). Printed per gain:
+the largest and 99.9th-percentile differences of overshoot, 2 % settling and time stuck,
+the runs over the accuracy bars, and the runs whose stick counts differ. Then the
+``--check`` runs furthest apart (every stick-count difference first, then the largest 2 %
+settling differences) run on the reference model, with the default's and the tight run's
+errors beside each: the screen is a self-convergence check, and the reference says which
+side is right.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+#: the tight settings the defaults are screened against
+TIGHT = {"rtol": 1e-8, "atol": 1e-10, "dt_s": 0.01}
+BARS = {"overshoot_pct": 2e-4, "settling_time_2pct_s": 0.01}
+
+
+def _reference(job):
+    from gimbal_mc import engine
+    from gimbal_mc.engine.reference import reference_run
+
+    values, gain = job
+    p = engine.load_preset().replace(**values, K_s=gain)
+    return reference_run(p, engine.make_options(), rtol=1e-10).metrics
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--samples", type=int, default=10_000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--check", type=int, default=20, help="runs furthest apart, checked on the reference")
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args(argv)
+
+    from gimbal_mc import engine
+    from gimbal_mc.service.cli import bench_samples
+
+    df = bench_samples(a.samples, a.seed)
+    gain = engine.load_preset().K_s
+    picks = []
+    for g in (0.0, gain):
+        t0 = time.perf_counter()
+        default = engine.simulate(df, gain=g)
+        tight = engine.simulate(df, gain=g, **TIGHT)
+        print(f"K_s = {g:.6g}: {a.samples} runs at the defaults against {TIGHT} ({time.perf_counter() - t0:.0f} s)")
+        for c in ("overshoot_pct", "settling_time_2pct_s", "time_stuck_s"):
+            d = np.abs(default[c].to_numpy() - tight[c].to_numpy())
+            over = f", {(d > BARS[c]).sum()} over the bar {BARS[c]:g}" if c in BARS else ""
+            print(f"  {c}: max {np.nanmax(d):.3g}, p99.9 {np.nanquantile(d, 0.999):.3g}{over}")
+        sticks = default.stick_count.to_numpy() != tight.stick_count.to_numpy()
+        print(f"  stick counts differ on {sticks.sum()} runs; statuses on "
+              f"{(default.status.to_numpy() != tight.status.to_numpy()).sum()}")
+        score = np.abs(default.settling_time_2pct_s.to_numpy() - tight.settling_time_2pct_s.to_numpy())
+        score = np.nan_to_num(score, nan=np.inf) + np.where(sticks, np.inf, 0.0)
+        picks += [(g, int(i), default.iloc[i], tight.iloc[i]) for i in np.argsort(-score, kind="stable")[:a.check // 2]]
+    with ProcessPoolExecutor(a.workers) as pool:
+        refs = list(pool.map(_reference, [(df.iloc[i].to_dict(), g) for g, i, _, _ in picks]))
+    print("against the reference (Radau, rtol 1e-10): |error| at the defaults / at the tight settings")
+    tight_right = 0
+    for (g, i, d, t), r in zip(picks, refs):
+        e = {c: (abs(d[c] - r[c]), abs(t[c] - r[c])) for c in ("settling_time_2pct_s", "stick_count", "overshoot_pct")}
+        tight_right += e["stick_count"][1] == 0 and e["settling_time_2pct_s"][1] <= BARS["settling_time_2pct_s"]
+        print(f"  K_s = {g:.6g}, sample {i}: " + "; ".join(f"{c} {x:.3g} / {y:.3g}" for c, (x, y) in e.items()))
+    print(f"the tight run is within the bars and has the reference's stick count on {tight_right} of {len(picks)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
