@@ -19,23 +19,20 @@ side is right.
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from engine_diff import reference_metrics  # noqa: E402
+
 #: the tight settings the defaults are screened against
 TIGHT = {"rtol": 1e-8, "atol": 1e-10, "dt_s": 0.01}
 BARS = {"overshoot_pct": 2e-4, "settling_time_2pct_s": 0.01}
-
-
-def _reference(job):
-    from gimbal_mc import engine
-    from gimbal_mc.engine.reference import reference_run
-
-    values, gain = job
-    p = engine.load_preset().replace(**values, K_s=gain)
-    return reference_run(p, engine.make_options(), rtol=1e-10).metrics
 
 
 def main(argv=None) -> int:
@@ -68,7 +65,7 @@ def main(argv=None) -> int:
         score = np.nan_to_num(score, nan=np.inf) + np.where(sticks, np.inf, 0.0)
         picks += [(g, int(i), default.iloc[i], tight.iloc[i]) for i in np.argsort(-score, kind="stable")[:a.check // 2]]
     with ProcessPoolExecutor(a.workers) as pool:
-        refs = list(pool.map(_reference, [(df.iloc[i].to_dict(), g) for g, i, _, _ in picks]))
+        refs = list(pool.map(reference_metrics, [(df.iloc[i].to_dict(), g) for g, i, _, _ in picks]))
     print("against the reference (Radau, rtol 1e-10): |error| at the defaults / at the tight settings")
     tight_right = 0
     for (g, i, d, t), r in zip(picks, refs):

@@ -30,7 +30,8 @@ from engine_ab import load  # noqa: E402
 COMPARED = ("settling_time_2pct_s", "time_stuck_s", "overshoot_pct", "stick_count")
 
 
-def _reference(job):
+def reference_metrics(job):
+    """The reference model's metrics (Radau, rtol 1e-10) of job = (friction values, K_s)."""
     from gimbal_mc import engine
     from gimbal_mc.engine.reference import reference_run
 
@@ -72,7 +73,7 @@ def main(argv=None) -> int:
     if not jobs:
         return 0
     with ProcessPoolExecutor(a.workers) as pool:
-        refs = list(pool.map(_reference, [(df.iloc[i].to_dict(), g) for g, i, _, _ in jobs]))
+        refs = list(pool.map(reference_metrics, [(df.iloc[i].to_dict(), g) for g, i, _, _ in jobs]))
     print(f"against the reference (Radau, rtol 1e-10): |error| of {labels[0]} -> {labels[1]}")
     closer = 0
     for (g, i, old, new), ref in zip(jobs, refs):
