@@ -2,6 +2,7 @@
 settings, and the runs furthest apart against the reference model.
 
     python benchmarks/accuracy_screen.py [--samples 10000] [--seed 0] [--check 20] [--workers 2]
+                                         [--rtol R] [--dt-s DT]
 
 benchmarks/accuracy.py measures 200 runs against the reference (Radau, rtol 1e-10), which
 takes minutes; an error in one run of a thousand passes it unseen. This screens all the
@@ -9,7 +10,9 @@ takes minutes; an error in one run of a thousand passes it unseen. This screens 
 preset's K_s: each run at the defaults against the same run at rtol 1e-8, atol 1e-10,
 dt_s 0.01 (the fast engine converged; about 25 s for 10,000 paired runs). Printed per gain:
 the largest and 99.9th-percentile differences of overshoot, 2 % settling and time stuck,
-the runs over the accuracy bars, and the runs whose stick counts differ. Then the
+the runs over the accuracy bars, and the runs whose stick counts differ, with where their
+stick sequences part (on dense output at 0.01 s). ``--rtol``/``--dt-s`` screen other
+settings than the defaults (with their CPU time). Then the
 ``--check`` runs furthest apart (every stick-count difference first, then the largest 2 %
 settling differences) run on the reference model, with the default's and the tight run's
 errors beside each: the screen is a self-convergence check, and the reference says which
@@ -35,13 +38,25 @@ TIGHT = {"rtol": 1e-8, "atol": 1e-10, "dt_s": 0.01}
 BARS = {"overshoot_pct": 2e-4, "settling_time_2pct_s": 0.01}
 
 
+def _stick_starts(engine, p, settings):
+    """The instants a run sticks, s, on dense output at 0.01 s (beta_dot is 0.0 while stuck)."""
+    tr = engine.trajectory(p, dt_out_s=0.01, **settings)
+    w, t = tr.beta_dot_rad_s.to_numpy(), tr.t_s.to_numpy()
+    stuck = w == 0.0
+    return t[1:][stuck[1:] & ~stuck[:-1]]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=10_000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--check", type=int, default=20, help="runs furthest apart, checked on the reference")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--rtol", type=float, default=None, help="screen this rtol instead of the default")
+    ap.add_argument("--dt-s", type=float, default=None, help="screen this dt_s instead of the default")
     a = ap.parse_args(argv)
+    screened = {k: v for k, v in (("rtol", a.rtol), ("dt_s", a.dt_s)) if v is not None}
+    label = ", ".join(f"{k} {v:g}" for k, v in screened.items()) or "the defaults"
 
     from gimbal_mc import engine
     from gimbal_mc.service.cli import bench_samples
@@ -50,10 +65,11 @@ def main(argv=None) -> int:
     gain = engine.load_preset().K_s
     picks = []
     for g in (0.0, gain):
-        t0 = time.perf_counter()
-        default = engine.simulate(df, gain=g)
+        c0 = time.process_time()
+        default = engine.simulate(df, gain=g, **screened)
+        cpu = time.process_time() - c0
         tight = engine.simulate(df, gain=g, **TIGHT)
-        print(f"K_s = {g:.6g}: {a.samples} runs at the defaults against {TIGHT} ({time.perf_counter() - t0:.0f} s)")
+        print(f"K_s = {g:.6g}: {a.samples} runs at {label} ({cpu:.2f} CPU s) against {TIGHT}")
         for c in ("overshoot_pct", "settling_time_2pct_s", "time_stuck_s"):
             d = np.abs(default[c].to_numpy() - tight[c].to_numpy())
             over = f", {(d > BARS[c]).sum()} over the bar {BARS[c]:g}" if c in BARS else ""
@@ -61,12 +77,19 @@ def main(argv=None) -> int:
         sticks = default.stick_count.to_numpy() != tight.stick_count.to_numpy()
         print(f"  stick counts differ on {sticks.sum()} runs; statuses on "
               f"{(default.status.to_numpy() != tight.status.to_numpy()).sum()}")
+        for i in np.flatnonzero(sticks):
+            p = engine.load_preset().replace(**df.iloc[i].to_dict(), K_s=g)
+            x, y = _stick_starts(engine, p, screened), _stick_starts(engine, p, TIGHT)
+            k = next((j for j in range(min(len(x), len(y))) if abs(x[j] - y[j]) > 0.05), min(len(x), len(y)))
+            at = min(x[k] if k < len(x) else np.inf, y[k] if k < len(y) else np.inf)
+            print(f"    sample {i}: {len(x)} / {len(y)} sticks, the sequences part at stick {k + 1} (t = {at:.2f} s), "
+                  f"2 % settling {default.settling_time_2pct_s.iloc[i]:.2f} s")
         score = np.abs(default.settling_time_2pct_s.to_numpy() - tight.settling_time_2pct_s.to_numpy())
         score = np.nan_to_num(score, nan=np.inf) + np.where(sticks, np.inf, 0.0)
         picks += [(g, int(i), default.iloc[i], tight.iloc[i]) for i in np.argsort(-score, kind="stable")[:a.check // 2]]
     with ProcessPoolExecutor(a.workers) as pool:
         refs = list(pool.map(reference_metrics, [(df.iloc[i].to_dict(), g) for g, i, _, _ in picks]))
-    print("against the reference (Radau, rtol 1e-10): |error| at the defaults / at the tight settings")
+    print(f"against the reference (Radau, rtol 1e-10): |error| at {label} / at the tight settings")
     tight_right = 0
     for (g, i, d, t), r in zip(picks, refs):
         e = {c: (abs(d[c] - r[c]), abs(t[c] - r[c])) for c in ("settling_time_2pct_s", "stick_count", "overshoot_pct")}
