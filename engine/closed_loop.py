@@ -440,9 +440,9 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                 if controlled:
                     # engine.integrate.simulate_sample's error control, on the values
                     err = step_error(work[:4, :, 0], minv_used, h_try, vals, vals_new, cfg, fb, comb, k == 0)
-                    verdict, double_ok, err_cap, err_level = judge_step(err, doubled, vals_new, p_ext, s, band_now,
-                                                                        limits_on, cfg, fb, side0, h_try, dt, err_cap,
-                                                                        err_level)
+                    verdict, double_ok, err_cap, err_level = judge_step(err, doubled, vals, vals_new, p_ext, s,
+                                                                        cfg[CFG_BAND], band_now, limits_on, cfg, fb,
+                                                                        side0, h_try, dt, err_cap, err_level)
                     if verdict == DOUBLE_REFUSED:
                         doubled = False
                         h_left = dt

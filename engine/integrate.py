@@ -34,7 +34,7 @@ from gimbal_mc.engine.control import (LIMIT_BUS, LIMIT_CURRENT, command_voltage,
                                       limit_state)
 from gimbal_mc.engine.metrics import (ACC_SIZE, metrics_finish, metrics_leap, metrics_peaks, metrics_start, metrics_stick,
                                       metrics_update)
-from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, holding_torque
+from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, holding_torque, rate_acceleration
 from gimbal_mc.engine.kernel_inputs import extend_parameters
 from gimbal_mc.engine.model import applied_voltage, closed_loop_rhs
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow, rate
@@ -480,26 +480,111 @@ STEP_KEPT, DOUBLE_REFUSED, STEP_REFUSED = 0, 1, 2
 
 
 @inline
-def judge_step(err, doubled, y_new, p, s, band_now, limits_on, cfg, fb, side0, h_try, dt, err_cap, err_level):
-    """The error control's verdict on a slipping step with scaled error ``err``, shared by
-    simulate_sample and the jets (engine.closed_loop, on the values): (verdict, double_ok,
-    err_cap, err_level).
+def judge_step(err, doubled, y, y_new, p, s, band, band_now, limits_on, cfg, fb, side0, h_try, dt, err_cap,
+               err_level):
+    """The error control's verdict on a slipping step from y to y_new with scaled error
+    ``err``, shared by simulate_sample and the jets (engine.closed_loop, on the values):
+    (verdict, double_ok, err_cap, err_level).
 
     A double step is kept where err <= DOUBLE_ERR_MAX and it ends without a switch (with
-    limits, no saturation transition either); else DOUBLE_REFUSED: grid step k is taken as
-    it would have been. Any other step updates the next step's cap and is STEP_REFUSED
-    (retaken smaller) where err > 1, down to ERR_STEP_FLOOR.
+    limits, no saturation transition either) and no grazed one (graze_cut); else
+    DOUBLE_REFUSED: grid step k is taken as it would have been. Any other step updates the
+    next step's cap and is STEP_REFUSED (retaken smaller) where err > 1, down to
+    ERR_STEP_FLOOR, or where it grazed a surface: it is then retaken up to the graze
+    (err_cap = the cut, err_level = GRAZE_LEVEL), once.
     """
     if doubled:
         if (err > DOUBLE_ERR_MAX or switched(y_new, p, s, band_now)
-                or (limits_on and event_switched(y_new, p, s, band_now, cfg, fb, side0))):
+                or (limits_on and event_switched(y_new, p, s, band_now, cfg, fb, side0))
+                or graze_cut(y, y_new, p, s, band, band_now, h_try) > 0.0):
             return DOUBLE_REFUSED, False, err_cap, err_level
         return STEP_KEPT, err < DOUBLE_ERR_MAX, err_cap, err_level
+    cut = err_level != GRAZE_LEVEL or h_try != err_cap  # this step is no graze's retake
     err_cap, err_level = next_step_cap(h_try, err, dt)
     double_ok = h_try == dt and err < DOUBLE_BELOW
     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
         return STEP_REFUSED, double_ok, err_cap, err_level
+    if cut and not switched(y_new, p, s, band_now):
+        h_cut = graze_cut(y, y_new, p, s, band, band_now, h_try)
+        if h_cut > 0.0:
+            return STEP_REFUSED, False, h_cut, GRAZE_LEVEL
     return STEP_KEPT, double_ok, err_cap, err_level
+
+
+#: err_level of a step retaken up to a graze (judge_step): no cached level's matrix
+GRAZE_LEVEL = -1
+#: |h00..h11| of the cubic Hermite basis on [0, 1]: the end slopes' terms are at most 4/27
+#: of the slope each, so a margin further from the surface than this bound at both ends
+#: cannot reach it inside the step
+HERMITE_SLOPE_BOUND = 4.0 / 27.0
+
+
+@inline
+def _hermite(a, b, da, db, x):
+    """The cubic Hermite interpolant on [0, 1] with values a, b and slopes da, db, at x."""
+    x2 = x * x
+    x3 = x2 * x
+    return (2.0 * x3 - 3.0 * x2 + 1.0) * a + (x3 - 2.0 * x2 + x) * da + (3.0 * x2 - 2.0 * x3) * b + (x3 - x2) * db
+
+
+@inline
+def _hermite_extremum(a, b, da, db, lowest):
+    """The interior extremum of that interpolant (its lowest point if ``lowest``, else its
+    highest): (x, value), x = -1.0 where it has none on (0, 1)."""
+    # H'(x) = qa x^2 + qb x + da
+    qa = 6.0 * (a - b) + 3.0 * (da + db)
+    qb = 6.0 * (b - a) - 4.0 * da - 2.0 * db
+    best_x = -1.0
+    best = 0.0
+    disc = qb * qb - 4.0 * qa * da
+    if disc < 0.0:
+        return best_x, best
+    for r in range(2):
+        sq = math.sqrt(disc) if r == 0 else -math.sqrt(disc)
+        if qa != 0.0:
+            x = (-qb + sq) / (2.0 * qa)
+        elif qb != 0.0 and r == 0:
+            x = -da / qb
+        else:
+            continue
+        if 0.0 < x < 1.0:
+            v = _hermite(a, b, da, db, x)
+            if best_x < 0.0 or (v < best if lowest else v > best):
+                best_x = x
+                best = v
+    return best_x, best
+
+
+@inline
+def graze_cut(y, y_new, p, s, band, band_now, h):
+    """Where a slipping step from y to y_new (no switch at its end) crossed a motion surface
+    twice inside: the step's size up to the crossing, s, or 0.0 where it did not.
+
+    A switch is found from the margin's sign at the step's end, which misses a rate that
+    dips through the surface and back within one step (a reversal, or a fall into the
+    armed velocity band), or one that rises out of the band and falls back in (stick_band_rad_s:
+    a rate that left the band is stuck again where it falls back in). The rate along the
+    step is its cubic Hermite interpolant (the end values and accelerations); where its
+    interior extremum is past the surface, the step is retaken up to the extremum, whose end
+    then has crossed (the search locates the crossing) or is armed.
+    """
+    if s == 0.0:
+        return 0.0
+    m0 = s * y[BETA_DOT]
+    m1 = s * y_new[BETA_DOT]
+    d0 = h * s * rate_acceleration(y, p, s)
+    d1 = h * s * rate_acceleration(y_new, p, s)
+    reach = HERMITE_SLOPE_BOUND * (abs(d0) + abs(d1))
+    x = -1.0
+    if m0 > band_now and min(m0, m1) - band_now < reach:  # (a step from the surface leaves it)
+        xm, v = _hermite_extremum(m0, m1, d0, d1, True)
+        if xm > 0.0 and v <= band_now:
+            x = xm
+    if x < 0.0 and band > 0.0 and band_now == 0.0 and m1 <= band and max(m0, m1) + reach > band:
+        xm, v = _hermite_extremum(m0, m1, d0, d1, False)
+        if xm > 0.0 and v > band:
+            x = xm
+    return x * h if x > 0.0 else 0.0
 
 
 @inline
@@ -1291,8 +1376,9 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 ros_step(y, h_try, minvs, mi, p, s, cfg, fb, filters, nf, work, ys, f, y_new)
                 if controlled:
                     err = step_error(work, minvs[mi], h_try, y, y_new, cfg, fb, ys, k == 0)
-                    verdict, double_ok, err_cap, err_level = judge_step(err, doubled, y_new, p, s, band_now, limits_on,
-                                                                        cfg, fb, side0, h_try, dt, err_cap, err_level)
+                    verdict, double_ok, err_cap, err_level = judge_step(err, doubled, y, y_new, p, s, band, band_now,
+                                                                        limits_on, cfg, fb, side0, h_try, dt, err_cap,
+                                                                        err_level)
                     if verdict == DOUBLE_REFUSED:
                         doubled = False
                         h_left = dt

@@ -48,6 +48,12 @@ def holding_limit(p):
 
 
 @inline
+def rate_acceleration(y, p, s):
+    """d(beta_dot)/dt while slipping in direction s (+-1.0), rad/s^2."""
+    return (p[K_T] * y[I_M] - p[K_V] * y[BETA_DOT] - p[T_C] * s - y[T_D]) * p[INV_J_A]
+
+
+@inline
 def plant_rhs(y, p, s, v, out):
     """Write d/dt of [I_M, beta, beta_dot, T_D] into out[0:4] (applied voltage v).
 
@@ -61,6 +67,6 @@ def plant_rhs(y, p, s, v, out):
         out[T_D] = 0.0
         return
     out[BETA] = w
-    out[BETA_DOT] = (p[K_T] * y[I_M] - p[K_V] * w - p[T_C] * s - y[T_D]) * p[INV_J_A]
+    out[BETA_DOT] = rate_acceleration(y, p, s)
     a = 1.0 - y[T_D] * s * p[INV_T_DL]
     out[T_D] = p[SIGMA] * dahl_shape(a, value(p[N_D])) * w

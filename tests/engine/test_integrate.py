@@ -384,3 +384,87 @@ def test_a_reversal_is_located_at_the_root_of_the_step_map(default_loop):
     np.testing.assert_array_equal(out, state(h))
     root = brentq(lambda t: margin(state(t)), 1e-9 * dt, dt, xtol=1e-18, rtol=4 * np.finfo(float).eps)
     assert abs(h - root) <= 1e-11 * dt, (h, root, (h - root) / dt)
+
+
+#: a ±25 % bench sample (gimbal-mc bench, seed 0, sample 4040) at the preset's K_s whose rate,
+#: 3 s into its third slip, rises to 1.0019 times the velocity band and falls back into it
+#: within one grid step (0.05 s)
+BAND_GRAZE = {"K_V": 62.76680853580245, "T_C": 5.20948937418904, "T_DL": 27.787712015818535,
+              "T_S": 9.248647753184214, "sigma": 966.6510324020792}
+
+
+@pytest.mark.slow
+def test_a_rate_that_leaves_the_band_and_falls_back_inside_one_step_sticks_as_on_the_reference():
+    """The stick test is on the margin's sign at a step's end, so a rate that leaves the
+    velocity band and falls back in within one step was not stuck: this run had 9 sticks at
+    the default tolerance where the reference (Radau, rtol 1e-10) has 5, the sequences
+    parting at its fourth stick (37.35 s against 36.85 s). integrate.graze_cut finds the
+    excursion on the step's Hermite interpolant; the run now has the reference's 5 sticks,
+    each within 5e-3 s of the reference's instant (the 0.5 ms output grid, and 4 ms at the
+    fifth, after 27 s stuck)."""
+    p = load_preset().replace(**BAND_GRAZE)
+    opts = make_options()
+    ref = reference_run(p, opts)
+    ref_sticks = np.array([t for t, kind in ref.events if kind == "stick"])
+    assert len(ref_sticks) == 5
+    tr = engine.trajectory(p, dt_out_s=0.0005)
+    w, t = np.abs(tr.beta_dot_rad_s.to_numpy()), tr.t_s.to_numpy()
+    stuck = w == 0.0
+    sticks = t[1:][stuck[1:] & ~stuck[:-1]]
+    # the case still exercises the graze: just out of the band, for less than a grid step
+    slip = (t > ref_sticks[2] + 1.0) & (t < ref_sticks[3])
+    above = slip & (w > opts.stick_band_rad_s)
+    assert 1.0 < w[slip].max() / opts.stick_band_rad_s < 1.01
+    assert 0.0 < t[above].max() - t[above].min() < opts.dt_s
+    assert len(sticks) == 5
+    np.testing.assert_allclose(sticks, ref_sticks, rtol=0.0, atol=5e-3)
+    assert engine.simulate(None, preset=p).stick_count.iloc[0] == 5
+
+
+def test_the_graze_test_finds_an_excursion_on_the_steps_interpolant(default_loop):
+    """integrate.graze_cut on states built to given rates and accelerations: a rate that
+    leaves the velocity band and returns within the step, or dips through zero and back up,
+    gives the step up to the interpolant's extremum; rates that stay on one side, and a rate
+    starting at rest on the surface (a breakaway, a reversal), give 0.0."""
+    import scipy.interpolate
+
+    from gimbal_mc.engine import _layout, integrate
+    opts, p, cfg, codes, nf, fb, ny, pe = default_loop
+    band, h, s = opts.stick_band_rad_s, opts.dt_s, 1.0
+
+    def state(w, accel):
+        y = np.zeros(ny)
+        y[_layout.BETA_DOT] = w
+        y[_layout.T_D] = 0.3 * p.T_DL
+        y[_layout.I_M] = (accel * p.J_A + p.K_V * w + p.T_C * s + y[_layout.T_D]) / p.K_T
+        assert integrate.rate_acceleration(y, pe, s) == pytest.approx(accel, rel=1e-9)
+        return y
+
+    def cubic_extremum(w0, w1, a0, a1, lowest):
+        cubic = scipy.interpolate.CubicHermiteSpline([0.0, h], [w0, w1], [a0, a1])
+        x = cubic.derivative().roots(extrapolate=False)
+        c = cubic(x)
+        k = np.argmin(c) if lowest else np.argmax(c)
+        return x[k], c[k]
+
+    # out of the band and back (the band unarmed at the start): cut at the highest point
+    w0, w1, a0, a1 = 0.98 * band, 0.99 * band, 0.002, -0.002
+    x, top = cubic_extremum(w0, w1, a0, a1, False)
+    assert top > band and 0.0 < x < h
+    assert integrate.graze_cut(state(w0, a0), state(w1, a1), pe, s, band, 0.0, h) == pytest.approx(x, abs=1e-6 * h)
+    # ... the same ends with gentler accelerations stay in the band
+    assert cubic_extremum(w0, w1, 2e-4, -2e-4, False)[1] < band
+    assert integrate.graze_cut(state(w0, 2e-4), state(w1, -2e-4), pe, s, band, 0.0, h) == 0.0
+    # into the armed band and back out: cut at the lowest point
+    w0, w1, a0, a1 = 1.01 * band, 1.02 * band, -0.003, 0.003
+    x, low = cubic_extremum(w0, w1, a0, a1, True)
+    assert low < band
+    assert integrate.graze_cut(state(w0, a0), state(w1, a1), pe, s, band, band, h) == pytest.approx(x, abs=1e-6 * h)
+    # through zero and back up (no band): a missed reversal
+    w0, w1, a0, a1 = 2e-4, 3e-4, -0.03, 0.03
+    x, low = cubic_extremum(w0, w1, a0, a1, True)
+    assert low < 0.0
+    assert integrate.graze_cut(state(w0, a0), state(w1, a1), pe, s, 0.0, 0.0, h) == pytest.approx(x, abs=1e-6 * h)
+    # far from both surfaces; and from rest on the surface, whatever the interpolant does
+    assert integrate.graze_cut(state(0.5 * band, 0.0), state(0.6 * band, 0.0), pe, s, band, 0.0, h) == 0.0
+    assert integrate.graze_cut(state(0.0, -0.01), state(1e-5, 0.03), pe, s, 0.0, 0.0, h) == 0.0
