@@ -11,7 +11,8 @@ preset's K_s: each run at the defaults against the same run at rtol 1e-8, atol 1
 dt_s 0.01 (the fast engine converged; about 25 s for 10,000 paired runs). Printed per gain:
 the largest and 99.9th-percentile differences of overshoot, 2 % settling and time stuck,
 the runs over the accuracy bars, and the runs whose stick counts differ, with where their
-stick sequences part (on dense output at 0.01 s). ``--rtol``/``--dt-s`` screen other
+stick sequences part (on dense output at 0.01 s) and whether the counts differ up to the
+2 % settling time too. ``--rtol``/``--dt-s`` screen other
 settings than the defaults (with their CPU time). Then the
 ``--check`` runs furthest apart (every stick-count difference first, then the largest 2 %
 settling differences) run on the reference model, with the default's and the tight run's
@@ -77,13 +78,19 @@ def main(argv=None) -> int:
         sticks = default.stick_count.to_numpy() != tight.stick_count.to_numpy()
         print(f"  stick counts differ on {sticks.sum()} runs; statuses on "
               f"{(default.status.to_numpy() != tight.status.to_numpy()).sum()}")
+        early = 0  # runs whose counts differ before the later of the two 2 % settling times
         for i in np.flatnonzero(sticks):
             p = engine.load_preset().replace(**df.iloc[i].to_dict(), K_s=g)
             x, y = _stick_starts(engine, p, screened), _stick_starts(engine, p, TIGHT)
             k = next((j for j in range(min(len(x), len(y))) if abs(x[j] - y[j]) > 0.05), min(len(x), len(y)))
             at = min(x[k] if k < len(x) else np.inf, y[k] if k < len(y) else np.inf)
+            both = np.array([default.settling_time_2pct_s.iloc[i], tight.settling_time_2pct_s.iloc[i]])
+            settled = np.inf if np.isnan(both).any() else both.max()  # unsettled: the whole horizon
+            early += np.sum(x <= settled) != np.sum(y <= settled)
             print(f"    sample {i}: {len(x)} / {len(y)} sticks, the sequences part at stick {k + 1} (t = {at:.2f} s), "
                   f"2 % settling {default.settling_time_2pct_s.iloc[i]:.2f} s")
+        if sticks.any():
+            print(f"  stick counts up to the 2 % settling time differ on {early} of them")
         score = np.abs(default.settling_time_2pct_s.to_numpy() - tight.settling_time_2pct_s.to_numpy())
         score = np.nan_to_num(score, nan=np.inf) + np.where(sticks, np.inf, 0.0)
         picks += [(g, int(i), default.iloc[i], tight.iloc[i]) for i in np.argsort(-score, kind="stable")[:a.check // 2]]
