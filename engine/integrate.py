@@ -506,7 +506,8 @@ def judge_step(err, doubled, y, y_new, p, s, band, band_now, limits_on, cfg, fb,
         return STEP_REFUSED, double_ok, err_cap, err_level
     if cut and not switched(y_new, p, s, band_now):
         h_cut = graze_cut(y, y_new, p, s, band, band_now, h_try)
-        if h_cut > 0.0:
+        # (a cut within step_plan's sliver of the step would be the step again, refused again)
+        if h_cut > 0.0 and h_try - h_cut > 1e-9 * dt:
             return STEP_REFUSED, False, h_cut, GRAZE_LEVEL
     return STEP_KEPT, double_ok, err_cap, err_level
 
@@ -531,7 +532,9 @@ def _hermite(a, b, da, db, x):
 def _hermite_extremum(a, b, da, db, lowest):
     """The interior extremum of that interpolant (its lowest point if ``lowest``, else its
     highest): (x, value), x = -1.0 where it has none on (0, 1)."""
-    # H'(x) = qa x^2 + qb x + da
+    # H'(x) = qa x^2 + qb x + da; its roots as q/qa and da/q, q = -(qb + sgn(qb) sqrt(disc))/2,
+    # which do not cancel where the interpolant is nearly a parabola (qa ~ 0), the usual
+    # shape of a graze: the textbook (-qb +- sqrt(disc))/(2 qa) missed such dips
     qa = 6.0 * (a - b) + 3.0 * (da + db)
     qb = 6.0 * (b - a) - 4.0 * da - 2.0 * db
     best_x = -1.0
@@ -539,14 +542,16 @@ def _hermite_extremum(a, b, da, db, lowest):
     disc = qb * qb - 4.0 * qa * da
     if disc < 0.0:
         return best_x, best
+    q = -0.5 * (qb + math.copysign(math.sqrt(disc), qb))
     for r in range(2):
-        sq = math.sqrt(disc) if r == 0 else -math.sqrt(disc)
-        if qa != 0.0:
-            x = (-qb + sq) / (2.0 * qa)
-        elif qb != 0.0 and r == 0:
-            x = -da / qb
+        if r == 0:
+            if qa == 0.0:
+                continue
+            x = q / qa
         else:
-            continue
+            if q == 0.0:
+                continue
+            x = da / q
         if 0.0 < x < 1.0:
             v = _hermite(a, b, da, db, x)
             if best_x < 0.0 or (v < best if lowest else v > best):

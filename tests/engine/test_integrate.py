@@ -465,6 +465,16 @@ def test_the_graze_test_finds_an_excursion_on_the_steps_interpolant(default_loop
     x, low = cubic_extremum(w0, w1, a0, a1, True)
     assert low < 0.0
     assert integrate.graze_cut(state(w0, a0), state(w1, a1), pe, s, 0.0, 0.0, h) == pytest.approx(x, abs=1e-6 * h)
+    # ... and ends and accelerations the slope bound cannot clear, with the top still inside
+    w0, w1, a0, a1 = 0.98 * band, 0.99 * band, 8e-4, -8e-4
+    assert max(w0, w1) + integrate.HERMITE_SLOPE_BOUND * h * (abs(a0) + abs(a1)) > band
+    assert cubic_extremum(w0, w1, a0, a1, False)[1] < band
+    assert integrate.graze_cut(state(w0, a0), state(w1, a1), pe, s, band, 0.0, h) == 0.0
+    # an exact parabola's dip (the interpolant's cubic term is round-off: the root formula
+    # must not cancel), bottom at 0.4 h below zero
+    k, bottom = 0.2, -1e-5
+    w0, w1, a0, a1 = bottom + k * (0.4 * h) ** 2, bottom + k * (0.6 * h) ** 2, -2 * k * 0.4 * h, 2 * k * 0.6 * h
+    assert integrate.graze_cut(state(w0, a0), state(w1, a1), pe, s, 0.0, 0.0, h) == pytest.approx(0.4 * h, abs=1e-9 * h)
     # far from both surfaces; and from rest on the surface, whatever the interpolant does
     assert integrate.graze_cut(state(0.5 * band, 0.0), state(0.6 * band, 0.0), pe, s, band, 0.0, h) == 0.0
     assert integrate.graze_cut(state(0.0, -0.01), state(1e-5, 0.03), pe, s, 0.0, 0.0, h) == 0.0
