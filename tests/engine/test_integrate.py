@@ -419,6 +419,13 @@ def test_a_rate_that_leaves_the_band_and_falls_back_inside_one_step_sticks_as_on
     assert len(sticks) == 5
     np.testing.assert_allclose(sticks, ref_sticks, rtol=0.0, atol=5e-3)
     assert engine.simulate(None, preset=p).stick_count.iloc[0] == 5
+    # the jets take the same cut on their values: the same bits through the graze
+    from gimbal_mc.engine.closed_loop import closed_loop_trajectory
+    fast = engine.trajectory(p, dt_out_s=0.01, t_end_s=40.0)
+    jet = closed_loop_trajectory(p, make_options(t_end_s=40.0), dt_out_s=0.01, params=("K_V",), order=1)
+    for c in ["t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]:
+        np.testing.assert_array_equal(fast[c].to_numpy(), jet[c].to_numpy(), err_msg=c)
+    assert (fast.beta_dot_rad_s.to_numpy()[(fast.t_s > 36.9).to_numpy()] == 0.0).all()
 
 
 def test_the_graze_test_finds_an_excursion_on_the_steps_interpolant(default_loop):
