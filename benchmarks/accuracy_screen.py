@@ -2,7 +2,7 @@
 settings, and the runs furthest apart against the reference model.
 
     python benchmarks/accuracy_screen.py [--samples 10000] [--seed 0] [--check 20] [--workers 2]
-                                         [--rtol R] [--dt-s DT]
+                                         [--rtol R] [--dt-s DT] [--perturb REL]
 
 benchmarks/accuracy.py measures 200 runs against the reference (Radau, rtol 1e-10), which
 takes minutes; an error in one run of a thousand passes it unseen. This screens all the
@@ -13,7 +13,9 @@ the largest and 99.9th-percentile differences of overshoot, 2 % settling and tim
 the runs over the accuracy bars, and the runs whose stick counts differ, with where their
 stick sequences part (on dense output at 0.01 s) and whether the counts differ up to the
 2 % settling time too. ``--rtol``/``--dt-s`` screen other
-settings than the defaults (with their CPU time). Then the
+settings than the defaults (with their CPU time); ``--perturb REL`` reruns the tight
+settings with T_C moved by REL (relative) and counts the runs whose stick counts change: how
+sensitive the model itself is, against which the default's errors can be read. Then the
 ``--check`` runs furthest apart (every stick-count difference first, then the largest 2 %
 settling differences) run on the reference model, with the default's and the tight run's
 errors beside each: the screen is a self-convergence check, and the reference says which
@@ -55,6 +57,8 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--rtol", type=float, default=None, help="screen this rtol instead of the default")
     ap.add_argument("--dt-s", type=float, default=None, help="screen this dt_s instead of the default")
+    ap.add_argument("--perturb", type=float, default=None, metavar="REL",
+                    help="also run the tight settings at T_C x (1 + REL): the model's own sensitivity")
     a = ap.parse_args(argv)
     screened = {k: v for k, v in (("rtol", a.rtol), ("dt_s", a.dt_s)) if v is not None}
     label = ", ".join(f"{k} {v:g}" for k, v in screened.items()) or "the defaults"
@@ -91,6 +95,14 @@ def main(argv=None) -> int:
                   f"2 % settling {default.settling_time_2pct_s.iloc[i]:.2f} s")
         if sticks.any():
             print(f"  stick counts up to the 2 % settling time differ on {early} of them")
+        if a.perturb is not None:
+            moved = df.assign(T_C=df.T_C * (1.0 + a.perturb))
+            other = engine.simulate(moved, gain=g, **TIGHT)
+            flips = other.stick_count.to_numpy() != tight.stick_count.to_numpy()
+            both = flips & sticks
+            print(f"  the tight run at T_C x (1 + {a.perturb:g}): stick counts differ from the tight run's on "
+                  f"{flips.sum()} runs ({both.sum()} of them among the {sticks.sum()} above); 2 % settling by more "
+                  f"than 0.01 s on {(np.abs(other.settling_time_2pct_s - tight.settling_time_2pct_s) > 0.01).sum()}")
         score = np.abs(default.settling_time_2pct_s.to_numpy() - tight.settling_time_2pct_s.to_numpy())
         score = np.nan_to_num(score, nan=np.inf) + np.where(sticks, np.inf, 0.0)
         picks += [(g, int(i), default.iloc[i], tight.iloc[i]) for i in np.argsort(-score, kind="stable")[:a.check // 2]]
