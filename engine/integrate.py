@@ -563,7 +563,8 @@ def _hermite_extremum(a, b, da, db, lowest):
 @inline
 def graze_cut(y, y_new, p, s, band, band_now, h):
     """Where a slipping step from y to y_new (no switch at its end) crossed a motion surface
-    twice inside: the step's size up to the crossing, s, or 0.0 where it did not.
+    twice inside: the step's size up to the interpolant's extremum past the surface, s, or
+    0.0 where it did not.
 
     A switch is found from the margin's sign at the step's end, which misses a rate that
     dips through the surface and back within one step (a reversal, or a fall into the
