@@ -1,5 +1,7 @@
 """Batch integrator: determinism, failure as data, options that change the control law."""
 
+import math
+
 import numba
 import numpy as np
 import pandas as pd
@@ -485,3 +487,38 @@ def test_the_graze_test_finds_an_excursion_on_the_steps_interpolant(default_loop
     # far from both surfaces; and from rest on the surface, whatever the interpolant does
     assert integrate.graze_cut(state(0.5 * band, 0.0), state(0.6 * band, 0.0), pe, s, band, 0.0, h) == 0.0
     assert integrate.graze_cut(state(0.0, -0.01), state(1e-5, 0.03), pe, s, 0.0, 0.0, h) == 0.0
+
+
+def test_a_grazing_step_is_retaken_once_up_to_the_graze(default_loop):
+    """integrate.judge_step on a step whose rate leaves the velocity band and returns inside
+    it: refused with the cut as the next size (err_level GRAZE_LEVEL), kept when retaken at
+    that size (once: the retake is not cut again), refused as a double step; kept without
+    the graze."""
+    from gimbal_mc.engine import _layout, integrate
+    opts, p, cfg, codes, nf, fb, ny, pe = default_loop
+    band, dt, s = opts.stick_band_rad_s, opts.dt_s, 1.0
+
+    def state(w, accel):
+        y = np.zeros(ny)
+        y[_layout.BETA_DOT] = w
+        y[_layout.T_D] = 0.3 * p.T_DL
+        y[_layout.I_M] = (accel * p.J_A + p.K_V * w + p.T_C * s + y[_layout.T_D]) / p.K_T
+        return y
+
+    y0, y1 = state(0.98 * band, 0.002), state(0.99 * band, -0.002)
+    cut = integrate.graze_cut(y0, y1, pe, s, band, 0.0, dt)
+    assert 0.0 < cut < dt
+
+    def judge(doubled, h, err_cap, err_level):
+        return integrate.judge_step(0.01, doubled, y0, y1, pe, s, band, 0.0, False, cfg, fb, 0, h, dt, err_cap,
+                                    err_level)
+
+    verdict, double_ok, err_cap, err_level = judge(False, dt, math.inf, 0)
+    assert (verdict, double_ok, err_cap, err_level) == (integrate.STEP_REFUSED, False, cut, integrate.GRAZE_LEVEL)
+    # the retake (the same ends stand in for its own: it must not be cut again)
+    assert judge(False, cut, cut, integrate.GRAZE_LEVEL)[0] == integrate.STEP_KEPT
+    assert judge(True, 2.0 * dt, math.inf, 0)[0] == integrate.DOUBLE_REFUSED
+    # without the graze the same step is kept
+    y1[_layout.I_M] = state(0.99 * band, -2e-4)[_layout.I_M]
+    assert integrate.graze_cut(y0, y1, pe, s, band, 0.0, dt) == 0.0
+    assert judge(False, dt, math.inf, 0)[0] == integrate.STEP_KEPT
