@@ -430,6 +430,18 @@ def test_a_rate_that_leaves_the_band_and_falls_back_inside_one_step_sticks_as_on
     assert (fast.beta_dot_rad_s.to_numpy()[(fast.t_s > 36.9).to_numpy()] == 0.0).all()
 
 
+def slipping_state(loop, w, accel):
+    """A state of ``loop`` slipping forward at beta_dot = w (rad/s) with d(beta_dot)/dt =
+    accel (rad/s^2): T_D at 0.3 T_DL, I_M set to give the acceleration."""
+    from gimbal_mc.engine import _layout
+    p = loop.p
+    y = np.zeros(loop.ny)
+    y[_layout.BETA_DOT] = w
+    y[_layout.T_D] = 0.3 * p.T_DL
+    y[_layout.I_M] = (accel * p.J_A + p.K_V * w + p.T_C + y[_layout.T_D]) / p.K_T
+    return y
+
+
 def test_the_graze_test_finds_an_excursion_on_the_steps_interpolant(default_loop):
     """integrate.graze_cut on states built to given rates and accelerations: a rate that
     leaves the velocity band and returns within the step, or dips through zero and back up,
@@ -437,15 +449,12 @@ def test_the_graze_test_finds_an_excursion_on_the_steps_interpolant(default_loop
     starting at rest on the surface (a breakaway, a reversal), give 0.0."""
     import scipy.interpolate
 
-    from gimbal_mc.engine import _layout, integrate
+    from gimbal_mc.engine import integrate
     opts, p, cfg, codes, nf, fb, ny, pe = default_loop
     band, h, s = opts.stick_band_rad_s, opts.dt_s, 1.0
 
     def state(w, accel):
-        y = np.zeros(ny)
-        y[_layout.BETA_DOT] = w
-        y[_layout.T_D] = 0.3 * p.T_DL
-        y[_layout.I_M] = (accel * p.J_A + p.K_V * w + p.T_C * s + y[_layout.T_D]) / p.K_T
+        y = slipping_state(default_loop, w, accel)
         assert integrate.rate_acceleration(y, pe, s) == pytest.approx(accel, rel=1e-9)
         return y
 
@@ -499,11 +508,7 @@ def test_a_grazing_step_is_retaken_once_up_to_the_graze(default_loop):
     band, dt, s = opts.stick_band_rad_s, opts.dt_s, 1.0
 
     def state(w, accel):
-        y = np.zeros(ny)
-        y[_layout.BETA_DOT] = w
-        y[_layout.T_D] = 0.3 * p.T_DL
-        y[_layout.I_M] = (accel * p.J_A + p.K_V * w + p.T_C * s + y[_layout.T_D]) / p.K_T
-        return y
+        return slipping_state(default_loop, w, accel)
 
     y0, y1 = state(0.98 * band, 0.002), state(0.99 * band, -0.002)
     cut = integrate.graze_cut(y0, y1, pe, s, band, 0.0, dt)
