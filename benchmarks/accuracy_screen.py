@@ -11,8 +11,8 @@ preset's K_s: each run at the defaults against the same run at rtol 1e-8, atol 1
 dt_s 0.01 (the fast engine converged; about 25 s for 10,000 paired runs). Printed per gain:
 the largest and 99.9th-percentile differences of overshoot, 2 % settling and time stuck,
 the runs over the accuracy bars, and the runs whose stick counts differ, with where their
-stick sequences part (on dense output at 0.01 s) and whether the counts differ up to the
-2 % settling time too. ``--rtol``/``--dt-s`` screen other
+stick sequences part (on dense output at 0.01 s), and on how many runs the stick counts
+differ up to the 2 % settling time (every run simulated again to that time). ``--rtol``/``--dt-s`` screen other
 settings than the defaults (with their CPU time); ``--perturb REL`` reruns the tight
 settings with T_C moved by REL (relative) and counts the runs whose stick counts change: how
 sensitive the model itself is, against which the default's errors can be read. Then the
@@ -49,6 +49,22 @@ def _stick_starts(engine, p, settings):
     return t[1:][stuck[1:] & ~stuck[:-1]]
 
 
+def _sticks_to_settling(engine, df, g, default, tight, screened):
+    """How many runs' stick counts differ up to the 2 % settling time: each run simulated
+    again at both settings to the later of its two settling times, rounded up to 0.05 s
+    (a multiple of both grids), so the counts are the kernel's own, not read off sampled
+    output. Returns (runs that differ, runs unsettled in either, compared over the horizon)."""
+    late = np.fmax(default.settling_time_2pct_s.to_numpy(), tight.settling_time_2pct_s.to_numpy())
+    unsettled = np.isnan(default.settling_time_2pct_s.to_numpy()) | np.isnan(tight.settling_time_2pct_s.to_numpy())
+    horizon = np.where(unsettled, np.inf, np.ceil(late / 0.05 - 1e-9) * 0.05)
+    a, b = default.stick_count.to_numpy().copy(), tight.stick_count.to_numpy().copy()
+    for t_end in np.unique(horizon[np.isfinite(horizon)]):
+        rows = np.flatnonzero(horizon == t_end)
+        a[rows] = engine.simulate(df.iloc[rows], gain=g, t_end_s=float(t_end), **screened).stick_count.to_numpy()
+        b[rows] = engine.simulate(df.iloc[rows], gain=g, t_end_s=float(t_end), **TIGHT).stick_count.to_numpy()
+    return int((a != b).sum()), int(unsettled.sum())
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--samples", type=int, default=10_000)
@@ -82,19 +98,16 @@ def main(argv=None) -> int:
         sticks = default.stick_count.to_numpy() != tight.stick_count.to_numpy()
         print(f"  stick counts differ on {sticks.sum()} runs; statuses on "
               f"{(default.status.to_numpy() != tight.status.to_numpy()).sum()}")
-        early = 0  # runs whose counts differ before the later of the two 2 % settling times
         for i in np.flatnonzero(sticks):
             p = engine.load_preset().replace(**df.iloc[i].to_dict(), K_s=g)
             x, y = _stick_starts(engine, p, screened), _stick_starts(engine, p, TIGHT)
             k = next((j for j in range(min(len(x), len(y))) if abs(x[j] - y[j]) > 0.05), min(len(x), len(y)))
             at = min(x[k] if k < len(x) else np.inf, y[k] if k < len(y) else np.inf)
-            both = np.array([default.settling_time_2pct_s.iloc[i], tight.settling_time_2pct_s.iloc[i]])
-            settled = np.inf if np.isnan(both).any() else both.max()  # unsettled: the whole horizon
-            early += np.sum(x <= settled) != np.sum(y <= settled)
             print(f"    sample {i}: {len(x)} / {len(y)} sticks, the sequences part at stick {k + 1} (t = {at:.2f} s), "
                   f"2 % settling {default.settling_time_2pct_s.iloc[i]:.2f} s")
-        if sticks.any():
-            print(f"  stick counts up to the 2 % settling time differ on {early} of them")
+        early, unsettled = _sticks_to_settling(engine, df, g, default, tight, screened)
+        print(f"  stick counts up to the 2 % settling time (the later run's, rounded up to 0.05 s) differ on "
+              f"{early} runs ({unsettled} unsettled runs compared over the horizon)")
         if a.perturb is not None:
             moved = df.assign(T_C=df.T_C * (1.0 + a.perturb))
             other = engine.simulate(moved, gain=g, **TIGHT)
