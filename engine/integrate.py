@@ -32,8 +32,8 @@ from gimbal_mc.engine._layout import (ALPHA_K_V, BETA, BETA_DOT, CFG_AW, CFG_BAN
                             INV_T_DL, N_D, N_EXTENDED, N_PARAMS, SIGMA, T_DL)
 from gimbal_mc.engine.control import (LIMIT_BUS, LIMIT_CURRENT, command_voltage, initial_current, limit_margin,
                                       limit_state)
-from gimbal_mc.engine.metrics import (ACC_SIZE, metrics_finish, metrics_leap, metrics_peaks, metrics_start, metrics_stick,
-                                      metrics_update)
+from gimbal_mc.engine.metrics import (ACC_SIZE, hermite_peak, metrics_finish, metrics_leap, metrics_peaks, metrics_start,
+                                      metrics_stick, metrics_update)
 from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, holding_torque, rate_acceleration
 from gimbal_mc.engine.kernel_inputs import extend_parameters
 from gimbal_mc.engine.model import applied_voltage, closed_loop_rhs
@@ -521,46 +521,6 @@ HERMITE_SLOPE_BOUND = 4.0 / 27.0
 
 
 @inline
-def _hermite(a, b, da, db, x):
-    """The cubic Hermite interpolant on [0, 1] with values a, b and slopes da, db, at x."""
-    x2 = x * x
-    x3 = x2 * x
-    return (2.0 * x3 - 3.0 * x2 + 1.0) * a + (x3 - 2.0 * x2 + x) * da + (3.0 * x2 - 2.0 * x3) * b + (x3 - x2) * db
-
-
-@inline
-def _hermite_extremum(a, b, da, db, lowest):
-    """The interior extremum of that interpolant (its lowest point if ``lowest``, else its
-    highest): (x, value), x = -1.0 where it has none on (0, 1)."""
-    # H'(x) = qa x^2 + qb x + da; its roots as q/qa and da/q, q = -(qb + sgn(qb) sqrt(disc))/2,
-    # which do not cancel where the interpolant is nearly a parabola (qa ~ 0), the usual
-    # shape of a graze: the textbook (-qb +- sqrt(disc))/(2 qa) missed such dips
-    qa = 6.0 * (a - b) + 3.0 * (da + db)
-    qb = 6.0 * (b - a) - 4.0 * da - 2.0 * db
-    best_x = -1.0
-    best = 0.0
-    disc = qb * qb - 4.0 * qa * da
-    if disc < 0.0:
-        return best_x, best
-    q = -0.5 * (qb + math.copysign(math.sqrt(disc), qb))
-    for r in range(2):
-        if r == 0:
-            if qa == 0.0:
-                continue
-            x = q / qa
-        else:
-            if q == 0.0:
-                continue
-            x = da / q
-        if 0.0 < x < 1.0:
-            v = _hermite(a, b, da, db, x)
-            if best_x < 0.0 or (v < best if lowest else v > best):
-                best_x = x
-                best = v
-    return best_x, best
-
-
-@inline
 def graze_cut(y, y_new, p, s, band, band_now, h):
     """Where a slipping step from y to y_new (no switch at its end) crossed a motion surface
     twice inside: the step's size up to the interpolant's extremum past the surface, s, or
@@ -570,27 +530,28 @@ def graze_cut(y, y_new, p, s, band, band_now, h):
     dips through the surface and back within one step (a reversal, or a fall into the
     armed velocity band), or one that rises out of the band and falls back in (stick_band_rad_s:
     a rate that left the band is stuck again where it falls back in). The rate along the
-    step is its cubic Hermite interpolant (the end values and accelerations); where its
-    interior extremum is past the surface, the step is retaken up to the extremum, whose end
-    then has crossed (the search locates the crossing) or is armed.
+    step is its cubic Hermite interpolant (the end values and accelerations;
+    metrics.hermite_peak, which the prediction's peaks use too); where its interior extremum
+    is past the surface, the step is retaken up to the extremum, whose end then has crossed
+    (the search locates the crossing) or is armed.
     """
     if s == 0.0:
         return 0.0
     m0 = s * y[BETA_DOT]
     m1 = s * y_new[BETA_DOT]
-    d0 = h * s * rate_acceleration(y, p, s)
-    d1 = h * s * rate_acceleration(y_new, p, s)
-    reach = HERMITE_SLOPE_BOUND * (abs(d0) + abs(d1))
-    x = -1.0
+    w0 = s * rate_acceleration(y, p, s)
+    w1 = s * rate_acceleration(y_new, p, s)
+    reach = HERMITE_SLOPE_BOUND * h * (abs(w0) + abs(w1))
+    # both ends are on the inside, so an extremum past the surface is interior
     if m0 > band_now and min(m0, m1) - band_now < reach:  # (a step from the surface leaves it)
-        xm, v = _hermite_extremum(m0, m1, d0, d1, True)
-        if xm > 0.0 and v <= band_now:
-            x = xm
-    if x < 0.0 and band > 0.0 and band_now == 0.0 and m1 <= band and max(m0, m1) + reach > band:
-        xm, v = _hermite_extremum(m0, m1, d0, d1, False)
-        if xm > 0.0 and v > band:
-            x = xm
-    return x * h if x > 0.0 else 0.0
+        t, v = hermite_peak(0.0, h, m0, m1, w0, w1, -1.0)
+        if v <= band_now:
+            return t
+    if band > 0.0 and band_now == 0.0 and m1 <= band and max(m0, m1) + reach > band:
+        t, v = hermite_peak(0.0, h, m0, m1, w0, w1, 1.0)
+        if v > band:
+            return t
+    return 0.0
 
 
 @inline

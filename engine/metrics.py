@@ -62,6 +62,47 @@ def hermite_crossing(t0, h, b0, b1, w0, w1, level):
     return t0 + 0.5 * (lo + hi) * h
 
 
+@borrow
+def hermite_peak(t0, h, b0, b1, w0, w1, sgn):
+    """(time, value) of the largest sgn*p on [t0, t0+h], p the cubic Hermite interpolant
+    with values b0, b1 and rates w0, w1 at the ends (sgn = -1.0: the lowest point). The
+    critical points come from the cancellation-free quadratic roots, which hold where p is
+    nearly a parabola (the usual shape of a peak, and of a graze: engine.integrate.graze_cut)."""
+    best_th = 0.0
+    best = sgn * b0
+    if sgn * b1 > best:
+        best_th = 1.0
+        best = sgn * b1
+    # dp/dtheta = A th^2 + B th + C
+    a = 6.0 * b0 + 3.0 * h * w0 - 6.0 * b1 + 3.0 * h * w1
+    b = -6.0 * b0 - 4.0 * h * w0 + 6.0 * b1 - 2.0 * h * w1
+    c = h * w0
+    r1 = -1.0
+    r2 = -1.0
+    if abs(a) < 1e-300:
+        if b != 0.0:
+            r1 = -c / b
+    else:
+        disc = b * b - 4.0 * a * c
+        if disc >= 0.0:
+            sq = math.sqrt(disc)
+            # the numerically stable pair of quadratic roots
+            qq = -0.5 * (b + (sq if b >= 0.0 else -sq))
+            if qq != 0.0:
+                r1 = qq / a
+                r2 = c / qq
+    for th in (r1, r2):
+        if 0.0 < th < 1.0:
+            t2 = th * th
+            t3 = t2 * th
+            val = ((2 * t3 - 3 * t2 + 1) * b0 + (t3 - 2 * t2 + th) * h * w0
+                   + (-2 * t3 + 3 * t2) * b1 + (t3 - t2) * h * w1)
+            if sgn * val > best:
+                best = sgn * val
+                best_th = th
+    return t0 + best_th * h, sgn * best
+
+
 @inline
 def _abs_integral(e0, e1, h):
     """Exact integral of |e| for e linear between e0 and e1 over h."""

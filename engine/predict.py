@@ -39,7 +39,7 @@ import numpy as np
 import pandas as pd
 
 from gimbal_mc.engine._jit import borrow, inline, njit, pjit, prange
-from gimbal_mc.engine.metrics import BANDS
+from gimbal_mc.engine.metrics import BANDS, hermite_peak
 from gimbal_mc.engine.params import DEFAULT_PRESET, SENSITIVITY_PARAMS, ParameterError, Parameters, make_options
 
 #: Metrics predicted from a trajectory (the subset of METRIC_NAMES that depends on beta alone).
@@ -277,44 +277,6 @@ def _trajectories(basis, w, k, out):
             out[s, row] = _value(basis, row, ws, k)
 
 
-@borrow
-def _hermite_peak(t0, h, b0, b1, w0, w1, sgn):
-    """(time, value) of the largest sgn*p on [t0, t0+h], p the cubic Hermite interpolant."""
-    best_th = 0.0
-    best = sgn * b0
-    if sgn * b1 > best:
-        best_th = 1.0
-        best = sgn * b1
-    # dp/dtheta = A th^2 + B th + C
-    a = 6.0 * b0 + 3.0 * h * w0 - 6.0 * b1 + 3.0 * h * w1
-    b = -6.0 * b0 - 4.0 * h * w0 + 6.0 * b1 - 2.0 * h * w1
-    c = h * w0
-    r1 = -1.0
-    r2 = -1.0
-    if abs(a) < 1e-300:
-        if b != 0.0:
-            r1 = -c / b
-    else:
-        disc = b * b - 4.0 * a * c
-        if disc >= 0.0:
-            sq = math.sqrt(disc)
-            # the numerically stable pair of quadratic roots
-            qq = -0.5 * (b + (sq if b >= 0.0 else -sq))
-            if qq != 0.0:
-                r1 = qq / a
-                r2 = c / qq
-    for th in (r1, r2):
-        if 0.0 < th < 1.0:
-            t2 = th * th
-            t3 = t2 * th
-            val = ((2 * t3 - 3 * t2 + 1) * b0 + (t3 - 2 * t2 + th) * h * w0
-                   + (-2 * t3 + 3 * t2) * b1 + (t3 - t2) * h * w1)
-            if sgn * val > best:
-                best = sgn * val
-                best_th = th
-    return t0 + best_th * h, sgn * best
-
-
 WINDOW = 3  # fine rows searched on each side of a coarse estimate
 
 
@@ -531,7 +493,7 @@ def _metrics_lanes(basis, dbasis, t, fbasis, fdbasis, ft, fidx, wl, k, nl, r, sm
         # the peak between steps: the Hermite interpolant on both neighbouring intervals
         for lo in (jm - 1, jm):
             if lo >= 0 and lo + 1 < nf:
-                tp, vp = _hermite_peak(ft[lo], ft[lo + 1] - ft[lo], _value(fbasis, lo, w, k),
+                tp, vp = hermite_peak(ft[lo], ft[lo + 1] - ft[lo], _value(fbasis, lo, w, k),
                                        _value(fbasis, lo + 1, w, k), _value(fdbasis, lo, w, k),
                                        _value(fdbasis, lo + 1, w, k), sgn)
                 if (vp - bmax) * r > 0.0:
