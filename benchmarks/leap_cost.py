@@ -98,7 +98,7 @@ def main(argv=None) -> int:
         build_ladder(gen, opts.dt_s, lad, np.zeros((2, ny + 1, ny + 1)))
         m = ny + 1
         rows = np.zeros((N_FUNCTIONALS, m))
-        integrate.leap_rows(pe, cfg, fb, np.zeros(ny), rows)
+        integrate.leap_rows(pe, cfg, fb, gen, np.zeros(ny), rows)
         tables = (np.empty((LEAP_LEVELS + 1, m, m)), np.empty((LEAP_LEVELS + 1, m, m)),
                   np.empty((LEAP_LEVELS + 1, N_FUNCTIONALS, m)), np.zeros((2, m, m)), np.zeros((3, m)))
         e = lad[0].copy()

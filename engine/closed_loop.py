@@ -43,7 +43,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               PARTIAL,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
-                              build_stuck_flow, stuck_slot, step_error,
+                              build_stuck_flow, stuck_graze_step, stuck_slot, step_error,
                               dense_state, dense_point_in_step, GRADED_SUBSTEPS, start_double, judge_step, DOUBLE_REFUSED,
                               STEP_REFUSED, initial_direction, step_end_switch, held_in_band)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
@@ -344,6 +344,7 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
     gens = np.zeros((N_STUCK_SLOTS, n1, n1))
     lads = np.empty((N_STUCK_SLOTS, MAX_LEVELS, n1, n1))
     levels = np.full(N_STUCK_SLOTS, UNBUILT, dtype=np.int64)
+    trows = np.zeros((N_STUCK_SLOTS, n1))
     bgens = np.zeros((N_STUCK_SLOTS, 3 * n1, 3 * n1))
     blads = np.empty((N_STUCK_SLOTS, MAX_LEVELS, 3 * n1, 3 * n1))
     blevels = np.full(N_STUCK_SLOTS, -1, dtype=np.int64)
@@ -406,7 +407,7 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
             if s == 0.0:
                 slot = stuck_slot(mode, side0)
                 if build_stuck_flow(slot, jacs[mode], vals, p_ext, cfg, fb, filters, nf, dt, fscr, gens, lads, levels,
-                                    lwork):
+                                    lwork, trows):
                     if _k_v_generator(p, cfg, mode, fb, filters, nf, gen_k):
                         _block_generator(gens[slot], gen_k, bgens[slot])
                         blevels[slot] = build_ladder(bgens[slot], dt, blads[slot], bwork)
@@ -454,6 +455,13 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                         continue
             # engine.integrate.simulate_sample's event tests and searches, on the values
             event, lside = step_end_switch(vals_new, p_ext, s, band_now, limits_on, cfg, fb, side0)
+            if slot >= 0 and not event and lside == MOTION:
+                # engine.integrate.simulate_sample's breakaway inside a stuck step, on the values
+                h_graze = stuck_graze_step(vals, h_try, p_ext, lads[slot], levels[slot], gens[slot], trows[slot], dt,
+                                           fw, yt, vals_new)
+                if h_graze < h_try:
+                    h_try = h_graze
+                    event = True
             if not event and lside == MOTION:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)

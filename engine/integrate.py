@@ -38,7 +38,7 @@ from gimbal_mc.engine.plant import dahl_shape, dahl_shape_slope, holding_limit, 
 from gimbal_mc.engine.kernel_inputs import extend_parameters
 from gimbal_mc.engine.model import applied_voltage, closed_loop_rhs
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow, rate
-from gimbal_mc.engine.stuck_leaps import (F_CURRENT, F_TORQUE, F_VOLTAGE, LEAP_LEVELS, LEAP_SLACK, N_FUNCTIONALS,
+from gimbal_mc.engine.stuck_leaps import (F_CURRENT, F_TORQUE, F_TORQUE_RATE, F_VOLTAGE, LEAP_LEVELS, LEAP_SLACK, N_FUNCTIONALS,
                                           build_leap_tables, chord_bound, leap_energy_sum, leap_state)
 
 # trajectory record columns before the filter states
@@ -940,14 +940,91 @@ def stuck_generator(jac, y, p, cfg, fb, filters, nf, f, gen):
 
 
 @borrow
-def build_stuck_flow(slot, jac, y, p, cfg, fb, filters, nf, dt, f, gens, lads, levels, lwork):
-    """Build slot's generator and ladder from a state y in its mode, once (levels[slot] stays
-    UNBUILT until then; -1 after: not finite). Returns whether it was built now."""
+def build_stuck_flow(slot, jac, y, p, cfg, fb, filters, nf, dt, f, gens, lads, levels, lwork, trows):
+    """Build slot's generator, ladder and holding torque's rate row (torque_rate_row, in
+    trows[slot]) from a state y in its mode, once (levels[slot] stays UNBUILT until then; -1
+    after: not finite). Returns whether it was built now."""
     if levels[slot] != UNBUILT:
         return False
     stuck_generator(jac, y, p, cfg, fb, filters, nf, f, gens[slot])
     levels[slot] = build_ladder(gens[slot], dt, lads[slot], lwork)
+    torque_rate_row(gens[slot], p, f, trows[slot])
     return True
+
+
+@borrow
+def torque_rate_row(gen, p, probe, out):
+    """out ((n+1,)): the row r with dN/dt = r . [y, 1] along the stuck flow of generator gen
+    ((n+1, n+1)), N = plant.holding_torque, which is linear in y: its row is probed at unit
+    states (probe: (n,) scratch), so the model is not written a second time."""
+    n = probe.shape[0]
+    for j in range(n):
+        probe[j] = 0.0
+    for j in range(n + 1):
+        out[j] = 0.0
+    for i in range(n):
+        probe[i] = 1.0
+        w = holding_torque(probe, p)
+        probe[i] = 0.0
+        if w != 0.0:
+            for j in range(n + 1):
+                out[j] += w * gen[i, j]
+
+
+@inline
+def affine_row(row, y):
+    """row . [y, 1] for an augmented row ((n+1,)) and a state y ((n,))."""
+    n = y.shape[0]
+    acc = row[n]
+    for j in range(n):
+        acc += row[j] * y[j]
+    return acc
+
+
+@inline
+def stuck_graze_time(y, y_new, p, trow, h):
+    """Where a stuck step from y to y_new over h (both held: no breakaway at its end) may have
+    broken away inside: the time of the holding torque's interior extremum past the holding
+    limit, or 0.0.
+
+    The breakaway test reads the margin at the step's end, which misses a drive torque that
+    rises past the limit and falls back within one step: at the preset's K_s the plant-form
+    filter rings while the gimbal is held, and the torque's swing can peak between two grid
+    points. (Main-job sample 5928 at rtol 1e-6: past the limit for 37 ms of a 50 ms step, by
+    6e-4 in-lbf; it broke away 4.7 s late.) The torque along the step is its cubic Hermite
+    interpolant from the end values and rates (trow, torque_rate_row; metrics.hermite_peak,
+    as integrate.graze_cut does for a slipping rate); the 4/27 bound clears most steps.
+    """
+    lim = holding_limit(p)
+    n0 = holding_torque(y, p)
+    n1 = holding_torque(y_new, p)
+    r0 = affine_row(trow, y)
+    r1 = affine_row(trow, y_new)
+    reach = HERMITE_SLOPE_BOUND * h * (abs(r0) + abs(r1))
+    if max(n0, n1) + reach > lim:
+        t, v = hermite_peak(0.0, h, n0, n1, r0, r1, 1.0)
+        if v > lim:
+            return t
+    if min(n0, n1) - reach < -lim:
+        t, v = hermite_peak(0.0, h, n0, n1, r0, r1, -1.0)
+        if v < -lim:
+            return t
+    return 0.0
+
+
+@borrow
+def stuck_graze_step(y, h, p, lad, levels, gen, trow, dt, fw, yt, y_new):
+    """The size of a stuck step from y over h, ending held at y_new, once a breakaway inside
+    it is accounted for (stuck_graze_time): the interpolant's extremum where the exact flow
+    has broken away there (its state then in y_new, on the switched side, for
+    locate_stuck_event), else h. Shared by simulate_sample and the jets (on the values)."""
+    t = stuck_graze_time(y, y_new, p, trow, h)
+    if t > 0.0:
+        stuck_flow(lad, levels, gen, dt, y, t, fw, yt)
+        if switched(yt, p, 0.0, 0.0):
+            copy_state(yt, y_new)
+            return t
+    return h
 
 
 @borrow
@@ -1042,10 +1119,11 @@ def locate_stuck_event(y, h, g_hi, p, band, cfg, fb, lside, lad, levels, gen, dt
 
 
 @borrow
-def leap_rows(p, cfg, fb, probe, rows):
+def leap_rows(p, cfg, fb, gen, probe, rows):
     """The functional rows of engine.stuck_leaps on the augmented state [y, 1] of the quiet
-    stuck slot (no limits: all three are affine in y), probed from holding_torque and
-    applied_voltage at unit states, so the model is not written a second time."""
+    stuck slot (no limits: all four are affine in y), probed from holding_torque and
+    applied_voltage at unit states, so the model is not written a second time; the torque's
+    rate from the slot's generator gen (torque_rate_row)."""
     n = probe.shape[0]
     for j in range(n):
         probe[j] = 0.0
@@ -1060,6 +1138,7 @@ def leap_rows(p, cfg, fb, probe, rows):
     rows[F_TORQUE, n] = t_base
     rows[F_CURRENT, n] = 0.0
     rows[F_VOLTAGE, n] = v_base
+    torque_rate_row(gen, p, probe, rows[F_TORQUE_RATE])
 
 
 @inline
@@ -1091,27 +1170,33 @@ def _peak_ok(a, b, spread, peak):
 
 
 @inline
-def _leap_passes(bounds, q, y_prev, t0, t1, limit, i0, i1, peak_i, v0, v1, peak_v):
-    """Whether a leap of 2^q steps whose holding torque, I_M and V_M run from t0, i0, v0 to
-    t1, i1, v1 stays stuck at every grid point and sets no peak but at its end."""
-    return (_inside(t0, t1, chord_bound(bounds, q, F_TORQUE, y_prev), limit)
+def _leap_passes(bounds, q, y_prev, t0, t1, limit, r0, r1, dt, i0, i1, peak_i, v0, v1, peak_v):
+    """Whether a leap of 2^q steps whose holding torque, its rate, I_M and V_M run from t0,
+    r0, i0, v0 to t1, r1, i1, v1 stays stuck at every grid point, clears every grid step's
+    test for a breakaway inside it (stuck_graze_time's slope bound, on the bounds of both)
+    and sets no peak but at its end."""
+    reach = 2.0 * HERMITE_SLOPE_BOUND * dt * (max(abs(r0), abs(r1)) + chord_bound(bounds, q, F_TORQUE_RATE, y_prev))
+    return (_inside(t0, t1, chord_bound(bounds, q, F_TORQUE, y_prev) + reach, limit)
             and _peak_ok(i0, i1, chord_bound(bounds, q, F_CURRENT, y_prev), peak_i)
             and _peak_ok(v0, v1, chord_bound(bounds, q, F_VOLTAGE, y_prev), peak_v))
 
 
 @borrow
-def try_leap(y_prev, y, p, cfg, fb, v0, acc, room, powers, bounds, out):
+def try_leap(y_prev, y, p, cfg, fb, v0, acc, room, dt, rows, powers, bounds, out):
     """The level q of the longest leap (2^q stuck grid steps, engine.stuck_leaps) from the
     grid state y that no switch can interrupt and that sets no new peak but at its end,
     with its end state in out and the end voltage; (0, 0.0): none. y_prev: the state a
-    stuck grid step before y; v0: V_M at y; room: the most grid steps the leap may cover."""
+    stuck grid step before y; v0: V_M at y; room: the most grid steps the leap may cover;
+    rows: leap_rows'."""
     limit = holding_limit(p) * (1.0 - LEAP_SLACK)
     pv, pi = metrics_peaks(acc)
     pv *= 1.0 - LEAP_SLACK
     pi *= 1.0 - LEAP_SLACK
     t0 = holding_torque(y, p)
+    r0 = affine_row(rows[F_TORQUE_RATE], y)
     i0 = y[I_M]
     d_t = t0 - holding_torque(y_prev, p)
+    d_r = r0 - affine_row(rows[F_TORQUE_RATE], y_prev)
     d_i = i0 - y_prev[I_M]
     d_v = v0 - applied_voltage(y_prev, p, cfg, fb)
     q = LEAP_LEVELS
@@ -1120,15 +1205,16 @@ def try_leap(y_prev, y, p, cfg, fb, v0, acc, room, powers, bounds, out):
     # the longest leap whose end values, extrapolated from the last step, would pass
     while q >= 1:
         n_steps = 2.0 ** q
-        if _leap_passes(bounds, q, y_prev, t0, t0 + n_steps * d_t, limit, i0, i0 + n_steps * d_i, pi,
-                        v0, v0 + n_steps * d_v, pv):
+        if _leap_passes(bounds, q, y_prev, t0, t0 + n_steps * d_t, limit, r0, r0 + n_steps * d_r, dt, i0,
+                        i0 + n_steps * d_i, pi, v0, v0 + n_steps * d_v, pv):
             break
         q -= 1
     tries = 0
     while q >= 1 and tries < LEAP_TRIES:
         leap_state(powers, q, y, out)
         v1 = applied_voltage(out, p, cfg, fb)
-        if _leap_passes(bounds, q, y_prev, t0, holding_torque(out, p), limit, i0, out[I_M], pi, v0, v1, pv):
+        if _leap_passes(bounds, q, y_prev, t0, holding_torque(out, p), limit, r0, affine_row(rows[F_TORQUE_RATE], out),
+                        dt, i0, out[I_M], pi, v0, v1, pv):
             return q, v1
         q -= 1
         tries += 1
@@ -1203,6 +1289,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
     gens = np.zeros((N_STUCK_SLOTS, ny + 1, ny + 1))
     lads = np.empty((N_STUCK_SLOTS, MAX_LEVELS, ny + 1, ny + 1))
     levels = np.full(N_STUCK_SLOTS, UNBUILT, dtype=np.int64)
+    trows = np.zeros((N_STUCK_SLOTS, ny + 1))  # the holding torque's rate rows (torque_rate_row)
     lwork = np.zeros((2, ny + 1, ny + 1))
     fw = np.zeros((4, ny + 1))
     yt = np.zeros(ny)
@@ -1262,7 +1349,7 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
             # bookkeeping, which cost as much as the flow. With an event the general path
             # takes the step again.
             stuck_grid_step(lads, quiet, y, y_new)
-            if not switched(y_new, p, 0.0, 0.0):
+            if not switched(y_new, p, 0.0, 0.0) and stuck_graze_time(y, y_new, p, trows[quiet], dt) == 0.0:
                 v_new = applied_voltage(y_new, p, cfg, fb)
                 metrics_update(acc, t, dt, y[BETA], y_new[BETA], y[BETA_DOT], y_new[BETA_DOT], v_prev, v_new,
                                y_new[I_M], r, q, rw, True)
@@ -1271,13 +1358,14 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 # room: the leap's grid steps k+1 .. k+2^q must all be whole ones
                 if leaps_on and k >= leap_next and n_steps - 2 - k >= 2:
                     if leap_built == 0:
-                        leap_rows(p, cfg, fb, probe, lrows)
+                        leap_rows(p, cfg, fb, gens[quiet], probe, lrows)
                         ok = build_leap_tables(lads[quiet, 0], lrows, powers, quad, bounds, lwork, fw[0:3])
                         leap_built = 1 if ok else -1
                     lq = 0
                     v_end = 0.0
                     if leap_built > 0:
-                        lq, v_end = try_leap(y, y_new, p, cfg, fb, v_new, acc, n_steps - 2 - k, powers, bounds, yt)
+                        lq, v_end = try_leap(y, y_new, p, cfg, fb, v_new, acc, n_steps - 2 - k, dt, lrows, powers,
+                                             bounds, yt)
                     if lq > 0:
                         leapt = 2 ** lq
                         metrics_leap(acc, leapt, dt, y_new[BETA], v_new, v_end, yt[I_M],
@@ -1298,7 +1386,8 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 # stuck: the rest of the grid step in one exact flow (no graded sub-steps needed)
                 slot = stuck_slot(mode, side0)
                 if levels[slot] == UNBUILT:
-                    build_stuck_flow(slot, jacs[mode], y, p, cfg, fb, filters, nf, dt, f, gens, lads, levels, lwork)
+                    build_stuck_flow(slot, jacs[mode], y, p, cfg, fb, filters, nf, dt, f, gens, lads, levels, lwork,
+                                     trows)
                 if levels[slot] < 0:
                     status = ST_NONFINITE
                     break
@@ -1357,6 +1446,12 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                             break
                         continue  # retaken smaller
             event, lside = step_end_switch(y_new, p, s, band_now, limits_on, cfg, fb, side0)
+            if slot >= 0 and not event and lside == MOTION:
+                h_graze = stuck_graze_step(y, h_try, p, lads[slot], levels[slot], gens[slot], trows[slot], dt, fw,
+                                           yt, y_new)
+                if h_graze < h_try:
+                    h_try = h_graze  # a breakaway inside the step: located below, up to h_graze
+                    event = True
             if not event and lside == MOTION:
                 h = h_try
                 h_left, grade_h, grade_i = after_accept(h, whole, h_left, grade_h, grade_i)

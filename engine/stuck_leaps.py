@@ -23,8 +23,10 @@ energy of V_M. A leap of L = 2^q steps from z replaces L stuck grid steps by:
   oscillation while the gimbal is held.
 
 A leap is taken only where the chord plus that bound stays inside the holding limit and
-below the peaks so far, so the grid point at which the stepper sees the breakaway, and the
-peaks, are those of stepping one by one; the states and sums agree to round-off
+below the peaks so far, and where the torque's rate, bounded the same way, clears every
+grid step of the stepper's test for a breakaway between grid points (its 4/27 slope bound,
+engine.integrate.stuck_graze_time), so the grid point at which the stepper sees the
+breakaway, and the peaks, are those of stepping one by one; the states and sums agree to round-off
 (tests/engine/test_stuck_leaps.py).
 
 Pure loops over arrays the caller owns: no allocation per call.
@@ -42,9 +44,11 @@ from gimbal_mc.engine.linear_flow import matmul
 #: run), and the chord bound, which grows as the square of the length, seldom allows it
 #: at the preset's K_s
 LEAP_LEVELS = 5
-#: functional rows of the augmented state, in ``rows``: the holding torque, I_M, V_M
-F_TORQUE, F_CURRENT, F_VOLTAGE = 0, 1, 2
-N_FUNCTIONALS = 3
+#: functional rows of the augmented state, in ``rows``: the holding torque, I_M, V_M, and
+#: the holding torque's rate (the stuck steps' test for a breakaway between grid points,
+#: engine.integrate.stuck_graze_time, reads it at the grid points)
+F_TORQUE, F_CURRENT, F_VOLTAGE, F_TORQUE_RATE = 0, 1, 2, 3
+N_FUNCTIONALS = 4
 #: the chord test keeps this fraction of the holding limit (and of the peaks) in hand for
 #: the round-off of the tables and of the end values
 LEAP_SLACK = 1e-9

@@ -430,6 +430,76 @@ def test_a_rate_that_leaves_the_band_and_falls_back_inside_one_step_sticks_as_on
     assert (fast.beta_dot_rad_s.to_numpy()[(fast.t_s > 36.9).to_numpy()] == 0.0).all()
 
 
+#: sample 5928 of the main job (examples/dispersion-25pct.toml) at its W gain: held from
+#: 6.07 s, the drive torque (the filter ringing) rises past the holding limit at 10.511 s
+#: and, stuck on, would fall back inside it before the grid point at 10.55 s
+STUCK_GRAZE = {"K_V": 71.86105410992448, "T_C": 5.839157669333721, "T_DL": 27.855613601326034,
+               "T_S": 13.342292682987395, "sigma": 1035.2289110247748, "K_s": -2.712e5}
+
+
+@pytest.mark.slow
+def test_a_drive_torque_that_passes_the_holding_limit_and_falls_back_inside_one_step_breaks_away():
+    """A stuck step's breakaway test read the margin at the step's end only. At rtol 1e-6
+    this run's torque was past the limit for 37 ms of the step from 10.50 s and back inside
+    at 10.55 s, so it stayed stuck and broke away at 15.18 s instead of the reference's
+    10.511 s (2 % settling 20.85 s against 27.66 s). integrate.stuck_graze_step finds the
+    swing on the step's Hermite interpolant and the breakaway on the exact flow: at rtol
+    1e-6 and at the defaults the runs have the reference's events to 16 s (within 5 ms; the
+    defaults' breakaway is 3 ms early: the torque crosses the limit at a slant), and the
+    jets take the same breakaway, bit for bit."""
+    p = load_preset().replace(**STUCK_GRAZE)
+    ref = reference_run(p, make_options(t_end_s=16.0))
+    ref_t = np.array([t for t, kind in ref.events if kind in ("stick", "breakaway")])[1:]  # (not t = 0's)
+    assert len(ref_t) == 3 and ref_t[1] == pytest.approx(10.511, abs=1e-3)
+    for settings in ({"rtol": 1e-6}, {}):
+        tr = engine.trajectory(p, dt_out_s=0.0005, t_end_s=16.0, **settings)
+        stuck = tr.beta_dot_rad_s.to_numpy() == 0.0
+        t = tr.t_s.to_numpy()
+        switches = t[1:][stuck[1:] != stuck[:-1]][1:]
+        np.testing.assert_allclose(switches, ref_t, rtol=0.0, atol=5e-3, err_msg=str(settings))
+    from gimbal_mc.engine.closed_loop import closed_loop_trajectory
+    fast = engine.trajectory(p, dt_out_s=0.01, t_end_s=16.0, rtol=1e-6)
+    jet = closed_loop_trajectory(p, make_options(t_end_s=16.0, rtol=1e-6), dt_out_s=0.01, params=("K_V",), order=1)
+    for c in ["t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]:
+        np.testing.assert_array_equal(fast[c].to_numpy(), jet[c].to_numpy(), err_msg=c)
+
+
+def test_the_stuck_graze_test_finds_a_torque_swing_past_either_limit_on_the_steps_interpolant(default_loop):
+    """integrate.stuck_graze_time on held states built to given holding torques N and rates
+    (the rate row reads a free state here, so each end's rate is set at will): a torque that
+    swings past +T_S_eff or -T_S_eff and back inside the step gives the time of the
+    interpolant's extremum (scipy's CubicHermiteSpline); gentler swings, and a ramp that
+    ends just inside, give 0.0."""
+    import scipy.interpolate
+
+    from gimbal_mc.engine import _layout, integrate
+    opts, p, cfg, codes, nf, fb, ny, pe = default_loop
+    h, lim = opts.dt_s, integrate.holding_limit(pe)
+    trow = np.zeros(ny + 1)
+    trow[_layout.Z] = 1.0
+
+    def state(n, rate):
+        y = np.zeros(ny)
+        y[_layout.T_D] = 0.3 * p.T_DL
+        y[_layout.I_M] = (n + y[_layout.T_D]) / p.K_T
+        y[_layout.Z] = rate
+        assert integrate.holding_torque(y, pe) == pytest.approx(n, rel=1e-12)
+        return y
+
+    def graze(n0, n1, r0, r1):
+        return integrate.stuck_graze_time(state(n0, r0), state(n1, r1), pe, trow, h)
+
+    for sgn in (1.0, -1.0):
+        n0, n1, r0, r1 = sgn * 0.98 * lim, sgn * 0.99 * lim, sgn * 30.0, -sgn * 30.0
+        cubic = scipy.interpolate.CubicHermiteSpline([0.0, h], [n0, n1], [r0, r1])
+        x = cubic.derivative().roots(extrapolate=False)
+        x = x[np.argmax(sgn * cubic(x))]
+        assert sgn * cubic(x) > lim
+        assert graze(n0, n1, r0, r1) == pytest.approx(x, abs=1e-9 * h)
+        assert graze(n0, n1, 0.3 * r0, 0.3 * r1) == 0.0  # the swing peaks inside the limit
+        assert graze(sgn * 0.9 * lim, sgn * 0.999 * lim, sgn * 0.099 * lim / h, sgn * 0.099 * lim / h) == 0.0
+
+
 def slipping_state(loop, w, accel):
     """A state of ``loop`` slipping forward at beta_dot = w (rad/s) with d(beta_dot)/dt =
     accel (rad/s^2): T_D at 0.3 T_DL, I_M set to give the acceleration."""

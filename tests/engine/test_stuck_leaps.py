@@ -11,8 +11,9 @@ from gimbal_mc import engine
 from gimbal_mc.engine import _layout, integrate, metrics
 from gimbal_mc.engine.kernel_inputs import extend_parameters, filter_codes, pack_options
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder
+from gimbal_mc.engine.model import closed_loop_rhs
 from gimbal_mc.engine.params import FRICTION_NAMES, PARAMETER_NAMES, SimOptions, load_preset
-from gimbal_mc.engine.stuck_leaps import (F_CURRENT, F_TORQUE, F_VOLTAGE, LEAP_LEVELS, N_FUNCTIONALS,
+from gimbal_mc.engine.stuck_leaps import (F_CURRENT, F_TORQUE, F_TORQUE_RATE, F_VOLTAGE, LEAP_LEVELS, N_FUNCTIONALS,
                                           build_leap_tables, chord_bound, leap_energy_sum, leap_state)
 
 DT = 0.05
@@ -44,12 +45,14 @@ class Stuck:
         integrate.linear_part(self.pe, self.cfg, integrate.MODE_STICK, self.fb, self.codes, self.nf, jac)
         gen = np.zeros((self.ny + 1, self.ny + 1))
         integrate.stuck_generator(jac, y, self.pe, self.cfg, self.fb, self.codes, self.nf, np.zeros(self.ny), gen)
+        self.gen = gen
         self.lad = np.empty((MAX_LEVELS, self.ny + 1, self.ny + 1))
-        assert build_ladder(gen, DT, self.lad, np.zeros((2, self.ny + 1, self.ny + 1))) > 0
+        self.levels = build_ladder(gen, DT, self.lad, np.zeros((2, self.ny + 1, self.ny + 1)))
+        assert self.levels > 0
         self.e = self.lad[0].copy()
         m = self.ny + 1
         self.rows = np.zeros((N_FUNCTIONALS, m))
-        integrate.leap_rows(self.pe, self.cfg, self.fb, np.zeros(self.ny), self.rows)
+        integrate.leap_rows(self.pe, self.cfg, self.fb, gen, np.zeros(self.ny), self.rows)
         self.powers = np.empty((LEAP_LEVELS + 1, m, m))
         self.quad = np.empty((LEAP_LEVELS + 1, m, m))
         self.bounds = np.empty((LEAP_LEVELS + 1, N_FUNCTIONALS, m))
@@ -66,10 +69,20 @@ class Stuck:
         return np.array(out)
 
     def functionals(self, states):
-        """(holding torque, I_M, V_M) at each state, from the model's own functions."""
+        """(holding torque, I_M, V_M, the holding torque's rate) at each state, from the model's
+        own functions (the rate from closed_loop_rhs, not from the stuck generator)."""
         t = np.array([self.pe[_layout.K_T] * s[_layout.I_M] - s[_layout.T_D] for s in states])
         v = np.array([integrate.applied_voltage(s, self.pe, self.cfg, self.fb) for s in states])
-        return t, states[:, _layout.I_M], v
+        r = []
+        for s in states:
+            f = np.zeros(self.ny)
+            closed_loop_rhs(s, self.pe, 0.0, self.cfg, self.fb, self.codes, self.nf, f)
+            r.append(self.pe[_layout.K_T] * f[_layout.I_M] - f[_layout.T_D])
+        return t, states[:, _layout.I_M], v, np.array(r)
+
+    def leap(self, y_prev, y, pe, v0, acc, room, out):
+        return integrate.try_leap(y_prev, y, pe, self.cfg, self.fb, v0, acc, room, DT, self.rows, self.powers,
+                                  self.bounds, out)
 
 
 @pytest.fixture(scope="module", params=[0.0, None], ids=["K_s=0", "preset K_s"])
@@ -82,8 +95,9 @@ def test_the_functional_rows_are_the_model_functions(stuck):
     for _ in range(5):
         y = stuck.y0 * (1 + 0.3 * rng.standard_normal(stuck.ny))
         aug = np.append(y, 1.0)
-        t, i, v = stuck.functionals(y[None])
+        t, i, v, r = stuck.functionals(y[None])
         assert stuck.rows[F_TORQUE] @ aug == pytest.approx(t[0], rel=1e-12, abs=1e-12)
+        assert stuck.rows[F_TORQUE_RATE] @ aug == pytest.approx(r[0], rel=1e-9, abs=1e-9 * abs(t[0]))
         assert stuck.rows[F_CURRENT] @ aug == pytest.approx(i[0], rel=1e-12, abs=1e-15)
         assert stuck.rows[F_VOLTAGE] @ aug == pytest.approx(v[0], rel=1e-11, abs=1e-9)
 
@@ -121,12 +135,15 @@ def test_the_chord_bound_holds_and_is_not_vacuous(stuck):
     limit = integrate.holding_limit(stuck.pe)
     for q in range(1, LEAP_LEVELS + 1):
         n = 2 ** q
-        for f, seq in zip((F_TORQUE, F_CURRENT, F_VOLTAGE), seqs):
+        for f, seq in zip((F_TORQUE, F_CURRENT, F_VOLTAGE, F_TORQUE_RATE), seqs):
             s = seq[:n + 1]
             chord = s[0] + (s[-1] - s[0]) * np.arange(n + 1) / n
             departure = np.abs(s - chord).max()
             bound = chord_bound(stuck.bounds, q, f, states[0])
             scale = np.abs(s).max()
+            if f == F_TORQUE_RATE:
+                # the rate's row sums terms of the stiff current's size (R_M/L_M), which cancel
+                scale = np.abs(stuck.rows[f]) @ np.abs(np.append(states[0], 1.0))
             assert departure <= bound + 1e-11 * scale, (q, f, departure, bound)
             if stuck.fb < 0:
                 assert bound <= 1e-11 * scale + 1e-12, (q, f, bound)
@@ -148,15 +165,13 @@ def test_a_leap_lands_where_the_grid_steps_it_replaces_land(stuck):
     y_prev, y = states[0], states[1]
     v0 = integrate.applied_voltage(y, stuck.pe, stuck.cfg, stuck.fb)
     out = np.zeros(stuck.ny)
-    q, v1 = integrate.try_leap(y_prev, y, stuck.pe, stuck.cfg, stuck.fb, v0, _acc(1e9, 1e9), 10 ** 6,
-                               stuck.powers, stuck.bounds, out)
+    q, v1 = stuck.leap(y_prev, y, stuck.pe, v0, _acc(1e9, 1e9), 10 ** 6, out)
     assert q >= (LEAP_LEVELS if stuck.fb < 0 else 3), q
     want = states[1 + 2 ** q]
     np.testing.assert_allclose(out, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
     assert v1 == pytest.approx(integrate.applied_voltage(want, stuck.pe, stuck.cfg, stuck.fb), rel=1e-12)
     # the room a run has left caps the leap
-    q_room, _ = integrate.try_leap(y_prev, y, stuck.pe, stuck.cfg, stuck.fb, v0, _acc(1e9, 1e9), 5,
-                                   stuck.powers, stuck.bounds, out)
+    q_room, _ = stuck.leap(y_prev, y, stuck.pe, v0, _acc(1e9, 1e9), 5, out)
     assert 1 <= q_room <= 2
 
 
@@ -165,7 +180,7 @@ def test_no_leap_passes_a_grid_point_that_switches_or_sets_a_peak(stuck):
     length: a leap longer than the first grid point past the limit is never taken. A peak
     voltage below the states' voltages refuses the leap."""
     states = stuck.grid(stuck.y0, 2 ** LEAP_LEVELS + 1)
-    t, _, v = stuck.functionals(states)
+    t, _, v, _ = stuck.functionals(states)
     y_prev, y = states[0], states[1]
     v0 = v[1]
     out = np.zeros(stuck.ny)
@@ -178,18 +193,88 @@ def test_no_leap_passes_a_grid_point_that_switches_or_sets_a_peak(stuck):
             continue
         pe = stuck.pe.copy()
         pe[_layout.T_S] = pe[_layout.T_C] = 0.5 * (lo + hi)
-        q, _ = integrate.try_leap(y_prev, y, pe, stuck.cfg, stuck.fb, v0, _acc(1e9, 1e9), 10 ** 6,
-                                  stuck.powers, stuck.bounds, out)
+        q, _ = stuck.leap(y_prev, y, pe, v0, _acc(1e9, 1e9), 10 ** 6, out)
         assert 1 + 2 ** q < first if q else True, (first, q)
         taken.add(q)
     assert max(taken) >= 1, "some limit must leave room for a leap"
-    q, _ = integrate.try_leap(y_prev, y, stuck.pe, stuck.cfg, stuck.fb, v0, _acc(0.5 * abs(v0), 1e9), 10 ** 6,
-                              stuck.powers, stuck.bounds, out)
+    q, _ = stuck.leap(y_prev, y, stuck.pe, v0, _acc(0.5 * abs(v0), 1e9), 10 ** 6, out)
     if stuck.fb < 0:
         # the voltage is a ramp (affine to round-off): its new peak is the leap's end
         assert q >= 1 and abs(v[1 + 2 ** q]) == pytest.approx(np.abs(v[1:2 + 2 ** q]).max(), rel=1e-12)
     else:
         assert q == 0  # the ringing filter bends it: a peak could fall inside
+
+
+def test_a_torque_swing_past_the_limit_inside_a_grid_step_breaks_away_there_and_no_leap_passes_it():
+    """At the preset's K_s the filter rings while the gimbal is held, and the holding torque
+    swings (here with a period of about 7 s). With the holding limit set between the
+    torques at the ends of the grid step that holds a swing's peak and the peak itself, the
+    ends are held and the exact flow is not: integrate.stuck_graze_time finds the peak on
+    the step's Hermite interpolant (compared with the flow's peak on a fine grid of
+    scipy.linalg.expm, independent of the ladder), stuck_graze_step confirms the breakaway
+    on the exact flow there, and no leap covers the step. With the limit above the peak the
+    step is kept whole."""
+    import scipy.linalg
+
+    st = Stuck(load_preset().K_s)
+    y = st.y0.copy()
+    y[_layout.N_BASE:_layout.N_BASE + 4] *= 10.0  # a swing large enough to peak below the limit
+    y[_layout.I_M] = integrate.applied_voltage(y, st.pe, st.cfg, st.fb) / st.pe[_layout.R_M]
+    states = st.grid(y, 160)
+    t, _, v, r = st.functionals(states)
+    k = next(j for j in range(100, 159) if r[j] > 0.0 >= r[j + 1])  # a torque peak inside step j
+    taus = np.linspace(0.0, DT, 4001)
+    flow = np.array([scipy.linalg.expm(st.gen * tau) @ np.append(states[k], 1.0) for tau in taus])
+    torque = st.pe[_layout.K_T] * flow[:, _layout.I_M] - flow[:, _layout.T_D]
+    j = int(np.argmax(torque))
+    tau_peak, peak = taus[j], torque[j]
+    ends = max(abs(t[k]), abs(t[k + 1]))
+    assert 0.0 < tau_peak < DT and peak > ends
+    trow = st.rows[F_TORQUE_RATE]
+    fw, yt, y_new = np.zeros((4, st.ny + 1)), np.zeros(st.ny), np.zeros(st.ny)
+
+    pe = st.pe.copy()
+    pe[_layout.T_S] = pe[_layout.T_C] = ends + 0.5 * (peak - ends)
+    t_graze = integrate.stuck_graze_time(states[k], states[k + 1], pe, trow, DT)
+    assert t_graze == pytest.approx(tau_peak, abs=2.0 * DT / 4000)
+    y_new[:] = states[k + 1]
+    h = integrate.stuck_graze_step(states[k], DT, pe, st.lad, st.levels, st.gen, trow, DT, fw, yt, y_new)
+    assert h == t_graze
+    assert abs(integrate.holding_torque(y_new, pe)) > integrate.holding_limit(pe)  # broken away there
+    taken = set()
+    for i in range(k - 40, k + 1):
+        q, _ = st.leap(states[i - 1], states[i], pe, v[i], _acc(1e9, 1e9), 10 ** 6, yt)
+        assert i + 2 ** q <= k if q else True, (i, q, k)
+        taken.add(q)
+    assert max(taken) >= 2, "some leap must end before the step"
+    # the limit above the swing's peak: held through the step, on the exact flow
+    pe[_layout.T_S] = pe[_layout.T_C] = peak + 0.05 * (peak - ends)
+    y_new[:] = states[k + 1]
+    assert integrate.stuck_graze_step(states[k], DT, pe, st.lad, st.levels, st.gen, trow, DT, fw, yt, y_new) == DT
+    np.testing.assert_array_equal(y_new, states[k + 1])
+
+
+def test_every_grid_step_a_leap_covers_clears_the_stuck_steps_test_for_a_breakaway_inside(stuck):
+    """The stepper tests each held stuck step for a breakaway between its grid points
+    (integrate.stuck_graze_time), and a leap must not cover a step it would have stopped at:
+    with the holding limit placed at each grid point's torque in turn, every step a leap
+    covers clears that test's 4/27 slope bound on the torques and rates from the model's own
+    functions (at K_s = 0 a ramp, whose chord bound is round-off: the grid values alone
+    would let a leap end a fraction of a step's rise below the limit)."""
+    states = stuck.grid(stuck.y0, 2 ** LEAP_LEVELS + 1)
+    t, _, v, r = stuck.functionals(states)
+    out = np.zeros(stuck.ny)
+    taken = set()
+    for first in range(2, 2 ** LEAP_LEVELS + 2):
+        pe = stuck.pe.copy()
+        pe[_layout.T_S] = pe[_layout.T_C] = abs(t[first]) * (1.0 + 1e-6)
+        limit = integrate.holding_limit(pe)
+        q, _ = stuck.leap(states[0], states[1], pe, v[1], _acc(1e9, 1e9), 10 ** 6, out)
+        for i in range(1, 1 + 2 ** q if q else 1):
+            reach = integrate.HERMITE_SLOPE_BOUND * DT * (abs(r[i]) + abs(r[i + 1]))
+            assert max(abs(t[i]), abs(t[i + 1])) + reach < limit, (first, q, i)
+        taken.add(q)
+    assert max(taken) >= 1, "some limit must leave room for a leap"
 
 
 def _samples(n, seed, level=0.25):
