@@ -1,5 +1,6 @@
 """Does a stuck interval hide a breakaway inside a grid step? The stuck steps test the
-holding margin at their ends only, as the slipping steps did before integrate.graze_cut.
+holding margin at their ends and, since integrate.stuck_graze_step, on the torque's Hermite
+interpolant inside; a point over the limit inside a stuck interval is one that test missed.
 
     python benchmarks/stuck_graze_scan.py [--samples 300]
 
