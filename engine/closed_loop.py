@@ -45,7 +45,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
                               build_stuck_flow, stuck_graze_step, stuck_slot, step_error,
                               dense_state, dense_point_in_step, GRADED_SUBSTEPS, start_double, judge_step, DOUBLE_REFUSED,
-                              STEP_REFUSED, initial_direction, step_end_switch, held_in_band)
+                              STEP_REFUSED, initial_direction, step_end_switch, held_in_band, judge_fixed_step)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
 from gimbal_mc.engine.params import SENSITIVITY_PARAMS, STATE_NAMES, Parameters, SimOptions
 from gimbal_mc.engine.jets import M, N_COMPONENTS, PAIRS, jet_array, pair_index, value
@@ -448,6 +448,15 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                         doubled = False
                         h_left = dt
                         continue
+                    if verdict == STEP_REFUSED:
+                        rejected += 1
+                        if rejected >= max_events:
+                            return -1
+                        continue
+                else:
+                    # engine.integrate.simulate_sample's graze test at fixed steps, on the values
+                    verdict, err_cap, err_level = judge_fixed_step(vals, vals_new, p_ext, s, cfg[CFG_BAND], band_now,
+                                                                   h_try, dt, err_level)
                     if verdict == STEP_REFUSED:
                         rejected += 1
                         if rejected >= max_events:

@@ -512,6 +512,20 @@ def judge_step(err, doubled, y, y_new, p, s, band, band_now, limits_on, cfg, fb,
     return STEP_KEPT, double_ok, err_cap, err_level
 
 
+@inline
+def judge_fixed_step(y, y_new, p, s, band, band_now, h_try, dt, err_level):
+    """judge_step's graze test for fixed steps (rtol = inf), shared by simulate_sample and
+    the jets (on the values): (verdict, err_cap, err_level). A slipping step that ends
+    unswitched with a graze inside (graze_cut) is STEP_REFUSED with err_cap = the cut and
+    err_level = GRAZE_LEVEL; its retake, and any other step, is kept, and the cap is lifted
+    (err_cap = inf): with fixed steps it holds for the one retake only."""
+    if err_level != GRAZE_LEVEL and not switched(y_new, p, s, band_now):
+        h_cut = graze_cut(y, y_new, p, s, band, band_now, h_try)
+        if h_cut > 0.0 and h_try - h_cut > 1e-9 * dt:
+            return STEP_REFUSED, h_cut, GRAZE_LEVEL
+    return STEP_KEPT, math.inf, 0
+
+
 #: err_level of a step retaken up to a graze (judge_step): no cached level's matrix
 GRAZE_LEVEL = -1
 #: |h00..h11| of the cubic Hermite basis on [0, 1]: the end slopes' terms are at most 4/27
@@ -1445,6 +1459,15 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                             status = ST_EVENT_LIMIT
                             break
                         continue  # retaken smaller
+                else:
+                    verdict, err_cap, err_level = judge_fixed_step(y, y_new, p, s, band, band_now, h_try, dt,
+                                                                   err_level)
+                    if verdict == STEP_REFUSED:
+                        rejected += 1
+                        if rejected >= max_events:
+                            status = ST_EVENT_LIMIT
+                            break
+                        continue  # retaken up to the graze
             event, lside = step_end_switch(y_new, p, s, band_now, limits_on, cfg, fb, side0)
             if slot >= 0 and not event and lside == MOTION:
                 h_graze = stuck_graze_step(y, h_try, p, lads[slot], levels[slot], gens[slot], trows[slot], dt, fw,

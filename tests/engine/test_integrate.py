@@ -421,6 +421,8 @@ def test_a_rate_that_leaves_the_band_and_falls_back_inside_one_step_sticks_as_on
     assert len(sticks) == 5
     np.testing.assert_allclose(sticks, ref_sticks, rtol=0.0, atol=5e-3)
     assert engine.simulate(None, preset=p).stick_count.iloc[0] == 5
+    # at fixed steps too (integrate.judge_fixed_step): 9 sticks without the test
+    assert engine.simulate(None, preset=p, rtol=math.inf).stick_count.iloc[0] == 5
     # the jets take the same cut on their values: the same bits through the graze
     from gimbal_mc.engine.closed_loop import closed_loop_trajectory
     fast = engine.trajectory(p, dt_out_s=0.01, t_end_s=40.0)
@@ -597,3 +599,21 @@ def test_a_grazing_step_is_retaken_once_up_to_the_graze(default_loop):
     y1[_layout.I_M] = state(0.99 * band, -2e-4)[_layout.I_M]
     assert integrate.graze_cut(y0, y1, pe, s, band, 0.0, dt) == 0.0
     assert judge(False, dt, math.inf, 0)[0] == integrate.STEP_KEPT
+
+
+def test_a_grazing_fixed_step_is_retaken_once_up_to_the_graze(default_loop):
+    """integrate.judge_fixed_step, the graze test at fixed steps (rtol = inf), on the same
+    grazing step: refused with the cut as the next size; its retake is kept and lifts the
+    cap (with fixed steps nothing else sets it), as is a step without the graze."""
+    from gimbal_mc.engine import _layout, integrate
+    opts, p, cfg, codes, nf, fb, ny, pe = default_loop
+    band, dt, s = opts.stick_band_rad_s, opts.dt_s, 1.0
+    y0, y1 = slipping_state(default_loop, 0.98 * band, 0.002), slipping_state(default_loop, 0.99 * band, -0.002)
+    cut = integrate.graze_cut(y0, y1, pe, s, band, 0.0, dt)
+    assert 0.0 < cut < dt
+    assert integrate.judge_fixed_step(y0, y1, pe, s, band, 0.0, dt, dt, 0) == (integrate.STEP_REFUSED, cut,
+                                                                             integrate.GRAZE_LEVEL)
+    assert integrate.judge_fixed_step(y0, y1, pe, s, band, 0.0, cut, dt, integrate.GRAZE_LEVEL) == (
+        integrate.STEP_KEPT, math.inf, 0)
+    y1[_layout.I_M] = slipping_state(default_loop, 0.99 * band, -2e-4)[_layout.I_M]
+    assert integrate.judge_fixed_step(y0, y1, pe, s, band, 0.0, dt, dt, 0) == (integrate.STEP_KEPT, math.inf, 0)
