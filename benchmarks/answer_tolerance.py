@@ -8,7 +8,8 @@ set to ``--rtol``, on the same samples, and prints for each the verdict's figure
 paired mean benefit W - W/O of 2 % settling with its CI, the win rate, the paired p95 and
 p99 differences, the worst W run), then, per gain, how many runs differ between the two
 by more than 0.01 s in 2 % settling time, in stick count or in status, and the largest
-settling difference with its sample. ``--samples`` runs the first N samples only.
+settling difference with its sample. ``--samples`` runs the first N samples only;
+``--preset NAME`` runs the spec on that preset, at K_s = 0 and the preset's K_s.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ def main(argv=None) -> int:
     ap.add_argument("spec", nargs="?", default=str(ROOT / "examples" / "dispersion-25pct.toml"))
     ap.add_argument("--rtol", type=float, default=1e-6)
     ap.add_argument("--samples", type=int, default=None)
+    ap.add_argument("--preset", default=None)
     a = ap.parse_args(argv)
 
     import pandas as pd
@@ -47,6 +49,9 @@ def main(argv=None) -> int:
     spec = load_spec(a.spec)
     if a.samples is not None:
         spec = spec.model_copy(update={"n_samples": a.samples})
+    if a.preset is not None:
+        from gimbal_mc.engine import load_preset
+        spec = spec.model_copy(update={"preset": a.preset, "gains": [0.0, load_preset(a.preset).K_s]})
     runs = {}
     with tempfile.TemporaryDirectory() as tmp:
         for label, options in (("spec's options", dict(spec.options)), (f"rtol {a.rtol:g}",
