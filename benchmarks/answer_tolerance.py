@@ -10,6 +10,8 @@ p99 differences, the worst W run), then, per gain, how many runs differ between 
 by more than 0.01 s in 2 % settling time, in stick count or in status, and the largest
 settling difference with its sample. ``--samples`` runs the first N samples only;
 ``--preset NAME`` runs the spec on that preset, at K_s = 0 and the preset's K_s.
+``--worst N`` then runs the N pairs where W is slowest against W/O (the verdict's worst
+pairs, at the spec's options) on the reference model (Radau, rtol 1e-10), both gains.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rtol", type=float, default=1e-6)
     ap.add_argument("--samples", type=int, default=None)
     ap.add_argument("--preset", default=None)
+    ap.add_argument("--worst", type=int, default=0)
     a = ap.parse_args(argv)
 
     import pandas as pd
@@ -71,7 +74,33 @@ def main(argv=None) -> int:
               f"(largest {d[worst]:.3g} s, sample {int(a_.loc[m, 'sample'].iloc[worst])}), stick count on "
               f"{int((a_.stick_count != b_.stick_count).to_numpy()[m].sum())}, status on "
               f"{int((a_.status != b_.status).to_numpy()[m].sum())}")
+    if a.worst:
+        worst_pairs(spec, a_, a.worst)
     return 0
+
+
+def worst_pairs(spec, runs, n: int) -> None:
+    """The n pairs with the largest W - W/O 2 % settling of the first nonzero gain, each
+    gain's run against the reference model."""
+    from gimbal_mc.engine import load_preset
+    from gimbal_mc.engine.params import FRICTION_NAMES
+    from gimbal_mc.engine.reference import reference_run
+
+    base = load_preset(spec.preset)
+    gain = next(g for g in spec.gains if g != 0.0)
+    w = runs[runs.gain == gain].set_index("sample")
+    wo = runs[runs.gain == 0.0].set_index("sample")
+    diff = (w.settling_time_2pct_s - wo.settling_time_2pct_s).sort_values(ascending=False)
+    opts = spec.sim_options()
+    print(f"the {n} worst pairs (W - W/O 2 % settling) against the reference (Radau, rtol 1e-10):")
+    for sample in diff.index[:n]:
+        parts = []
+        for g, row in ((0.0, wo.loc[sample]), (gain, w.loc[sample])):
+            p = base.replace(**{k: float(row[k]) for k in FRICTION_NAMES}, K_s=g)
+            m = reference_run(p, opts).metrics
+            parts.append(f"K_s {g:.6g}: {row.settling_time_2pct_s:.4f} s, {row.stick_count:.0f} sticks "
+                         f"(reference {m['settling_time_2pct_s']:.4f} s, {m['stick_count']:.0f})")
+        print(f"  sample {sample}: W - W/O {diff[sample]:+.3f} s; " + "; ".join(parts), flush=True)
 
 
 if __name__ == "__main__":
