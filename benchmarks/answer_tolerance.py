@@ -6,7 +6,8 @@ Runs the campaign SPEC (default examples/dispersion-25pct.toml, the README's mai
 twice with ``jobs.run.run_campaign``, at the spec's options and with ``options.rtol``
 set to ``--rtol``, on the same samples, and prints for each the verdict's figures (the
 paired mean benefit W - W/O of 2 % settling with its CI, the win rate, the paired p95 and
-p99 differences, the worst W run), then, per gain, how many runs differ between the two
+p99 differences, the worst W run, the pairs W is worse in by more than 1 s and 5 s, the
+Wilks 95/95 bounds), then, per gain, how many runs differ between the two
 by more than 0.01 s in 2 % settling time, in stick count or in status, and the largest
 settling difference with its sample. ``--samples`` runs the first N samples only;
 ``--preset NAME`` runs the spec on that preset, at K_s = 0 and the preset's K_s.
@@ -31,7 +32,9 @@ def headline(out: Path) -> list[str]:
         lines.append(f"  gain {g['gain']:.6g}: mean {m['estimate']:+.4f} s (CI {m['ci_low']:+.4f} to "
                      f"{m['ci_high']:+.4f}), win rate {g['win_rate']['estimate']:.4f}, "
                      f"p95 {q['p95']['estimate']:+.4f} s, p99 {q['p99']['estimate']:+.4f} s "
-                     f"(CI {q['p99']['ci_low']:+.4f} to {q['p99']['ci_high']:+.4f}), worst W {g['max']['gain']:.4f} s")
+                     f"(CI {q['p99']['ci_low']:+.4f} to {q['p99']['ci_high']:+.4f}), worst W {g['max']['gain']:.4f} s, "
+                     + ", ".join(f"worse by > {w['threshold']:g} s in {w['n_worse']}" for w in g["worse_by"])
+                     + f", Wilks 95/95 W {g['wilks_95_95']['gain']:.4f} s, W/O {g['wilks_95_95']['baseline']:.4f} s")
     return lines
 
 
