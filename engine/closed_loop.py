@@ -43,7 +43,7 @@ from gimbal_mc.engine.integrate import (N_MODES, ROS_A21, ROS_A31, ROS_A32, ROS_
                               PARTIAL,
                               armed_band, dahl_step_cap, extend_parameters, mode_after_switch, sign, step_mode, step_plan,
                               MODE_SLIP_ILIM, MOTION, current_at_limit, N_STUCK_SLOTS, UNBUILT, locate_stuck_event,
-                              build_stuck_flow, stuck_graze_step, stuck_slot, step_error,
+                              build_stuck_flow, stuck_graze_step, breakaway_before_transition, stuck_slot, step_error,
                               dense_state, dense_point_in_step, GRADED_SUBSTEPS, start_double, judge_step, DOUBLE_REFUSED,
                               STEP_REFUSED, initial_direction, step_end_switch, held_in_band, judge_fixed_step)
 from gimbal_mc.engine.linear_flow import MAX_LEVELS, build_ladder, flow
@@ -480,6 +480,12 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                 if slot >= 0:
                     h = locate_stuck_event(vals, h_try, g_end, p_ext, band_now, cfg, fb, lside, lads[slot],
                                            levels[slot], gens[slot], dt, fw, probe, yt, vals_new)
+                    if lside != MOTION:
+                        h, broke = breakaway_before_transition(vals, h, p_ext, cfg, fb, lads[slot], levels[slot],
+                                                               gens[slot], trows[slot], dt, fw, probe, yt, vals_new)
+                        if broke:
+                            lside = MOTION
+                            event = True
                     _jet_stuck_flow(y, h, dt, lads[slot], levels[slot], gens[slot], blads[slot], blevels[slot],
                                     bgens[slot], kdir, m, pi, pj, fw, bw, y_new)
                 else:

@@ -976,9 +976,10 @@ def torque_rate_row(gen, p, probe, out):
         probe[j] = 0.0
     for j in range(n + 1):
         out[j] = 0.0
+    base = holding_torque(probe, p)
     for i in range(n):
         probe[i] = 1.0
-        w = holding_torque(probe, p)
+        w = holding_torque(probe, p) - base
         probe[i] = 0.0
         if w != 0.0:
             for j in range(n + 1):
@@ -1029,16 +1030,46 @@ def stuck_graze_time(y, y_new, p, trow, h):
 @borrow
 def stuck_graze_step(y, h, p, lad, levels, gen, trow, dt, fw, yt, y_new):
     """The size of a stuck step from y over h, ending held at y_new, once a breakaway inside
-    it is accounted for (stuck_graze_time): the interpolant's extremum where the exact flow
-    has broken away there (its state then in y_new, on the switched side, for
-    locate_stuck_event), else h. Shared by simulate_sample and the jets (on the values)."""
+    it is accounted for (stuck_graze_time): the interpolant's extremum, or one Newton step
+    from it toward the exact flow's own, where the exact flow has broken away there (its
+    state then in y_new, on the switched side, for locate_stuck_event), else h. Shared by
+    simulate_sample and the jets (on the values); fw: (4, n+1), yt: (n,) scratch."""
     t = stuck_graze_time(y, y_new, p, trow, h)
     if t > 0.0:
         stuck_flow(lad, levels, gen, dt, y, t, fw, yt)
         if switched(yt, p, 0.0, 0.0):
             copy_state(yt, y_new)
             return t
+        # the interpolant's peak time is not the flow's: one Newton step on the exact
+        # torque's rate (dN/dt = r . x, d2N/dt2 = r . G x) toward the flow's own peak
+        rate(gen, fw[1], fw[2])
+        curv = 0.0
+        for j in range(y.shape[0]):
+            curv += trow[j] * fw[2, j]
+        if curv != 0.0:
+            t2 = t - affine_row(trow, yt) / curv
+            if 0.0 < t2 < h:
+                stuck_flow(lad, levels, gen, dt, y, t2, fw, yt)
+                if switched(yt, p, 0.0, 0.0):
+                    copy_state(yt, y_new)
+                    return t2
     return h
+
+
+@borrow
+def breakaway_before_transition(y, h, p, cfg, fb, lad, levels, gen, trow, dt, fw, probe, yt, out):
+    """A stuck step cut at a saturation transition (locate_stuck_event; its state at h in
+    out) is a held step up to it: tested for a breakaway inside [0, h] (stuck_graze_step)
+    and for one already past at h. (h, False), or the breakaway's step size, located on the
+    exact flow, and True, with its state in out. Shared by simulate_sample and the jets."""
+    crossed = switched(out, p, 0.0, 0.0)
+    h_b = h
+    if not crossed:
+        h_b = stuck_graze_step(y, h, p, lad, levels, gen, trow, dt, fw, yt, out)
+    if crossed or h_b < h:
+        g = event_margin(out, p, 0.0, 0.0, cfg, fb, MOTION)
+        return locate_stuck_event(y, h_b, g, p, 0.0, cfg, fb, MOTION, lad, levels, gen, dt, fw, probe, yt, out), True
+    return h, False
 
 
 @borrow
@@ -1483,6 +1514,12 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                 if slot >= 0:
                     h = locate_stuck_event(y, h_try, g_end, p, band_now, cfg, fb, lside, lads[slot], levels[slot],
                                            gens[slot], dt, fw, buf, yt, y_new)
+                    if lside != MOTION:
+                        h, broke = breakaway_before_transition(y, h, p, cfg, fb, lads[slot], levels[slot], gens[slot],
+                                                               trows[slot], dt, fw, buf, yt, y_new)
+                        if broke:
+                            lside = MOTION
+                            event = True
                 else:
                     h = locate_switch(y, h_try, g_end, p, s, band_now, cfg, fb, filters, nf, jacs[mode], minvs, mwork,
                                       work, ys, f, buf, y_new, lside, f0, f1, yt, probe)

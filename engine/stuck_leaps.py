@@ -10,7 +10,8 @@ energy of V_M. A leap of L = 2^q steps from z replaces L stuck grid steps by:
 - the energy sum_{k=1}^{L} V_k^2 as the quadratic form [z,1]^T Q_q [z,1], where
   Q_q = sum_{k=1}^{L} (E^k)^T c c^T E^k for the voltage row c (``quad``; doubling:
   Q_{q+1} = Q_q + (E^L)^T Q_q E^L);
-- a bound on every interior grid value of each functional w (holding torque, I_M, V_M):
+- a bound on every interior grid value of each functional w (holding torque, I_M, V_M, and
+  the holding torque's rate):
   a sequence whose second differences are at most B in size lies within B*k*(L-k)/2 <=
   B*L^2/8 of the chord between its end values. The second difference at interior point k
   of w^T E^k z, for z = E w_prev (the state a stuck grid step before), is

@@ -430,6 +430,11 @@ def test_a_rate_that_leaves_the_band_and_falls_back_inside_one_step_sticks_as_on
     for c in ["t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]:
         np.testing.assert_array_equal(fast[c].to_numpy(), jet[c].to_numpy(), err_msg=c)
     assert (fast.beta_dot_rad_s.to_numpy()[(fast.t_s > 36.9).to_numpy()] == 0.0).all()
+    # ... and at fixed steps (integrate.judge_fixed_step)
+    fast = engine.trajectory(p, dt_out_s=0.01, t_end_s=40.0, rtol=math.inf)
+    jet = closed_loop_trajectory(p, make_options(t_end_s=40.0, rtol=math.inf), dt_out_s=0.01, params=("K_V",), order=1)
+    for c in ["t_s", "I_M_A", "beta_rad", "beta_dot_rad_s", "T_D_inlbf", "V_M_V"]:
+        np.testing.assert_array_equal(fast[c].to_numpy(), jet[c].to_numpy(), err_msg=c)
 
 
 #: sample 5928 of the main job (examples/dispersion-25pct.toml) at its W gain: held from
@@ -447,9 +452,13 @@ def test_a_drive_torque_that_passes_the_holding_limit_and_falls_back_inside_one_
     10.511 s (2 % settling 20.85 s against 27.66 s). integrate.stuck_graze_step finds the
     swing on the step's Hermite interpolant and the breakaway on the exact flow: at rtol
     1e-6 and at the defaults the runs have the reference's events to 16 s (within 5 ms; the
-    defaults' breakaway is 3 ms early: the torque crosses the limit at a slant), and the
-    jets take the same breakaway, bit for bit."""
+    defaults' breakaway is 3 ms early: the torque crosses the limit at a slant), the
+    metrics (simulate: the lean stuck step, with and without leaps) have the reference's 2 %
+    settling and stick count, and the jets take the same breakaway, bit for bit."""
     p = load_preset().replace(**STUCK_GRAZE)
+    full = reference_run(p, make_options())
+    ref_settling, ref_sticks = full.metrics["settling_time_2pct_s"], full.metrics["stick_count"]
+    assert ref_settling == pytest.approx(27.656, abs=1e-3)
     ref = reference_run(p, make_options(t_end_s=16.0))
     ref_t = np.array([t for t, kind in ref.events if kind in ("stick", "breakaway")])[1:]  # (not t = 0's)
     assert len(ref_t) == 3 and ref_t[1] == pytest.approx(10.511, abs=1e-3)
@@ -459,6 +468,11 @@ def test_a_drive_torque_that_passes_the_holding_limit_and_falls_back_inside_one_
         t = tr.t_s.to_numpy()
         switches = t[1:][stuck[1:] != stuck[:-1]][1:]
         np.testing.assert_allclose(switches, ref_t, rtol=0.0, atol=5e-3, err_msg=str(settings))
+    # the metrics' path (no recording: the lean stuck step and the leaps), with and without leaps
+    for leaps in (True, False):
+        m = engine.simulate(None, preset=p, rtol=1e-6, stuck_leaps=leaps).iloc[0]
+        assert m.settling_time_2pct_s == pytest.approx(ref_settling, abs=0.01), leaps
+        assert m.stick_count == ref_sticks
     from gimbal_mc.engine.closed_loop import closed_loop_trajectory
     fast = engine.trajectory(p, dt_out_s=0.01, t_end_s=16.0, rtol=1e-6)
     jet = closed_loop_trajectory(p, make_options(t_end_s=16.0, rtol=1e-6), dt_out_s=0.01, params=("K_V",), order=1)

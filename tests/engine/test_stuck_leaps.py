@@ -3,6 +3,8 @@ powers and brute-force sums on the kernel's own stuck grid map, the chord bound 
 grid sequences it bounds, the leap against the grid steps it replaces, and whole runs with
 leaps against the same runs stepped one by one."""
 
+from typing import NamedTuple
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -205,15 +207,24 @@ def test_no_leap_passes_a_grid_point_that_switches_or_sets_a_peak(stuck):
         assert q == 0  # the ringing filter bends it: a peak could fall inside
 
 
-def test_a_torque_swing_past_the_limit_inside_a_grid_step_breaks_away_there_and_no_leap_passes_it():
+class Swing(NamedTuple):
+    st: Stuck
+    states: np.ndarray  # the grid states of the ringing stuck interval
+    t: np.ndarray  # holding torque at each
+    v: np.ndarray  # V_M at each
+    k: int  # the grid step holding a torque peak
+    taus: np.ndarray  # a fine grid over step k
+    torque: np.ndarray  # the exact flow's holding torque on it (scipy.linalg.expm)
+    tau_peak: float
+    peak: float
+    ends: float  # the larger |torque| at the step's ends
+
+
+@pytest.fixture(scope="module")
+def swing():
     """At the preset's K_s the filter rings while the gimbal is held, and the holding torque
-    swings (here with a period of about 7 s). With the holding limit set between the
-    torques at the ends of the grid step that holds a swing's peak and the peak itself, the
-    ends are held and the exact flow is not: integrate.stuck_graze_time finds the peak on
-    the step's Hermite interpolant (compared with the flow's peak on a fine grid of
-    scipy.linalg.expm, independent of the ladder), stuck_graze_step confirms the breakaway
-    on the exact flow there, and no leap covers the step. With the limit above the peak the
-    step is kept whole."""
+    swings (here with a period of about 7 s): the grid step that holds a swing's peak, and
+    the exact flow over it from scipy.linalg.expm, independent of the ladder."""
     import scipy.linalg
 
     st = Stuck(load_preset().K_s)
@@ -227,31 +238,111 @@ def test_a_torque_swing_past_the_limit_inside_a_grid_step_breaks_away_there_and_
     flow = np.array([scipy.linalg.expm(st.gen * tau) @ np.append(states[k], 1.0) for tau in taus])
     torque = st.pe[_layout.K_T] * flow[:, _layout.I_M] - flow[:, _layout.T_D]
     j = int(np.argmax(torque))
-    tau_peak, peak = taus[j], torque[j]
     ends = max(abs(t[k]), abs(t[k + 1]))
-    assert 0.0 < tau_peak < DT and peak > ends
-    trow = st.rows[F_TORQUE_RATE]
-    fw, yt, y_new = np.zeros((4, st.ny + 1)), np.zeros(st.ny), np.zeros(st.ny)
+    assert 0.0 < taus[j] < DT and torque[j] > ends
+    return Swing(st, states, t, v, k, taus, torque, taus[j], torque[j], ends)
 
+
+def _scratch(st):
+    return np.zeros((4, st.ny + 1)), np.zeros(st.ny), np.zeros(st.ny)
+
+
+def test_a_torque_swing_past_the_limit_inside_a_grid_step_breaks_away_there_and_no_leap_passes_it(swing):
+    """With the holding limit set between the torques at the ends of the grid step that
+    holds a swing's peak and the peak itself, the ends are held and the exact flow is not:
+    integrate.stuck_graze_time finds the peak on the step's Hermite interpolant (against
+    the expm flow's peak on a fine grid), stuck_graze_step confirms the breakaway on the
+    exact flow there, and no leap covers the step (here the torque's chord bound already
+    stops them: test_every_grid_step_a_leap_covers... checks the rate's part). With the
+    limit above the peak the step is kept whole."""
+    st, states, k = swing.st, swing.states, swing.k
+    trow = st.rows[F_TORQUE_RATE]
+    fw, yt, y_new = _scratch(st)
     pe = st.pe.copy()
-    pe[_layout.T_S] = pe[_layout.T_C] = ends + 0.5 * (peak - ends)
+    pe[_layout.T_S] = pe[_layout.T_C] = swing.ends + 0.5 * (swing.peak - swing.ends)
     t_graze = integrate.stuck_graze_time(states[k], states[k + 1], pe, trow, DT)
-    assert t_graze == pytest.approx(tau_peak, abs=2.0 * DT / 4000)
+    assert t_graze == pytest.approx(swing.tau_peak, abs=2.0 * DT / 4000)
     y_new[:] = states[k + 1]
     h = integrate.stuck_graze_step(states[k], DT, pe, st.lad, st.levels, st.gen, trow, DT, fw, yt, y_new)
     assert h == t_graze
     assert abs(integrate.holding_torque(y_new, pe)) > integrate.holding_limit(pe)  # broken away there
     taken = set()
     for i in range(k - 40, k + 1):
-        q, _ = st.leap(states[i - 1], states[i], pe, v[i], _acc(1e9, 1e9), 10 ** 6, yt)
+        q, _ = st.leap(states[i - 1], states[i], pe, swing.v[i], _acc(1e9, 1e9), 10 ** 6, yt)
         assert i + 2 ** q <= k if q else True, (i, q, k)
         taken.add(q)
     assert max(taken) >= 2, "some leap must end before the step"
     # the limit above the swing's peak: held through the step, on the exact flow
-    pe[_layout.T_S] = pe[_layout.T_C] = peak + 0.05 * (peak - ends)
+    pe[_layout.T_S] = pe[_layout.T_C] = swing.peak + 0.05 * (swing.peak - swing.ends)
     y_new[:] = states[k + 1]
     assert integrate.stuck_graze_step(states[k], DT, pe, st.lad, st.levels, st.gen, trow, DT, fw, yt, y_new) == DT
     np.testing.assert_array_equal(y_new, states[k + 1])
+
+
+def test_an_interpolant_that_misplaces_the_swings_peak_is_corrected_on_the_exact_flow(swing):
+    """stuck_graze_step confirms a swing on the exact flow at the interpolant's peak, and
+    where the flow has not broken away there, takes one Newton step on the flow's own
+    torque rate. Here the step's end state is perturbed in the integrator (which moves the
+    end's torque rate, not its torque), so the interpolant's peak lies several per cent of
+    the step before the flow's and above it; with the limit between the flow's torque there
+    and the flow's peak, only the Newton step finds the breakaway."""
+    st, states, k = swing.st, swing.states, swing.k
+    trow = st.rows[F_TORQUE_RATE]
+    fw, yt, y_new = _scratch(st)
+    end = states[k + 1].copy()
+    r_end = integrate.affine_row(trow, end)
+    end[_layout.Z] += 2.0 * r_end / trow[_layout.Z]  # the end's torque rate tripled, the torque unchanged
+    assert integrate.affine_row(trow, end) == pytest.approx(3.0 * r_end, rel=1e-6)
+    assert integrate.holding_torque(end, st.pe) == integrate.holding_torque(states[k + 1], st.pe)
+    pe = st.pe.copy()
+    # the interpolant's peak time with a limit under its peak, then the flow's torque there
+    pe[_layout.T_S] = pe[_layout.T_C] = swing.ends
+    t_herm = integrate.stuck_graze_time(states[k], end, pe, trow, DT)
+    assert 0.02 * DT < swing.tau_peak - t_herm < 0.2 * DT
+    at_herm = float(np.interp(t_herm, swing.taus, swing.torque))
+    limit = at_herm + 0.5 * (swing.peak - at_herm)
+    pe[_layout.T_S] = pe[_layout.T_C] = limit
+    assert integrate.stuck_graze_time(states[k], end, pe, trow, DT) == t_herm  # still flagged there
+    y_new[:] = end
+    h = integrate.stuck_graze_step(states[k], DT, pe, st.lad, st.levels, st.gen, trow, DT, fw, yt, y_new)
+    assert h == pytest.approx(swing.tau_peak, abs=0.005 * DT)
+    assert abs(integrate.holding_torque(y_new, pe)) > limit
+
+
+def test_a_breakaway_before_a_saturation_transition_in_the_same_step_is_found(swing):
+    """A stuck step cut at a saturation transition is a held step up to it
+    (integrate.breakaway_before_transition): with the swing's peak inside [0, h] the
+    breakaway is located there, at the exact flow's crossing (brentq on the expm flow); with
+    the torque already past the limit at h, too; with the limit above the peak, (h, False)."""
+    from scipy.optimize import brentq
+
+    st, states, k = swing.st, swing.states, swing.k
+    trow = st.rows[F_TORQUE_RATE]
+    fw, yt, out = _scratch(st)
+    probe = np.zeros(st.ny)
+    j = int(np.searchsorted(swing.taus, swing.tau_peak))
+
+    def crossing(limit):
+        f = lambda tau: np.interp(tau, swing.taus, swing.torque) - limit  # noqa: E731
+        return brentq(f, 0.0, swing.tau_peak)
+
+    def run(limit, h):
+        pe = st.pe.copy()
+        pe[_layout.T_S] = pe[_layout.T_C] = limit
+        integrate.stuck_flow(st.lad, st.levels, st.gen, DT, states[k], h, fw, out)
+        return integrate.breakaway_before_transition(states[k], h, pe, st.cfg, st.fb, st.lad, st.levels, st.gen,
+                                                     trow, DT, fw, probe, yt, out)
+
+    limit = swing.ends + 0.5 * (swing.peak - swing.ends)
+    h_end = 0.5 * (swing.tau_peak + DT)  # the transition after the peak: held again at it
+    h, broke = run(limit, h_end)
+    assert broke and h == pytest.approx(crossing(limit), abs=DT / 4000)
+    h_mid = swing.taus[j + (len(swing.taus) - j) // 20]  # just past the peak, still over the limit
+    assert np.interp(h_mid, swing.taus, swing.torque) > limit
+    h, broke = run(limit, h_mid)
+    assert broke and h == pytest.approx(crossing(limit), abs=DT / 4000)
+    h, broke = run(swing.peak + 0.05 * (swing.peak - swing.ends), h_end)
+    assert (h, broke) == (h_end, False)
 
 
 def test_every_grid_step_a_leap_covers_clears_the_stuck_steps_test_for_a_breakaway_inside(stuck):
