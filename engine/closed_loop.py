@@ -448,20 +448,15 @@ def run_jets(p, cfg, derivative_on_error, fb_rel, filters, n_steps, dt, t_end, m
                         doubled = False
                         h_left = dt
                         continue
-                    if verdict == STEP_REFUSED:
-                        rejected += 1
-                        if rejected >= max_events:
-                            return -1
-                        continue
                 else:
                     # engine.integrate.simulate_sample's graze test at fixed steps, on the values
                     verdict, err_cap, err_level = judge_fixed_step(vals, vals_new, p_ext, s, cfg[CFG_BAND], band_now,
                                                                    h_try, dt, err_level)
-                    if verdict == STEP_REFUSED:
-                        rejected += 1
-                        if rejected >= max_events:
-                            return -1
-                        continue
+                if verdict == STEP_REFUSED:
+                    rejected += 1
+                    if rejected >= max_events:
+                        return -1
+                    continue
             # engine.integrate.simulate_sample's event tests and searches, on the values
             event, lside = step_end_switch(vals_new, p_ext, s, band_now, limits_on, cfg, fb, side0)
             if slot >= 0 and not event and lside == MOTION:

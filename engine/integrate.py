@@ -504,10 +504,9 @@ def judge_step(err, doubled, y, y_new, p, s, band, band_now, limits_on, cfg, fb,
     double_ok = h_try == dt and err < DOUBLE_BELOW
     if err > 1.0 and h_try > ERR_STEP_FLOOR * dt:
         return STEP_REFUSED, double_ok, err_cap, err_level
-    if cut and not switched(y_new, p, s, band_now):
-        h_cut = graze_cut(y, y_new, p, s, band, band_now, h_try)
-        # (a cut within step_plan's sliver of the step would be the step again, refused again)
-        if h_cut > 0.0 and h_try - h_cut > 1e-9 * dt:
+    if cut:
+        h_cut = graze_retake(y, y_new, p, s, band, band_now, h_try, dt)
+        if h_cut > 0.0:
             return STEP_REFUSED, False, h_cut, GRAZE_LEVEL
     return STEP_KEPT, double_ok, err_cap, err_level
 
@@ -515,15 +514,26 @@ def judge_step(err, doubled, y, y_new, p, s, band, band_now, limits_on, cfg, fb,
 @inline
 def judge_fixed_step(y, y_new, p, s, band, band_now, h_try, dt, err_level):
     """judge_step's graze test for fixed steps (rtol = inf), shared by simulate_sample and
-    the jets (on the values): (verdict, err_cap, err_level). A slipping step that ends
-    unswitched with a graze inside (graze_cut) is STEP_REFUSED with err_cap = the cut and
-    err_level = GRAZE_LEVEL; its retake, and any other step, is kept, and the cap is lifted
-    (err_cap = inf): with fixed steps it holds for the one retake only."""
-    if err_level != GRAZE_LEVEL and not switched(y_new, p, s, band_now):
-        h_cut = graze_cut(y, y_new, p, s, band, band_now, h_try)
-        if h_cut > 0.0 and h_try - h_cut > 1e-9 * dt:
+    the jets (on the values): (verdict, err_cap, err_level). A slipping step to retake up to
+    a graze (graze_retake) is STEP_REFUSED with err_cap = the cut and err_level =
+    GRAZE_LEVEL; its retake, and any other step, is kept, and the cap is lifted (err_cap =
+    inf): with fixed steps it holds for the one retake only."""
+    if err_level != GRAZE_LEVEL:
+        h_cut = graze_retake(y, y_new, p, s, band, band_now, h_try, dt)
+        if h_cut > 0.0:
             return STEP_REFUSED, h_cut, GRAZE_LEVEL
     return STEP_KEPT, math.inf, 0
+
+
+@inline
+def graze_retake(y, y_new, p, s, band, band_now, h_try, dt):
+    """The size to retake a slipping step of h_try that ends unswitched at, up to a graze
+    inside it (graze_cut), or 0.0: no graze, or a cut within step_plan's 1e-9 dt sliver of
+    the step, which would be the step again, refused again."""
+    if switched(y_new, p, s, band_now):
+        return 0.0
+    h_cut = graze_cut(y, y_new, p, s, band, band_now, h_try)
+    return h_cut if h_cut > 0.0 and h_try - h_cut > 1e-9 * dt else 0.0
 
 
 #: err_level of a step retaken up to a graze (judge_step): no cached level's matrix
@@ -1484,21 +1494,15 @@ def simulate_sample(p, cfg, derivative_on_error, fb_rel, filters, nf, n_steps, d
                         doubled = False
                         h_left = dt
                         continue
-                    if verdict == STEP_REFUSED:
-                        rejected += 1
-                        if rejected >= max_events:
-                            status = ST_EVENT_LIMIT
-                            break
-                        continue  # retaken smaller
                 else:
                     verdict, err_cap, err_level = judge_fixed_step(y, y_new, p, s, band, band_now, h_try, dt,
                                                                    err_level)
-                    if verdict == STEP_REFUSED:
-                        rejected += 1
-                        if rejected >= max_events:
-                            status = ST_EVENT_LIMIT
-                            break
-                        continue  # retaken up to the graze
+                if verdict == STEP_REFUSED:
+                    rejected += 1
+                    if rejected >= max_events:
+                        status = ST_EVENT_LIMIT
+                        break
+                    continue  # retaken smaller, or up to a graze
             event, lside = step_end_switch(y_new, p, s, band_now, limits_on, cfg, fb, side0)
             if slot >= 0 and not event and lside == MOTION:
                 h_graze = stuck_graze_step(y, h_try, p, lads[slot], levels[slot], gens[slot], trows[slot], dt, fw,
